@@ -1,0 +1,378 @@
+"""Build a SceneSpec in Blender and render it with Cycles (headless).
+
+Conventions (gen.geometry): the spec uses OpenCV camera frames; Blender's cameras and
+lights look down their local -Z with +Y up. The single conversion is
+``matrix_world = T_world_from_cv @ T_BLENDER_FROM_CV``.
+"""
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import bpy
+import numpy as np
+from mathutils import Matrix
+
+from gen import geometry as geo
+from gen.spec import RenderSettings, SceneSpec
+from gen.tagimage import tag_texture
+
+#: Light groups: everything but the projector is "ambient".
+AMBIENT, PROJECTOR = "ambient", "projector"
+
+
+def _matrix(T: np.ndarray) -> Matrix:
+    return Matrix([list(map(float, row)) for row in np.asarray(T)])
+
+
+def blender_camera_params(K: np.ndarray, width: int, height: int, sensor_mm: float = 36.0) -> dict:
+    """Blender camera settings reproducing pinhole ``K`` on a width x height image.
+
+    Returns lens (mm), sensor size (mm), sensor fit, shift_x/shift_y and the pixel
+    aspect. Blender's pixel (i, j) covers [i, i + 1]; OpenCV's pixel centre i is Blender's
+    i + 0.5, so cx maps to cx + 0.5.
+    """
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    ycor = fx / fy  # pixel_aspect_y / pixel_aspect_x
+    asp_x, asp_y = (1.0, ycor) if ycor >= 1 else (1.0 / ycor, 1.0)
+    horizontal = asp_x * width >= asp_y * height
+    viewfac = width if horizontal else ycor * height
+    return dict(
+        sensor_fit="HORIZONTAL" if horizontal else "VERTICAL",
+        sensor_width=sensor_mm, sensor_height=sensor_mm,
+        lens=fx * sensor_mm / viewfac,
+        shift_x=(width / 2.0 - (cx + 0.5)) / viewfac,
+        shift_y=((cy + 0.5) - height / 2.0) * ycor / viewfac,
+        pixel_aspect_x=asp_x, pixel_aspect_y=asp_y,
+    )
+
+
+def _reset():
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    for coll in (bpy.data.images, bpy.data.materials, bpy.data.meshes, bpy.data.lights, bpy.data.cameras):
+        for block in list(coll):
+            coll.remove(block)
+
+
+def _image(name: str, rgb: np.ndarray, colorspace: str = "Non-Color"):
+    """A float Blender image from an (H, W, 3|1) array whose row 0 is the top."""
+    rgb = np.asarray(rgb, np.float32)
+    if rgb.ndim == 2:
+        rgb = rgb[..., None]
+    if rgb.shape[2] == 1:
+        rgb = np.repeat(rgb, 3, axis=2)
+    h, w = rgb.shape[:2]
+    img = bpy.data.images.new(name, w, h, alpha=True, float_buffer=True)
+    img.colorspace_settings.name = colorspace
+    rgba = np.concatenate([rgb, np.ones((h, w, 1), np.float32)], axis=2)[::-1]  # Blender: bottom row first
+    img.pixels.foreach_set(np.ascontiguousarray(rgba).ravel())
+    img.update()
+    img.pack()
+    return img
+
+
+def _principled(name, color, roughness, specular):
+    mat = bpy.data.materials.new(name)
+    mat.use_nodes = True
+    bsdf = mat.node_tree.nodes["Principled BSDF"]
+    bsdf.inputs["Base Color"].default_value = (*color, 1.0)
+    bsdf.inputs["Roughness"].default_value = roughness
+    bsdf.inputs["Specular IOR Level"].default_value = specular
+    return mat, bsdf
+
+
+def _plane(name, sx, sy, uv_scale=(1.0, 1.0)):
+    """A plane of sx x sy metres centred on its origin, UVs [0,1] scaled about the centre."""
+    mesh = bpy.data.meshes.new(name)
+    hx, hy = sx / 2, sy / 2
+    verts = [(-hx, -hy, 0), (hx, -hy, 0), (hx, hy, 0), (-hx, hy, 0)]
+    mesh.from_pydata(verts, [], [(0, 1, 2, 3)])
+    uv = mesh.uv_layers.new(name="UVMap")
+    ux, uy = uv_scale
+    for loop, (u, v) in zip(uv.data, [(0, 0), (1, 0), (1, 1), (0, 1)]):
+        loop.uv = (0.5 + (u - 0.5) * ux, 0.5 + (v - 0.5) * uy)
+    obj = bpy.data.objects.new(name, mesh)
+    bpy.context.scene.collection.objects.link(obj)
+    return obj
+
+
+def _table(spec: SceneSpec):
+    t = spec.table
+    obj = _plane("table", *t.size_m)
+    mat, bsdf = _principled("table", t.color, t.roughness, t.specular)
+    if t.texture != "plain":
+        nt = mat.node_tree
+        coord = nt.nodes.new("ShaderNodeTexCoord")
+        if t.texture == "wood":
+            tex = nt.nodes.new("ShaderNodeTexWave")
+            tex.wave_type = "RINGS"
+            tex.inputs["Distortion"].default_value = 4.0
+            tex.inputs["Detail"].default_value = 3.0
+            out = tex.outputs["Fac"]
+        elif t.texture == "noise":
+            tex = nt.nodes.new("ShaderNodeTexNoise")
+            tex.inputs["Detail"].default_value = 6.0
+            out = tex.outputs["Fac"]
+        else:
+            tex = nt.nodes.new("ShaderNodeTexVoronoi")
+            out = tex.outputs["Distance"]
+        tex.inputs["Scale"].default_value = t.texture_scale
+        nt.links.new(coord.outputs["Object"], tex.inputs["Vector"])
+        mix = nt.nodes.new("ShaderNodeMix")
+        mix.data_type = "RGBA"
+        mix.blend_type = "MULTIPLY"
+        mix.inputs["Factor"].default_value = t.texture_contrast
+        mix.inputs["A"].default_value = (*t.color, 1.0)
+        nt.links.new(out, mix.inputs["B"])
+        nt.links.new(mix.outputs["Result"], bsdf.inputs["Base Color"])
+    obj.data.materials.append(mat)
+    obj.lightgroup = AMBIENT
+    return obj
+
+
+def _tag(spec: SceneSpec):
+    tag = spec.tag
+    tex, tex_side = tag_texture(tag)
+    paper = tag.paper_size_m
+    obj = _plane("tag", paper, paper, uv_scale=(paper / tex_side, paper / tex_side))
+    obj.matrix_world = _matrix(tag.T)
+    mat, bsdf = _principled("paper", (tag.paper_albedo,) * 3, tag.roughness, tag.specular)
+    nt = mat.node_tree
+    img_node = nt.nodes.new("ShaderNodeTexImage")
+    img_node.image = _image("tag_texture", tex)
+    img_node.interpolation = "Closest"
+    img_node.extension = "EXTEND"
+    mix = nt.nodes.new("ShaderNodeMix")
+    mix.data_type = "RGBA"
+    mix.inputs["A"].default_value = (tag.ink_albedo,) * 3 + (1.0,)
+    mix.inputs["B"].default_value = (tag.paper_albedo,) * 3 + (1.0,)
+    nt.links.new(img_node.outputs["Color"], mix.inputs["Factor"])
+    nt.links.new(mix.outputs["Result"], bsdf.inputs["Base Color"])
+    obj.data.materials.append(mat)
+    obj.lightgroup = AMBIENT
+    return obj
+
+
+def _distractors(spec: SceneSpec):
+    for i, d in enumerate(spec.distractors):
+        r = d.size_m / 2
+        if d.shape == "cube":
+            bpy.ops.mesh.primitive_cube_add(size=1.0)
+            obj = bpy.context.active_object
+            obj.scale = (d.size_m, d.size_m, d.height_m)
+        elif d.shape == "cylinder":
+            bpy.ops.mesh.primitive_cylinder_add(radius=r, depth=d.height_m, vertices=48)
+            obj = bpy.context.active_object
+        else:
+            bpy.ops.mesh.primitive_uv_sphere_add(radius=r, segments=48, ring_count=24)
+            obj = bpy.context.active_object
+        z = d.height_m / 2 if d.shape != "sphere" else r
+        obj.location = (d.position[0], d.position[1], d.position[2] + z)
+        obj.rotation_euler = (0.0, 0.0, d.yaw)
+        obj.name = f"distractor_{i}"
+        mat, _ = _principled(f"distractor_{i}", d.color, d.roughness, 0.5)
+        obj.data.materials.append(mat)
+        obj.lightgroup = AMBIENT
+
+
+def _camera(spec: SceneSpec):
+    c = spec.camera
+    cam = bpy.data.cameras.new("camera")
+    p = blender_camera_params(c.K, c.width, c.height)
+    cam.sensor_fit = p["sensor_fit"]
+    cam.sensor_width, cam.sensor_height = p["sensor_width"], p["sensor_height"]
+    cam.lens = p["lens"]
+    cam.shift_x, cam.shift_y = p["shift_x"], p["shift_y"]
+    cam.clip_start, cam.clip_end = 0.01, 100.0
+    obj = bpy.data.objects.new("camera", cam)
+    bpy.context.scene.collection.objects.link(obj)
+    obj.matrix_world = _matrix(c.T @ geo.T_BLENDER_FROM_CV)
+    scene = bpy.context.scene
+    scene.camera = obj
+    r = scene.render
+    r.resolution_x, r.resolution_y, r.resolution_percentage = c.width, c.height, 100
+    r.pixel_aspect_x, r.pixel_aspect_y = p["pixel_aspect_x"], p["pixel_aspect_y"]
+    return obj
+
+
+def _projector(spec: SceneSpec, emission: np.ndarray):
+    """Spot light of radius 0 whose node tree is the pinhole K_proj over the pattern."""
+    p = spec.projector
+    light = bpy.data.lights.new("projector", type="SPOT")
+    light.energy = p.power_w
+    light.color = (1.0, 1.0, 1.0)
+    light.shadow_soft_size = 0.0
+    light.use_shadow = True
+    light.use_soft_falloff = False
+    light.spot_blend = 0.0
+    # Cone wide enough for the image's farthest corner, plus a margin; CLIP does the rest.
+    corners = np.array([[-0.5, -0.5], [p.width - 0.5, -0.5], [-0.5, p.height - 0.5], [p.width - 0.5, p.height - 0.5]])
+    rays = geo.backproject_rays(p.K, corners)
+    half = max(math.atan(math.hypot(x, y)) for x, y, _ in rays)
+    light.spot_size = min(2 * half + math.radians(4), math.radians(179))
+    light.use_nodes = True
+    nt = light.node_tree
+    nodes, links = nt.nodes, nt.links
+    emit = next(n for n in nodes if n.type == "EMISSION")
+    coord = nodes.new("ShaderNodeTexCoord")
+    sep = nodes.new("ShaderNodeSeparateXYZ")
+    links.new(coord.outputs["Normal"], sep.inputs["Vector"])
+
+    def math_node(op, a, b=None, c=None):
+        n = nodes.new("ShaderNodeMath")
+        n.operation = op
+        for i, v in enumerate((a, b, c)):
+            if v is None:
+                continue
+            if isinstance(v, (int, float)):
+                n.inputs[i].default_value = float(v)
+            else:
+                links.new(v, n.inputs[i])
+        return n.outputs[0]
+
+    # Light-local direction (x, y, z), z < 0 in front. OpenCV: d = (x, -y, -z), so
+    # u = fx * x / -z + cx, v = fy * y / z + cy; texture U = (u + .5)/W, V = 1 - (v + .5)/H.
+    a = math_node("DIVIDE", sep.outputs["X"], sep.outputs["Z"])
+    b = math_node("DIVIDE", sep.outputs["Y"], sep.outputs["Z"])
+    U = math_node("MULTIPLY_ADD", a, -p.fx / p.width, (p.cx + 0.5) / p.width)
+    V = math_node("MULTIPLY_ADD", b, -p.fy / p.height, 1.0 - (p.cy + 0.5) / p.height)
+    comb = nodes.new("ShaderNodeCombineXYZ")
+    links.new(U, comb.inputs["X"])
+    links.new(V, comb.inputs["Y"])
+    tex = nodes.new("ShaderNodeTexImage")
+    tex.image = _image("pattern", emission)
+    tex.interpolation = p.interpolation
+    tex.extension = "CLIP"
+    links.new(comb.outputs["Vector"], tex.inputs["Vector"])
+    links.new(tex.outputs["Color"], emit.inputs["Color"])
+    emit.inputs["Strength"].default_value = 1.0
+    obj = bpy.data.objects.new("projector", light)
+    bpy.context.scene.collection.objects.link(obj)
+    obj.matrix_world = _matrix(spec.T_world_from_proj @ geo.T_BLENDER_FROM_CV)
+    obj.lightgroup = PROJECTOR
+    return obj
+
+
+def _lights(spec: SceneSpec):
+    for i, l in enumerate(spec.lights):
+        kind = {"point": "POINT", "spot": "SPOT", "area": "AREA", "sun": "SUN"}[l.kind]
+        light = bpy.data.lights.new(f"light_{i}", type=kind)
+        light.energy = l.power_w
+        light.color = l.color
+        if kind == "AREA":
+            light.size = l.size_m
+        elif kind in ("POINT", "SPOT"):
+            light.shadow_soft_size = l.size_m
+        if kind == "SPOT":
+            light.spot_size = math.radians(60)
+            light.spot_blend = 0.3
+        obj = bpy.data.objects.new(f"light_{i}", light)
+        bpy.context.scene.collection.objects.link(obj)
+        T = geo.look_at(l.position, l.target) if not np.allclose(
+            np.cross(np.subtract(l.target, l.position), (0, 0, 1)), 0) else geo.make_T(np.diag([1.0, -1.0, -1.0]), l.position)
+        obj.matrix_world = _matrix(T @ geo.T_BLENDER_FROM_CV)
+        obj.lightgroup = AMBIENT
+
+
+def _world(spec: SceneSpec):
+    world = bpy.data.worlds.new("world")
+    world.use_nodes = True
+    bg = world.node_tree.nodes["Background"]
+    bg.inputs["Color"].default_value = (*spec.world.color, 1.0)
+    bg.inputs["Strength"].default_value = spec.world.strength
+    bpy.context.scene.world = world
+    world.lightgroup = AMBIENT
+
+
+def build_scene(spec: SceneSpec, emission: np.ndarray, settings: RenderSettings):
+    """Build ``spec`` in a fresh Blender scene with the projector emitting ``emission``.
+
+    ``emission`` is (H_p, W_p, 3) linear emitted fraction (gen.pattern.projector_emission).
+    """
+    _reset()
+    scene = bpy.context.scene
+    scene.render.engine = "CYCLES"
+    vl = scene.view_layers[0]
+    for name in (AMBIENT, PROJECTOR):
+        vl.lightgroups.add(name=name)
+    _world(spec)
+    _table(spec)
+    _tag(spec)
+    _distractors(spec)
+    _lights(spec)
+    _camera(spec)
+    _projector(spec, emission)
+    cy = scene.cycles
+    cy.samples = settings.samples
+    cy.seed = spec.seed
+    cy.use_animated_seed = False
+    cy.use_adaptive_sampling = False
+    cy.use_denoising = settings.denoise
+    cy.max_bounces = settings.max_bounces
+    _device(scene, settings)
+    r = scene.render
+    if settings.threads:
+        r.threads_mode, r.threads = "FIXED", settings.threads
+    else:
+        r.threads_mode = "AUTO"
+    scene.view_settings.view_transform = "Standard"
+    scene.view_settings.look = "None"
+    r.film_transparent = False
+    return scene
+
+
+def _device(scene, settings: RenderSettings):
+    if settings.device == "cpu":
+        scene.cycles.device = "CPU"
+        return
+    prefs = bpy.context.preferences.addons["cycles"].preferences
+    prefs.compute_device_type = settings.device.upper()
+    prefs.refresh_devices()
+    devices = [d for d in prefs.devices if d.type == settings.device.upper()]
+    if not devices:
+        raise RuntimeError(f"render device {settings.device!r} requested but Cycles finds none")
+    for d in prefs.devices:
+        d.use = d.type == settings.device.upper()
+    scene.cycles.device = "GPU"
+
+
+def render(spec: SceneSpec, emission: np.ndarray, settings: RenderSettings, exr_path: str | os.PathLike,
+           data_passes: bool = False) -> Path:
+    """Render ``spec`` with Cycles to a multilayer half-float EXR at ``exr_path``.
+
+    Always writes the Combined pass and the light-group passes ``Combined_ambient`` and
+    ``Combined_projector``; ``data_passes`` adds Position (world, m), Normal and
+    Denoising Albedo for the transport bases.
+    """
+    scene = build_scene(spec, emission, settings)
+    vl = scene.view_layers[0]
+    vl.use_pass_combined = True
+    vl.use_pass_position = data_passes
+    vl.use_pass_normal = data_passes
+    vl.use_pass_z = data_passes
+    if data_passes:
+        vl.cycles.denoising_store_passes = True
+    r = scene.render
+    r.image_settings.media_type = "MULTI_LAYER_IMAGE"
+    r.image_settings.file_format = "OPEN_EXR_MULTILAYER"
+    r.image_settings.color_depth = "32" if data_passes else "16"
+    r.image_settings.exr_codec = "ZIP"
+    exr_path = Path(exr_path)
+    r.filepath = str(exr_path)
+    r.use_file_extension = False
+    bpy.ops.render.render(write_still=True)
+    return exr_path
+
+
+def world_to_camera_px(spec: SceneSpec, X_world: np.ndarray) -> np.ndarray:
+    """Blender's own projection of world points (N, 3) into OpenCV pixels (N, 2)."""
+    from bpy_extras.object_utils import world_to_camera_view
+    from mathutils import Vector
+
+    scene = bpy.context.scene
+    out = []
+    for X in np.asarray(X_world, float):
+        v = world_to_camera_view(scene, scene.camera, Vector(X))
+        out.append(((v.x * spec.camera.width) - 0.5, ((1 - v.y) * spec.camera.height) - 0.5))
+    return np.array(out)

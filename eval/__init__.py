@@ -1,0 +1,1 @@
+"""procam closed-loop evaluation."""

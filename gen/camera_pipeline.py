@@ -1,0 +1,93 @@
+"""Camera pipeline in linear light, then sRGB (numpy/OpenCV, no bpy).
+
+Order: exposure and white balance -> vignetting -> optical blur -> sensor noise (shot +
+read, in linear units of full scale) -> clip -> sRGB OETF -> 8 bit -> optional JPEG.
+The same function serves Cycles frames and composited frames.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .spec import Vec3
+
+
+@dataclass(frozen=True)
+class CameraPipeline:
+    exposure_ev: float = 0.0
+    """Exposure compensation (stops): linear values are scaled by 2**ev."""
+    white_balance: Vec3 = (1.0, 1.0, 1.0)
+    """Per-channel gains applied in linear RGB."""
+    vignetting: float = 0.0
+    """Relative fall-off at the image corner, [0, 1): gain = 1 - v * (r / r_corner)**2."""
+    blur_px: float = 0.0
+    """Optical blur, Gaussian sigma (camera px); 0 = none."""
+    shot_noise: float = 0.0
+    """Shot noise: std = sqrt(shot_noise * value) (linear, full scale = 1)."""
+    read_noise: float = 0.0
+    """Read noise std (linear, full scale = 1)."""
+    jpeg_quality: int = 0
+    """JPEG quality 1-100 applied to the 8-bit frame; 0 = lossless (no JPEG)."""
+
+    @property
+    def is_noisy(self) -> bool:
+        return self.shot_noise > 0 or self.read_noise > 0
+
+    def check(self):
+        out = []
+        if not 0 <= self.vignetting < 1:
+            out.append(("vignetting", "must lie in [0, 1)", self.vignetting))
+        for n in ("blur_px", "shot_noise", "read_noise"):
+            if getattr(self, n) < 0:
+                out.append((n, "must be >= 0", getattr(self, n)))
+        if not 0 <= self.jpeg_quality <= 100:
+            out.append(("jpeg_quality", "must lie in [0, 100]", self.jpeg_quality))
+        if any(g <= 0 for g in self.white_balance):
+            out.append(("white_balance", "gains must be positive", list(self.white_balance)))
+        return out
+
+
+def linear_to_srgb(x: np.ndarray) -> np.ndarray:
+    """IEC 61966-2-1 sRGB OETF on linear values in [0, 1] (float32)."""
+    x = np.clip(np.asarray(x, np.float32), 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055).astype(np.float32)
+
+
+def srgb_to_linear(y: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`linear_to_srgb`; accepts uint8 (0-255) or float in [0, 1]."""
+    y = np.asarray(y)
+    y = y.astype(np.float32) / 255.0 if y.dtype == np.uint8 else y.astype(np.float32)
+    return np.where(y <= 0.04045, y / 12.92, np.power((y + 0.055) / 1.055, 2.4)).astype(np.float32)
+
+
+def to_u8(srgb: np.ndarray) -> np.ndarray:
+    return np.clip(np.round(srgb * 255.0), 0, 255).astype(np.uint8)
+
+
+def apply(linear_rgb: np.ndarray, cam: CameraPipeline, rng: np.random.Generator | None) -> np.ndarray:
+    """Linear (H, W, 3) float -> sRGB (H, W, 3) uint8 through ``cam``.
+
+    ``rng`` draws the sensor noise; it may be None only when the pipeline has no noise.
+    """
+    x = np.asarray(linear_rgb, np.float32)[..., :3]
+    gain = (2.0 ** cam.exposure_ev) * np.asarray(cam.white_balance, np.float32)
+    x = x * gain
+    h, w = x.shape[:2]
+    if cam.vignetting > 0:
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        r2 = ((xx - (w - 1) / 2) ** 2 + (yy - (h - 1) / 2) ** 2) / (((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2)
+        x = x * (1.0 - cam.vignetting * r2)[..., None]
+    if cam.blur_px > 0:
+        x = cv2.GaussianBlur(x, (0, 0), cam.blur_px, borderType=cv2.BORDER_REFLECT)
+    if cam.is_noisy:
+        if rng is None:
+            raise ValueError("camera pipeline: sensor noise needs an explicit np.random.Generator")
+        std = np.sqrt(cam.shot_noise * np.clip(x, 0, None) + cam.read_noise ** 2)
+        x = x + std * rng.standard_normal(x.shape, dtype=np.float32)
+    out = to_u8(linear_to_srgb(x))
+    if cam.jpeg_quality:
+        ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(cam.jpeg_quality)])
+        out = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
+    return out

@@ -1,0 +1,227 @@
+"""TOML configs, validated into frozen dataclasses, and turned into a :class:`SceneSpec`.
+
+A config describes poses the way a person sets up a rig (positions and look-at targets in
+the world, metres); :func:`scene_from_config` turns it into the exact spec. Every problem
+raises :class:`ProcamError` naming the dotted key.
+"""
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from . import geometry as geo
+from .errors import ProcamError
+from .serde import from_dict
+from .spec import (
+    CameraSpec, DistractorSpec, HighlightSpec, LightSpec, ProjectorSpec, RenderSettings,
+    SceneSpec, TableSpec, TagSpec, WorldSpec, mat4, Vec3, _positive,
+)
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    width: int = 700
+    """Image width (px)."""
+    height: int = 700
+    """Image height (px)."""
+    fx: float = 800.0
+    """Focal length x (px)."""
+    fy: float = 800.0
+    """Focal length y (px)."""
+    cx: float | None = None
+    """Principal point x (px); default (width - 1) / 2."""
+    cy: float | None = None
+    """Principal point y (px); default (height - 1) / 2."""
+    position: Vec3 = (0.0, -0.55, 0.85)
+    """Camera centre in the world (m)."""
+    target: Vec3 = (0.0, 0.0, 0.0)
+    """World point on the optical axis (m)."""
+
+    def check(self):
+        return _positive(self, ["width", "height", "fx", "fy"])
+
+
+@dataclass(frozen=True)
+class ProjectorConfig:
+    width: int = 1024
+    """Projector width (px)."""
+    height: int = 768
+    """Projector height (px)."""
+    fx: float = 1400.0
+    """Focal length x (px)."""
+    fy: float = 1400.0
+    """Focal length y (px)."""
+    cx: float | None = None
+    """Principal point x (px); default (width - 1) / 2."""
+    cy: float | None = None
+    """Principal point y (px); default (height - 1) / 2."""
+    position: Vec3 = (0.3, -0.5, 0.8)
+    """Projector centre in the world (m)."""
+    target: Vec3 = (0.0, 0.0, 0.0)
+    """World point on the projector's optical axis (m)."""
+    power_w: float = 150.0
+    """Spot light power at full white (W)."""
+    black_level: float = 0.0
+    """Emitted fraction at pattern value 0, [0, 1)."""
+    gamma: float = 1.0
+    """Response exponent (emitted = black + (1 - black) * v**gamma)."""
+    blur_px: float = 0.0
+    """Lens blur sigma (projector px)."""
+    interpolation: Literal["Linear", "Closest"] = "Linear"
+    """Pattern texture filtering."""
+
+
+@dataclass(frozen=True)
+class TagConfig:
+    family: str = "tag36h11"
+    """AprilTag family."""
+    tag_id: int = 0
+    """Tag id within the family."""
+    size_m: float = 0.10
+    """Side of the outer black square (m)."""
+    margin_m: float = 0.0125
+    """White margin on each side (m)."""
+    position: tuple[float, float] = (0.0, 0.0)
+    """Tag centre on the table, world x, y (m)."""
+    yaw: float = 0.0
+    """Rotation of the tag about world z (rad); 0 puts the tag's top towards world +y."""
+    paper_albedo: float = 0.85
+    """Diffuse reflectance of the paper."""
+    ink_albedo: float = 0.04
+    """Diffuse reflectance of the ink."""
+    roughness: float = 0.6
+    """Paper roughness (low = glossy)."""
+    specular: float = 0.5
+    """Paper specular level."""
+
+
+#: The paper lies this far above the table top (m), so the two never z-fight.
+PAPER_HEIGHT_M = 1e-4
+
+
+@dataclass(frozen=True)
+class Config:
+    seed: int = 0
+    """Run seed (Cycles seed for a single frame; root of all draws in generation)."""
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    """The camera."""
+    projector: ProjectorConfig = field(default_factory=ProjectorConfig)
+    """The projector."""
+    tag: TagConfig = field(default_factory=TagConfig)
+    """The AprilTag."""
+    table: TableSpec = field(default_factory=TableSpec)
+    """The table top."""
+    world: WorldSpec = field(default_factory=WorldSpec)
+    """Environment light."""
+    lights: tuple[LightSpec, ...] = ()
+    """Extra ambient lights."""
+    distractors: tuple[DistractorSpec, ...] = ()
+    """Objects on the table."""
+    highlight: HighlightSpec = field(default_factory=HighlightSpec)
+    """The projected highlight."""
+    render: RenderSettings = field(default_factory=RenderSettings)
+    """Cycles settings."""
+
+    def check(self):
+        return [] if self.seed >= 0 else [("seed", "must be >= 0", self.seed)]
+
+
+def load_config(path: str | Path) -> Config:
+    """Read and validate a TOML config. Raises ProcamError on any problem."""
+    path = Path(path)
+    if not path.is_file():
+        raise ProcamError("--config", "no such file", str(path))
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ProcamError(str(path), f"invalid TOML: {e}") from None
+    return config_from_dict(data)
+
+
+def config_from_dict(data: dict) -> Config:
+    return from_dict(Config, data)
+
+
+def override(cfg: Config, *, width=None, height=None, samples=None) -> Config:
+    """Apply the CLI's --width/--height/--samples.
+
+    Changing the camera size scales fx, fy and the principal point with it, so the
+    field of view stays the same.
+    """
+    cam = cfg.camera
+    if width is not None or height is not None:
+        w = cam.width if width is None else int(width)
+        h = cam.height if height is None else int(height)
+        if w <= 0:
+            raise ProcamError("--width", "must be positive", w)
+        if h <= 0:
+            raise ProcamError("--height", "must be positive", h)
+        sx, sy = w / cam.width, h / cam.height
+        cx = None if cam.cx is None else (cam.cx + 0.5) * sx - 0.5
+        cy = None if cam.cy is None else (cam.cy + 0.5) * sy - 0.5
+        cam = dataclasses.replace(cam, width=w, height=h, fx=cam.fx * sx, fy=cam.fy * sy, cx=cx, cy=cy)
+    render = cfg.render
+    if samples is not None:
+        if int(samples) <= 0:
+            raise ProcamError("--samples", "must be positive", samples)
+        render = dataclasses.replace(render, samples=int(samples))
+    return dataclasses.replace(cfg, camera=cam, render=render)
+
+
+def _center(c, n):
+    return (n - 1) / 2.0 if c is None else float(c)
+
+
+def tag_pose_world(position, yaw: float) -> np.ndarray:
+    """T_world_from_tag for a tag lying on the table at (x, y), turned by yaw (rad)."""
+    return geo.make_T(geo.Rz(yaw), [position[0], position[1], PAPER_HEIGHT_M])
+
+
+def scene_from_config(cfg: Config, seed: int | None = None) -> SceneSpec:
+    """The exact SceneSpec that a config describes; checks that both devices see the tag."""
+    c, p, t = cfg.camera, cfg.projector, cfg.tag
+    T_world_from_cam = geo.look_at(c.position, c.target)
+    T_world_from_proj = geo.look_at(p.position, p.target)
+    T_proj_from_cam = geo.invert_T(T_world_from_proj) @ T_world_from_cam
+    spec = SceneSpec(
+        camera=CameraSpec(c.width, c.height, c.fx, c.fy, _center(c.cx, c.width), _center(c.cy, c.height), mat4(T_world_from_cam)),
+        projector=ProjectorSpec(
+            p.width, p.height, p.fx, p.fy, _center(p.cx, p.width), _center(p.cy, p.height),
+            mat4(T_proj_from_cam), p.power_w, p.black_level, p.gamma, p.blur_px, p.interpolation,
+        ),
+        tag=TagSpec(t.family, t.tag_id, t.size_m, t.margin_m, mat4(tag_pose_world(t.position, t.yaw)),
+                    t.paper_albedo, t.ink_albedo, t.roughness, t.specular),
+        table=cfg.table, world=cfg.world, lights=cfg.lights, distractors=cfg.distractors,
+        highlight=cfg.highlight, seed=cfg.seed if seed is None else seed,
+    )
+    # Re-validate the assembled spec through the same checks as a loaded one.
+    spec = SceneSpec.from_dict(spec.to_dict())
+    check_visibility(spec)
+    return spec
+
+
+def check_visibility(spec: SceneSpec, margin_px: float = 2.0) -> None:
+    """Raise ProcamError('camera'/'projector', ...) when a device does not see the tag.
+
+    Both must see the whole tag paper and the highlight, in front of them and inside the
+    image by ``margin_px``.
+    """
+    half = max(spec.tag.paper_size_m, spec.highlight.size_m) / 2
+    corners_world = geo.transform_points(spec.tag.T, geo.square_corners(2 * half))
+    for name, T_dev_from_world, K, w, h in (
+        ("camera", geo.invert_T(spec.camera.T), spec.camera.K, spec.camera.width, spec.camera.height),
+        ("projector", geo.invert_T(spec.T_world_from_proj), spec.projector.K, spec.projector.width, spec.projector.height),
+    ):
+        X = geo.transform_points(T_dev_from_world, corners_world)
+        if np.any(X[:, 2] <= 0):
+            raise ProcamError(name, "does not see the tag: it lies behind the device")
+        uv = geo.project(K, X)
+        bad = (uv[:, 0] < margin_px) | (uv[:, 0] > w - 1 - margin_px) | (uv[:, 1] < margin_px) | (uv[:, 1] > h - 1 - margin_px)
+        if np.any(bad):
+            raise ProcamError(name, f"does not see the tag: its corners fall outside the {w}x{h} image",
+                              [[round(float(a), 1), round(float(b), 1)] for a, b in uv])

@@ -1,0 +1,150 @@
+"""Detectors a real rig would run: OpenCV's AprilTag detector and the highlight's corners.
+
+Both take camera images and return corners (4, 2) in OpenCV pixel coordinates and aruco
+corner order (top-left, top-right, bottom-right, bottom-left of the marker).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from . import geometry as geo
+from .camera_pipeline import srgb_to_linear
+from .tagimage import aruco_dictionary
+
+
+@dataclass(frozen=True)
+class Detection:
+    tag_id: int
+    """Tag id."""
+    corners_px: np.ndarray
+    """(4, 2) float64 corners (px), aruco order."""
+
+
+def detect_tags(image_rgb: np.ndarray, family: str = "tag36h11", refine: str = "subpix") -> list[Detection]:
+    """Detect AprilTags in an (H, W, 3) uint8 sRGB image with cv2.aruco.
+
+    ``refine``: "subpix" (CORNER_REFINE_SUBPIX, no mean bias measured) or "apriltag"
+    (CORNER_REFINE_APRILTAG, about +0.37 px bias; NOTES.md) or "none".
+    """
+    gray = cv2.cvtColor(np.asarray(image_rgb), cv2.COLOR_RGB2GRAY)
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = {
+        "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
+        "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
+        "none": cv2.aruco.CORNER_REFINE_NONE,
+    }[refine]
+    if refine == "subpix":
+        params.cornerRefinementWinSize = 3
+        params.cornerRefinementMinAccuracy = 0.01
+        params.cornerRefinementMaxIterations = 50
+    det = cv2.aruco.ArucoDetector(aruco_dictionary(family), params)
+    corners, ids, _ = det.detectMarkers(gray)
+    if ids is None:
+        return []
+    return [Detection(int(i), c.reshape(4, 2).astype(np.float64)) for i, c in zip(ids.ravel(), corners)]
+
+
+def tag_pose_from_corners(corners_px: np.ndarray, K: np.ndarray, size_m: float,
+                          dist: np.ndarray | None = None) -> np.ndarray:
+    """T_cam_from_tag (4x4, m) from detected corners with solvePnP(IPPE_SQUARE)."""
+    obj = geo.square_corners(size_m).astype(np.float64)
+    ok, rvec, tvec = cv2.solvePnP(obj, np.asarray(corners_px, np.float64), K,
+                                  np.zeros(5) if dist is None else dist, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    if not ok:
+        raise RuntimeError("solvePnP failed")
+    return geo.make_T(cv2.Rodrigues(rvec)[0], tvec.ravel())
+
+
+def _order_like(quad: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Cyclically shift ``quad`` (4, 2) so that its corners best match ``reference``'s order."""
+    def angles(q):
+        c = q.mean(axis=0)
+        return np.arctan2(q[:, 1] - c[1], q[:, 0] - c[0])
+    a_ref = angles(reference)
+    # Same winding as the reference
+    def winding(q):
+        return np.sign(np.cross(q[1] - q[0], q[2] - q[1]))
+    if winding(quad) != winding(reference):
+        quad = quad[::-1]
+    a = angles(quad)
+    best = min(range(4), key=lambda k: np.sum(np.abs(np.angle(np.exp(1j * (np.roll(a, -k) - a_ref))))))
+    return np.roll(quad, -best, axis=0)
+
+
+def redness(image_rgb_u8: np.ndarray, color=(1.0, 0.0, 0.0)) -> np.ndarray:
+    """Albedo-invariant highlight strength (H, W) float32 from an sRGB uint8 image.
+
+    In linear light, a neutral surface of albedo a under ambient A and highlight P in
+    channel c gives I_c = a (A + P), I_other = a A; so I_c / I_other - 1 = P / A is the
+    same on ink and paper, and linear in the highlight's pixel coverage.
+    """
+    lin = srgb_to_linear(image_rgb_u8)
+    c = int(np.argmax(color))
+    others = [i for i in range(3) if i != c and color[i] < 0.5 * color[c]]
+    denom = np.max(lin[..., others], axis=-1) if others else lin.mean(axis=-1)
+    return lin[..., c] / np.maximum(denom, 2e-3) - 1.0
+
+
+def highlight_corners(image_rgb_u8: np.ndarray, reference_corners: np.ndarray,
+                      color=(1.0, 0.0, 0.0), upsample: int = 8) -> np.ndarray | None:
+    """Corners (4, 2) of the projected highlight quadrilateral, ordered like ``reference_corners``.
+
+    The highlight strength (:func:`redness`) is thresholded at half of its robust
+    maximum on an ``upsample``-times bilinear grid around the region; each side is a
+    least-squares line through the contour points away from the corners, and the corners
+    are the sides' intersections. Returns None when no quadrilateral is found.
+    """
+    s = redness(image_rgb_u8, color)
+    s = cv2.medianBlur(s.astype(np.float32), 3)
+    hi = np.percentile(s, 99.5)
+    if hi <= 0.2:
+        return None
+    mask = (s > 0.5 * hi).astype(np.uint8)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask)
+    if n < 2:
+        return None
+    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    x, y, w, h = stats[k, :4]
+    pad = 4
+    x0, y0 = max(x - pad, 0), max(y - pad, 0)
+    x1, y1 = min(x + w + pad, s.shape[1]), min(y + h + pad, s.shape[0])
+    roi = s[y0:y1, x0:x1]
+    # robust plateau level: median of the strong component's pixels
+    level = float(np.median(s[lab == k]))
+    big = cv2.resize(roi, ((x1 - x0) * upsample, (y1 - y0) * upsample), interpolation=cv2.INTER_LINEAR)
+    # INTER_LINEAR's grid: big pixel j centre maps to roi coordinate (j + 0.5)/up - 0.5
+    bm = (big > 0.5 * level).astype(np.uint8)
+    bm = cv2.morphologyEx(bm, cv2.MORPH_CLOSE, np.ones((upsample * 3, upsample * 3), np.uint8))
+    contours, _ = cv2.findContours(bm, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return None
+    cnt = max(contours, key=cv2.contourArea)
+    hull = cv2.convexHull(cnt)
+    quad = cv2.approxPolyDP(hull, 0.02 * cv2.arcLength(hull, True), True).reshape(-1, 2).astype(np.float64)
+    if len(quad) != 4:
+        return None
+    pts = cnt.reshape(-1, 2).astype(np.float64)
+    lines = []
+    for i in range(4):
+        a, b = quad[i], quad[(i + 1) % 4]
+        d = b - a
+        L = np.linalg.norm(d)
+        t = (pts - a) @ d / L**2
+        dist = np.abs(np.cross(d / L, pts - a))
+        sel = (t > 0.15) & (t < 0.85) & (dist < 2.0 * upsample)
+        if sel.sum() < 5:
+            return None
+        vx, vy, px, py = cv2.fitLine(pts[sel].astype(np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01).ravel()
+        lines.append((np.array([px, py]), np.array([vx, vy])))
+    corners = []
+    for i in range(4):
+        (p1, d1), (p2, d2) = lines[i - 1], lines[i]
+        A = np.array([d1, -d2]).T
+        s1, _ = np.linalg.solve(A, p2 - p1)
+        corners.append(p1 + s1 * d1)
+    corners = np.array(corners)
+    corners = (corners + 0.5) / upsample - 0.5 + [x0, y0]
+    return _order_like(corners, np.asarray(reference_corners, float))

@@ -1,0 +1,114 @@
+"""Highlight pattern and the geometry of where it lands (numpy/OpenCV, no bpy).
+
+The pattern is computed with the *believed* extrinsic: the highlight square, centred on the
+tag in the tag plane, is projected into the projector image with T_proj_from_cam_believed
+and K_proj and rasterised with exact-area anti-aliasing. The physical light comes from the
+*true* projector, so its corners land where the true projector's rays through those pixels
+meet the tag plane (:func:`highlight_corners_px`).
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from . import geometry as geo
+from .spec import ProjectorSpec, SceneSpec
+
+#: Supersampling per axis of the rasteriser; the coverage error is below 1/SS px.
+SS = 8
+_SHIFT = 8  # fractional bits handed to cv2.fillPoly
+
+
+def highlight_corners_tag(size_m: float) -> np.ndarray:
+    """The highlight's corners (4, 3) in the tag frame (m), in aruco corner order."""
+    return geo.square_corners(size_m)
+
+
+def tag_corners_px(spec: SceneSpec) -> np.ndarray:
+    """Ground-truth tag corners (4, 2) in the camera image (px), OpenCV aruco order."""
+    X = geo.transform_points(spec.T_cam_from_tag, geo.square_corners(spec.tag.size_m))
+    return geo.project(spec.camera.K, X)
+
+
+def highlight_proj_corners(spec: SceneSpec, T_proj_from_cam_believed: np.ndarray,
+                           T_cam_from_tag: np.ndarray) -> np.ndarray:
+    """Where the pattern puts the highlight's corners in the projector image (4, 2) px."""
+    X_cam = geo.transform_points(T_cam_from_tag, highlight_corners_tag(spec.highlight.size_m))
+    return geo.project(spec.projector.K, geo.transform_points(T_proj_from_cam_believed, X_cam))
+
+
+def proj_pixels_to_cam_px(spec: SceneSpec, uv_proj: np.ndarray,
+                          T_world_from_plane: np.ndarray | None = None) -> np.ndarray:
+    """Camera pixels (N, 2) where the *true* projector's pixels ``uv_proj`` (N, 2) land.
+
+    The rays hit the z = 0 plane of ``T_world_from_plane`` (default: the tag plane).
+    """
+    plane = spec.tag.T if T_world_from_plane is None else T_world_from_plane
+    T_w_p = spec.T_world_from_proj
+    d_world = geo.backproject_rays(spec.projector.K, uv_proj) @ T_w_p[:3, :3].T
+    X_world = geo.intersect_plane(T_w_p[:3, 3], d_world, plane)
+    X_cam = geo.transform_points(geo.invert_T(spec.camera.T), X_world)
+    return geo.project(spec.camera.K, X_cam)
+
+
+def highlight_corners_px(spec: SceneSpec, T_proj_from_cam_believed: np.ndarray,
+                         T_cam_from_tag: np.ndarray | None = None) -> np.ndarray:
+    """Where the highlight's corners physically land, seen by the camera (4, 2) px.
+
+    ``T_cam_from_tag`` is the tag pose the pattern was computed from (default: truth).
+    """
+    if T_cam_from_tag is None:
+        T_cam_from_tag = spec.T_cam_from_tag
+    uv_proj = highlight_proj_corners(spec, T_proj_from_cam_believed, T_cam_from_tag)
+    return proj_pixels_to_cam_px(spec, uv_proj)
+
+
+def rasterize_polygon(uv: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Exact-area anti-aliased coverage (height, width) float32 in [0, 1] of a polygon.
+
+    ``uv`` (N, 2) in OpenCV pixel coordinates (pixel i covers [i - 0.5, i + 0.5]).
+    """
+    out = np.zeros((height, width), np.float32)
+    uv = np.asarray(uv, dtype=float)
+    x0 = int(max(np.floor(uv[:, 0].min()) - 1, 0))
+    y0 = int(max(np.floor(uv[:, 1].min()) - 1, 0))
+    x1 = int(min(np.ceil(uv[:, 0].max()) + 2, width))
+    y1 = int(min(np.ceil(uv[:, 1].max()) + 2, height))
+    if x1 <= x0 or y1 <= y0:
+        return out
+    w, h = x1 - x0, y1 - y0
+    big = np.zeros((h * SS, w * SS), np.uint8)
+    pts = ((uv - [x0, y0]) + 0.5) * SS - 0.5
+    cv2.fillPoly(big, [np.round(pts * (1 << _SHIFT)).astype(np.int32)], 255, lineType=cv2.LINE_8, shift=_SHIFT)
+    small = cv2.resize(big.astype(np.float32) / 255.0, (w, h), interpolation=cv2.INTER_AREA)
+    out[y0:y1, x0:x1] = small
+    return out
+
+
+def highlight_pattern(spec: SceneSpec, T_proj_from_cam_believed: np.ndarray,
+                      T_cam_from_tag: np.ndarray | None = None) -> np.ndarray:
+    """The projector image (H_p, W_p, 3) float32 in [0, 1]: the highlight on black.
+
+    Pattern *values* (what is sent to the projector), before its response curve.
+    """
+    if T_cam_from_tag is None:
+        T_cam_from_tag = spec.T_cam_from_tag
+    p = spec.projector
+    cov = rasterize_polygon(highlight_proj_corners(spec, T_proj_from_cam_believed, T_cam_from_tag), p.width, p.height)
+    return cov[..., None] * np.asarray(spec.highlight.color, np.float32)
+
+
+def projector_emission(proj: ProjectorSpec, pattern: np.ndarray) -> np.ndarray:
+    """Pattern values -> emitted linear fraction (H_p, W_p, 3) float32.
+
+    black level and response: ``black + (1 - black) * v**gamma``, then Gaussian lens blur
+    of ``blur_px``. Both the Cycles renderer and the compositor go through this one
+    function.
+    """
+    v = np.clip(np.asarray(pattern, np.float32), 0.0, 1.0)
+    if proj.gamma != 1.0:
+        v = v ** np.float32(proj.gamma)
+    e = proj.black_level + (1.0 - proj.black_level) * v
+    if proj.blur_px > 0:
+        e = cv2.GaussianBlur(e, (0, 0), proj.blur_px, borderType=cv2.BORDER_CONSTANT)
+    return e.astype(np.float32)

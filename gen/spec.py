@@ -1,0 +1,318 @@
+"""Renderer-agnostic scene description (frozen dataclasses, numpy-free fields).
+
+A :class:`SceneSpec` saved as JSON is enough to re-render any frame. Frames and units are
+as in :mod:`gen.geometry`: OpenCV camera frames, world z up with the table top at z = 0,
+metres, radians, pixels. Matrices are stored as row-major nested tuples; the ``.T_*`` /
+``.K`` properties return numpy arrays.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from . import geometry as geo
+from .serde import from_dict, from_json, to_dict, to_json
+
+Mat4 = tuple[tuple[float, float, float, float], ...]
+Vec3 = tuple[float, float, float]
+
+#: Number of ids in each supported tag family (OpenCV's DICT_APRILTAG_36h11).
+TAG_FAMILIES = {"tag36h11": 587}
+
+IDENTITY4: Mat4 = tuple(tuple(float(v) for v in row) for row in np.eye(4))
+
+
+def mat4(T: np.ndarray) -> Mat4:
+    """numpy 4x4 -> nested tuple of floats."""
+    return tuple(tuple(float(v) for v in row) for row in np.asarray(T, dtype=float))
+
+
+def _positive(obj, names):
+    return [(n, "must be positive", getattr(obj, n)) for n in names if not getattr(obj, n) > 0]
+
+
+def _unit_rgb(name, rgb):
+    if any(not (0.0 <= c <= 1.0) for c in rgb):
+        return [(name, "each channel must lie in [0, 1]", list(rgb))]
+    return []
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    width: int = 700
+    """Image width (px)."""
+    height: int = 700
+    """Image height (px)."""
+    fx: float = 800.0
+    """Focal length along x (px)."""
+    fy: float = 800.0
+    """Focal length along y (px)."""
+    cx: float = 349.5
+    """Principal point x (px, OpenCV: pixel centres at integers)."""
+    cy: float = 349.5
+    """Principal point y (px)."""
+    T_world_from_cam: Mat4 = IDENTITY4
+    """Camera pose: OpenCV camera frame -> world (4x4, m)."""
+
+    @property
+    def K(self) -> np.ndarray:
+        return geo.K_matrix(self.fx, self.fy, self.cx, self.cy)
+
+    @property
+    def T(self) -> np.ndarray:
+        return np.array(self.T_world_from_cam)
+
+    def check(self):
+        return _positive(self, ["width", "height", "fx", "fy"])
+
+
+@dataclass(frozen=True)
+class ProjectorSpec:
+    width: int = 1024
+    """Projector image width (px)."""
+    height: int = 768
+    """Projector image height (px)."""
+    fx: float = 1400.0
+    """Projector focal length along x (px)."""
+    fy: float = 1400.0
+    """Projector focal length along y (px)."""
+    cx: float = 511.5
+    """Projector principal point x (px)."""
+    cy: float = 383.5
+    """Projector principal point y (px)."""
+    T_proj_from_cam: Mat4 = IDENTITY4
+    """True extrinsic: camera frame -> projector frame (4x4, m), as stereoCalibrate's R, T."""
+    power_w: float = 150.0
+    """Radiant power of the spot light at full white (W, Blender's light power)."""
+    black_level: float = 0.0
+    """Emitted fraction at pattern value 0 (a real projector's black is not zero), [0, 1)."""
+    gamma: float = 1.0
+    """Response exponent: emitted = black + (1 - black) * value**gamma."""
+    blur_px: float = 0.0
+    """Lens blur of the pattern, Gaussian sigma (projector px); 0 = none."""
+    interpolation: Literal["Linear", "Closest"] = "Linear"
+    """Texture filtering of the pattern, as Blender's Image Texture node names it."""
+
+    @property
+    def K(self) -> np.ndarray:
+        return geo.K_matrix(self.fx, self.fy, self.cx, self.cy)
+
+    @property
+    def T(self) -> np.ndarray:
+        return np.array(self.T_proj_from_cam)
+
+    def check(self):
+        out = _positive(self, ["width", "height", "fx", "fy", "power_w", "gamma"])
+        if not 0.0 <= self.black_level < 1.0:
+            out.append(("black_level", "must lie in [0, 1)", self.black_level))
+        if self.blur_px < 0:
+            out.append(("blur_px", "must be >= 0", self.blur_px))
+        return out
+
+
+@dataclass(frozen=True)
+class TagSpec:
+    family: str = "tag36h11"
+    """AprilTag family (OpenCV's DICT_APRILTAG_36h11)."""
+    tag_id: int = 0
+    """Tag id within the family."""
+    size_m: float = 0.10
+    """Side of the tag's outer black square (m): the corners the detector reports."""
+    margin_m: float = 0.0125
+    """White paper margin around the black square on each side (m)."""
+    T_world_from_tag: Mat4 = mat4(geo.make_T(np.eye(3), [0.0, 0.0, 1e-4]))
+    """Tag pose: tag frame (x right, y to the tag's top, z out of the paper) -> world (m)."""
+    paper_albedo: float = 0.85
+    """Diffuse reflectance of the white paper, [0, 1]."""
+    ink_albedo: float = 0.04
+    """Diffuse reflectance of the black ink, [0, 1]."""
+    roughness: float = 0.6
+    """Principled roughness of the paper: low is glossy, 1 is matte."""
+    specular: float = 0.5
+    """Principled IOR level (specular) of the paper, [0, 1]."""
+
+    @property
+    def T(self) -> np.ndarray:
+        return np.array(self.T_world_from_tag)
+
+    @property
+    def paper_size_m(self) -> float:
+        return self.size_m + 2 * self.margin_m
+
+    def check(self):
+        out = _positive(self, ["size_m"])
+        if self.family not in TAG_FAMILIES:
+            out.append(("family", f"unsupported; known: {', '.join(TAG_FAMILIES)}", self.family))
+        elif not 0 <= self.tag_id < TAG_FAMILIES[self.family]:
+            out.append(("tag_id", f"must lie in [0, {TAG_FAMILIES[self.family] - 1}] for {self.family}", self.tag_id))
+        if self.margin_m < 0:
+            out.append(("margin_m", "must be >= 0", self.margin_m))
+        for n in ("paper_albedo", "ink_albedo", "roughness", "specular"):
+            if not 0.0 <= getattr(self, n) <= 1.0:
+                out.append((n, "must lie in [0, 1]", getattr(self, n)))
+        return out
+
+
+@dataclass(frozen=True)
+class TableSpec:
+    size_m: tuple[float, float] = (1.6, 1.0)
+    """Table top extent along world x and y (m), centred on the world origin."""
+    color: Vec3 = (0.45, 0.32, 0.22)
+    """Base colour, linear RGB in [0, 1]."""
+    roughness: float = 0.5
+    """Principled roughness, [0, 1]."""
+    specular: float = 0.5
+    """Principled IOR level (specular), [0, 1]."""
+    texture: Literal["plain", "wood", "noise", "voronoi"] = "plain"
+    """Procedural pattern modulating the base colour."""
+    texture_scale: float = 10.0
+    """Texture frequency (1/m) of the procedural pattern."""
+    texture_contrast: float = 0.3
+    """How strongly the pattern darkens the base colour, [0, 1]."""
+
+    def check(self):
+        out = []
+        if any(not s > 0 for s in self.size_m):
+            out.append(("size_m", "must be positive", list(self.size_m)))
+        out += _unit_rgb("color", self.color)
+        for n in ("roughness", "specular", "texture_contrast"):
+            if not 0.0 <= getattr(self, n) <= 1.0:
+                out.append((n, "must lie in [0, 1]", getattr(self, n)))
+        out += _positive(self, ["texture_scale"])
+        return out
+
+
+@dataclass(frozen=True)
+class LightSpec:
+    kind: Literal["point", "spot", "area", "sun"] = "point"
+    """Blender light type."""
+    position: Vec3 = (0.0, 0.0, 2.0)
+    """Light position in the world (m)."""
+    target: Vec3 = (0.0, 0.0, 0.0)
+    """Point the light aims at (m); used by spot, area and sun."""
+    power_w: float = 100.0
+    """Power (W); for a sun, irradiance (W/m^2)."""
+    color: Vec3 = (1.0, 1.0, 1.0)
+    """Linear RGB colour (e.g. from a colour temperature)."""
+    size_m: float = 0.1
+    """Radius of point/spot, side of an area light (m)."""
+
+    def check(self):
+        return _unit_rgb("color", self.color) + (
+            [("power_w", "must be >= 0", self.power_w)] if self.power_w < 0 else []
+        )
+
+
+@dataclass(frozen=True)
+class WorldSpec:
+    color: Vec3 = (0.8, 0.85, 1.0)
+    """World background colour, linear RGB."""
+    strength: float = 0.3
+    """World background strength (Blender units, ~W/m^2/sr)."""
+
+    def check(self):
+        return _unit_rgb("color", self.color) + (
+            [("strength", "must be >= 0", self.strength)] if self.strength < 0 else []
+        )
+
+
+@dataclass(frozen=True)
+class DistractorSpec:
+    shape: Literal["cube", "cylinder", "sphere"] = "cube"
+    """Primitive shape."""
+    position: Vec3 = (0.2, 0.1, 0.0)
+    """Centre of the base on the table (m, world)."""
+    size_m: float = 0.05
+    """Edge (cube) or diameter (cylinder, sphere) (m)."""
+    height_m: float = 0.05
+    """Height (m); a sphere's height is its diameter."""
+    yaw: float = 0.0
+    """Rotation about world z (rad)."""
+    color: Vec3 = (0.2, 0.4, 0.7)
+    """Base colour, linear RGB."""
+    roughness: float = 0.5
+    """Principled roughness."""
+
+    def check(self):
+        return _positive(self, ["size_m", "height_m"]) + _unit_rgb("color", self.color)
+
+
+@dataclass(frozen=True)
+class HighlightSpec:
+    size_m: float = 0.10
+    """Side of the projected square, in the tag plane (m)."""
+    color: Vec3 = (1.0, 0.0, 0.0)
+    """Pattern value of the square, projector RGB in [0, 1]."""
+
+    def check(self):
+        return _positive(self, ["size_m"]) + _unit_rgb("color", self.color)
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    camera: CameraSpec = field(default_factory=CameraSpec)
+    """The observing camera."""
+    projector: ProjectorSpec = field(default_factory=ProjectorSpec)
+    """The projector, an inverse camera; its pose is given relative to the camera."""
+    tag: TagSpec = field(default_factory=TagSpec)
+    """The AprilTag on the table."""
+    table: TableSpec = field(default_factory=TableSpec)
+    """The table top."""
+    world: WorldSpec = field(default_factory=WorldSpec)
+    """Environment light."""
+    lights: tuple[LightSpec, ...] = ()
+    """Ambient lights besides the world and the projector."""
+    distractors: tuple[DistractorSpec, ...] = ()
+    """Objects on the table."""
+    highlight: HighlightSpec = field(default_factory=HighlightSpec)
+    """The projected highlight."""
+    seed: int = 0
+    """Cycles sampling seed for this scene."""
+
+    @property
+    def T_world_from_proj(self) -> np.ndarray:
+        """True projector pose (OpenCV projector frame -> world, 4x4, m)."""
+        return self.camera.T @ geo.invert_T(self.projector.T)
+
+    @property
+    def T_cam_from_tag(self) -> np.ndarray:
+        """Ground-truth tag pose in the camera frame (4x4, m)."""
+        return geo.invert_T(self.camera.T) @ self.tag.T
+
+    def to_json(self) -> str:
+        return to_json(self)
+
+    @staticmethod
+    def from_json(text: str) -> "SceneSpec":
+        return from_json(SceneSpec, text)
+
+    def to_dict(self) -> dict:
+        return to_dict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> "SceneSpec":
+        return from_dict(SceneSpec, d)
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    samples: int = 32
+    """Cycles samples per pixel."""
+    denoise: bool = False
+    """Run OpenImageDenoise on the combined pass."""
+    device: Literal["cpu", "cuda", "optix"] = "cpu"
+    """Cycles device."""
+    threads: int = 0
+    """CPU render threads; 0 = all cores."""
+    max_bounces: int = 4
+    """Cycles total path bounces."""
+
+    def check(self):
+        out = _positive(self, ["samples"])
+        if self.threads < 0:
+            out.append(("threads", "must be >= 0", self.threads))
+        if self.max_bounces < 0:
+            out.append(("max_bounces", "must be >= 0", self.max_bounces))
+        return out

@@ -1,0 +1,1 @@
+"""procam training (never imports blender_scenes)."""
