@@ -64,7 +64,7 @@ class ProjectorConfig:
     """Projector centre in the world (m)."""
     target: Vec3 = (0.0, 0.0, 0.0)
     """World point on the projector's optical axis (m)."""
-    power_w: float = 150.0
+    power_w: float = 33.0
     """Spot light power at full white (W)."""
     black_level: float = 0.0
     """Emitted fraction at pattern value 0, [0, 1)."""
@@ -182,11 +182,19 @@ def tag_pose_world(position, yaw: float) -> np.ndarray:
     return geo.make_T(geo.Rz(yaw), [position[0], position[1], PAPER_HEIGHT_M])
 
 
+def _look_at(name, position, target):
+    if np.allclose(position, target):
+        raise ProcamError(f"{name}.target", "must differ from the position", list(target))
+    if np.linalg.norm(np.cross(np.subtract(target, position), (0, 0, 1))) < 1e-9:
+        raise ProcamError(name, "does not see the tag: it looks straight up or down; tilt it", list(target))
+    return geo.look_at(position, target)
+
+
 def scene_from_config(cfg: Config, seed: int | None = None) -> SceneSpec:
     """The exact SceneSpec that a config describes; checks that both devices see the tag."""
     c, p, t = cfg.camera, cfg.projector, cfg.tag
-    T_world_from_cam = geo.look_at(c.position, c.target)
-    T_world_from_proj = geo.look_at(p.position, p.target)
+    T_world_from_cam = _look_at("camera", c.position, c.target)
+    T_world_from_proj = _look_at("projector", p.position, p.target)
     T_proj_from_cam = geo.invert_T(T_world_from_proj) @ T_world_from_cam
     spec = SceneSpec(
         camera=CameraSpec(c.width, c.height, c.fx, c.fy, _center(c.cx, c.width), _center(c.cy, c.height), mat4(T_world_from_cam)),

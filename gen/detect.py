@@ -23,11 +23,18 @@ class Detection:
     """(4, 2) float64 corners (px), aruco order."""
 
 
-def detect_tags(image_rgb: np.ndarray, family: str = "tag36h11", refine: str = "subpix") -> list[Detection]:
+#: CORNER_REFINE_APRILTAG reports corners in AprilTag's pixel convention (pixel centres at
+#: +0.5); subtracting this moves them to OpenCV's (centres at integers). Measured in
+#: tests/test_render.py: without it the corners sit +0.4 px off in x and y.
+APRILTAG_PIXEL_ORIGIN = 0.5
+
+
+def detect_tags(image_rgb: np.ndarray, family: str = "tag36h11", refine: str = "apriltag") -> list[Detection]:
     """Detect AprilTags in an (H, W, 3) uint8 sRGB image with cv2.aruco.
 
-    ``refine``: "subpix" (CORNER_REFINE_SUBPIX, no mean bias measured) or "apriltag"
-    (CORNER_REFINE_APRILTAG, about +0.37 px bias; NOTES.md) or "none".
+    ``refine``: "apriltag" (CORNER_REFINE_APRILTAG, edge fits, corrected to OpenCV's
+    pixel origin), "subpix" (CORNER_REFINE_SUBPIX; biased on a tag's L-shaped corners,
+    about 1 px here) or "none".
     """
     gray = cv2.cvtColor(np.asarray(image_rgb), cv2.COLOR_RGB2GRAY)
     params = cv2.aruco.DetectorParameters()
@@ -44,7 +51,8 @@ def detect_tags(image_rgb: np.ndarray, family: str = "tag36h11", refine: str = "
     corners, ids, _ = det.detectMarkers(gray)
     if ids is None:
         return []
-    return [Detection(int(i), c.reshape(4, 2).astype(np.float64)) for i, c in zip(ids.ravel(), corners)]
+    shift = APRILTAG_PIXEL_ORIGIN if refine == "apriltag" else 0.0
+    return [Detection(int(i), c.reshape(4, 2).astype(np.float64) - shift) for i, c in zip(ids.ravel(), corners)]
 
 
 def tag_pose_from_corners(corners_px: np.ndarray, K: np.ndarray, size_m: float,

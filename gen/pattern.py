@@ -16,7 +16,6 @@ from .spec import ProjectorSpec, SceneSpec
 
 #: Supersampling per axis of the rasteriser; the coverage error is below 1/SS px.
 SS = 8
-_SHIFT = 8  # fractional bits handed to cv2.fillPoly
 
 
 def highlight_corners_tag(size_m: float) -> np.ndarray:
@@ -64,24 +63,43 @@ def highlight_corners_px(spec: SceneSpec, T_proj_from_cam_believed: np.ndarray,
 
 
 def rasterize_polygon(uv: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Exact-area anti-aliased coverage (height, width) float32 in [0, 1] of a polygon.
+    """Anti-aliased coverage (height, width) float32 in [0, 1] of a convex polygon.
 
-    ``uv`` (N, 2) in OpenCV pixel coordinates (pixel i covers [i - 0.5, i + 0.5]).
+    ``uv`` (N, 2) in OpenCV pixel coordinates (pixel i covers [i - 0.5, i + 0.5]). Each
+    pixel's coverage is the fraction of its SS x SS sub-pixel centres inside every edge's
+    half-plane (exact area to within 1/SS of an edge pixel).
     """
     out = np.zeros((height, width), np.float32)
-    uv = np.asarray(uv, dtype=float)
-    x0 = int(max(np.floor(uv[:, 0].min()) - 1, 0))
-    y0 = int(max(np.floor(uv[:, 1].min()) - 1, 0))
-    x1 = int(min(np.ceil(uv[:, 0].max()) + 2, width))
-    y1 = int(min(np.ceil(uv[:, 1].max()) + 2, height))
+    uv = np.asarray(uv, dtype=np.float64)
+    x0 = int(max(np.floor(uv[:, 0].min()), 0))
+    y0 = int(max(np.floor(uv[:, 1].min()), 0))
+    x1 = int(min(np.ceil(uv[:, 0].max()) + 1, width))
+    y1 = int(min(np.ceil(uv[:, 1].max()) + 1, height))
     if x1 <= x0 or y1 <= y0:
         return out
-    w, h = x1 - x0, y1 - y0
-    big = np.zeros((h * SS, w * SS), np.uint8)
-    pts = ((uv - [x0, y0]) + 0.5) * SS - 0.5
-    cv2.fillPoly(big, [np.round(pts * (1 << _SHIFT)).astype(np.int32)], 255, lineType=cv2.LINE_8, shift=_SHIFT)
-    small = cv2.resize(big.astype(np.float32) / 255.0, (w, h), interpolation=cv2.INTER_AREA)
-    out[y0:y1, x0:x1] = small
+    area2 = np.sum(uv[:, 0] * np.roll(uv[:, 1], -1) - np.roll(uv[:, 0], -1) * uv[:, 1])
+    a = uv
+    b = np.roll(uv, -1, axis=0)
+    n = np.stack([-(b[:, 1] - a[:, 1]), b[:, 0] - a[:, 0]], axis=1) * (1.0 if area2 > 0 else -1.0)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)  # inward unit normals
+    c = -(n * a).sum(axis=1)
+
+    def signed(X, Y):  # (E, ...) distance to each edge line, positive inside
+        return n[:, 0, None] * X.ravel()[None] + n[:, 1, None] * Y.ravel()[None] + c[:, None]
+
+    Y, X = np.mgrid[y0:y1, x0:x1].astype(np.float64)
+    d = signed(X, Y)
+    cov = (d.min(axis=0) >= 0).astype(np.float32)
+    # only pixels within half a diagonal of an edge need sub-pixel sampling
+    band = np.flatnonzero((np.abs(d) < 0.7072).any(axis=0) & (d > -0.7072).all(axis=0))
+    if band.size:
+        sub = (np.arange(SS) + 0.5) / SS - 0.5
+        sx, sy = np.meshgrid(sub, sub)
+        BX = X.ravel()[band][:, None] + sx.ravel()[None]
+        BY = Y.ravel()[band][:, None] + sy.ravel()[None]
+        inside = (signed(BX, BY) >= 0).all(axis=0).reshape(band.size, SS * SS)
+        cov[band] = inside.mean(axis=1)
+    out[y0:y1, x0:x1] = cov.reshape(y1 - y0, x1 - x0)
     return out
 
 

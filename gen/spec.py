@@ -84,7 +84,7 @@ class ProjectorSpec:
     """Projector principal point y (px)."""
     T_proj_from_cam: Mat4 = IDENTITY4
     """True extrinsic: camera frame -> projector frame (4x4, m), as stereoCalibrate's R, T."""
-    power_w: float = 150.0
+    power_w: float = 33.0
     """Radiant power of the spot light at full white (W, Blender's light power)."""
     black_level: float = 0.0
     """Emitted fraction at pattern value 0 (a real projector's black is not zero), [0, 1)."""

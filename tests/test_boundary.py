@@ -1,0 +1,28 @@
+"""The import boundary: only blender_scenes imports bpy."""
+import json
+import subprocess
+import sys
+
+from conftest import ROOT
+
+PURE = ["gen", "gen.geometry", "gen.spec", "gen.config", "gen.pattern", "gen.camera_pipeline",
+        "gen.io", "gen.detect", "gen.tagimage", "gen.render", "gen.cli", "train", "eval"]
+
+
+def test_pure_core_and_train_do_not_import_bpy():
+    code = "import importlib, sys, json\n" + "".join(f"importlib.import_module({m!r})\n" for m in PURE) + \
+           "print(json.dumps('bpy' in sys.modules))"
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout) is False
+
+
+def test_only_blender_scenes_mentions_bpy():
+    offenders = []
+    for pkg in ("gen", "train", "eval"):
+        for p in (ROOT / pkg).rglob("*.py"):
+            for line in p.read_text().splitlines():
+                s = line.strip()
+                if s.startswith(("import bpy", "from bpy")):
+                    offenders.append(str(p))
+    assert offenders == []

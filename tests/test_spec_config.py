@@ -1,0 +1,75 @@
+"""Spec round trips and input validation (no rendering)."""
+import json
+
+import pytest
+
+from gen.config import config_from_dict, load_config, scene_from_config
+from gen.errors import ProcamError
+from gen.spec import SceneSpec
+
+from conftest import DEFAULT_CONFIG, run_cli
+
+
+def test_spec_json_round_trip_is_exact(small_spec):
+    text = small_spec.to_json()
+    back = SceneSpec.from_json(text)
+    assert back == small_spec
+    assert back.to_json() == text
+
+
+def test_default_config_loads():
+    spec = scene_from_config(load_config(DEFAULT_CONFIG))
+    assert spec.camera.width == 700 and spec.tag.family == "tag36h11"
+
+
+@pytest.mark.parametrize("data, field", [
+    ({"camera": {"fov": 1.0}}, "camera.fov"),
+    ({"tag": {"size_m": -0.1}}, "tag.size_m"),
+    ({"tag": {"tag_id": 587}}, "tag.tag_id"),
+    ({"camera": {"target": [0.0, 0.0, 5.0], "position": [0.0, 0.0, 1.0]}}, "camera"),
+    ({"camera": {"position": [0.0, -0.55, 0.85], "target": [3.0, 0.0, 0.0]}}, "camera"),
+    ({"projector": {"target": [2.0, 2.0, 0.0]}}, "projector"),
+    ({"lights": [{"kind": "laser"}]}, "lights[0].kind"),
+])
+def test_bad_config_names_the_field(data, field):
+    with pytest.raises(ProcamError) as e:
+        scene_from_config(config_from_dict(data))
+    assert e.value.field == field
+
+
+@pytest.mark.parametrize("toml, field", [
+    ("[camera]\nfov = 1.0\n", "camera.fov"),
+    ("[tag]\nsize_m = -0.1\n", "tag.size_m"),
+    ("[tag]\ntag_id = 1000\n", "tag.tag_id"),
+    ("[camera]\ntarget = [3.0, 0.0, 0.0]\n", "camera"),
+    ("[projector]\ntarget = [2.0, 2.0, 0.0]\n", "projector"),
+])
+def test_cli_bad_input_exits_2_with_one_line(tmp_path, toml, field):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(toml)
+    out = tmp_path / "out"
+    r = run_cli("render-frame", "--config", cfg, "--offset", "0", "0", "--out", out)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and field in lines[0], r.stderr
+    assert not out.exists()  # nothing half-written
+
+
+def test_cli_missing_config(tmp_path):
+    r = run_cli("render-frame", "--config", tmp_path / "nope.toml", "--out", tmp_path / "o")
+    assert r.returncode == 2
+    assert r.stderr.count("\n") == 1 and "--config" in r.stderr and "nope.toml" in r.stderr
+
+
+def test_help_is_fast_and_light():
+    import subprocess
+    import sys
+    import time
+
+    code = "import sys, gen.cli; gen.cli.build_parser().format_help(); print(json.dumps(sorted(m for m in ('bpy','torch','cv2') if m in sys.modules)))"
+    r = subprocess.run([sys.executable, "-c", "import json;" + code], capture_output=True, text=True)
+    assert json.loads(r.stdout) == []
+    t = time.perf_counter()
+    r = run_cli("--help")
+    assert r.returncode == 0 and "render-frame" in r.stdout
+    assert time.perf_counter() - t < 5.0  # generous: a cold interpreter on a shared 2-core machine
