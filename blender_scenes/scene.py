@@ -269,8 +269,7 @@ def _lights(spec: SceneSpec):
             light.spot_blend = 0.3
         obj = bpy.data.objects.new(f"light_{i}", light)
         bpy.context.scene.collection.objects.link(obj)
-        T = geo.look_at(l.position, l.target) if not np.allclose(
-            np.cross(np.subtract(l.target, l.position), (0, 0, 1)), 0) else geo.make_T(np.diag([1.0, -1.0, -1.0]), l.position)
+        T = geo.look_at(l.position, l.target)
         obj.matrix_world = _matrix(T @ geo.T_BLENDER_FROM_CV)
         obj.lightgroup = AMBIENT
 

@@ -185,8 +185,6 @@ def tag_pose_world(position, yaw: float) -> np.ndarray:
 def _look_at(name, position, target):
     if np.allclose(position, target):
         raise ProcamError(f"{name}.target", "must differ from the position", list(target))
-    if np.linalg.norm(np.cross(np.subtract(target, position), (0, 0, 1))) < 1e-9:
-        raise ProcamError(name, "does not see the tag: it looks straight up or down; tilt it", list(target))
     return geo.look_at(position, target)
 
 

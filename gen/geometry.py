@@ -84,14 +84,15 @@ def Rz(theta: float) -> np.ndarray:
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     """``T_world_from_cam`` of an OpenCV camera at ``eye`` (m) looking at ``target`` (m).
 
-    The image's up (-y) leans towards world ``up``.
+    The image's up (-y) leans towards world ``up``; looking along ``up`` itself, towards
+    world +y.
     """
     eye = np.asarray(eye, dtype=float)
     z = np.asarray(target, dtype=float) - eye
     z /= np.linalg.norm(z)
     x = np.cross(z, np.asarray(up, dtype=float))
     if np.linalg.norm(x) < 1e-9:
-        raise ValueError("look_at: viewing direction is parallel to up")
+        x = np.cross(z, [0.0, 1.0, 0.0])
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     return make_T(np.stack([x, y, z], axis=1), eye)

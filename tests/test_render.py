@@ -1,0 +1,111 @@
+"""Real Cycles renders at small size: the camera and projector models are exact."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from gen import detect, geometry as geo, pattern as pat
+from gen.camera_pipeline import CameraPipeline, apply
+from gen.config import scene_from_config
+from gen.render import render_cycles_frame, render_linear
+from gen.spec import RenderSettings
+
+from conftest import SAMPLES, small_config
+
+SETTINGS = RenderSettings(samples=SAMPLES)
+
+
+@pytest.fixture(scope="module")
+def frames(small_spec):
+    """sRGB frames of the small default scene at a few believed offsets (m, camera frame)."""
+    out = {}
+    for off in [(0.0, 0.0), (0.006, 0.004), (-0.004, 0.007)]:
+        T_b = geo.apply_offset(small_spec.projector.T, off)
+        out[off] = (T_b, apply(render_cycles_frame(small_spec, SETTINGS, T_b), CameraPipeline(), None))
+    return out
+
+
+@pytest.mark.parametrize("size, K", [
+    ((400, 300), (450.0, 470.0, 190.3, 160.7)),   # wide image, fx != fy, off-centre
+    ((240, 360), (500.0, 480.0, 130.2, 170.9)),   # tall image: Blender's vertical sensor fit
+])
+def test_blender_camera_matches_K(size, K):
+    """Blender's own projection of world points equals the pinhole K (no render)."""
+    import blender_scenes
+    from blender_scenes.scene import build_scene
+
+    cfg = small_config(width=size[0], height=size[1], fx=K[0], fy=K[1], cx=K[2], cy=K[3])
+    spec = scene_from_config(cfg)
+    build_scene(spec, np.zeros((spec.projector.height, spec.projector.width, 3), np.float32), SETTINGS)
+    X = geo.transform_points(spec.tag.T, geo.square_corners(0.2))
+    ours = geo.project(spec.camera.K, geo.transform_points(geo.invert_T(spec.camera.T), X))
+    assert np.abs(ours - blender_scenes.world_to_camera_px(spec, X)).max() < 1e-3
+
+
+def test_detected_tag_corners_match_geometry(small_spec, frames):
+    """cv2.aruco (APRILTAG refinement, origin-corrected) finds the tag where K_cam and the
+    tag pose put it. 0.5 px: the issue's bound; measured here up to 0.33 px at 64 spp."""
+    _, img = frames[(0.0, 0.0)]
+    dets = detect.detect_tags(img)
+    assert [d.tag_id for d in dets] == [small_spec.tag.tag_id]
+    err = np.abs(dets[0].corners_px - pat.tag_corners_px(small_spec))
+    assert err.max() < 0.5, err
+
+
+def test_projector_spots_land_where_geometry_says():
+    """Single lit projector pixels: each spot's centroid in the camera lands where the true
+    projector's ray through that pixel meets the table, projected by K_cam. 0.5 px bound;
+    the centroid's own error is the sampling noise of a ~1 px spot."""
+    cfg = small_config()
+    cfg = dataclasses.replace(cfg, lights=(), world=dataclasses.replace(cfg.world, strength=0.0),
+                              table=dataclasses.replace(cfg.table, texture="plain"))
+    spec = scene_from_config(cfg)
+    p = spec.projector
+    # projector pixels that light the table at chosen camera pixels around the tag
+    cam_px = np.array([[60.0, 60.0], [260.0, 70.0], [70.0, 250.0], [250.0, 260.0], [160.0, 90.0], [100.0, 170.0]])
+    X_cam = geo.intersect_plane(np.zeros(3), geo.backproject_rays(spec.camera.K, cam_px),
+                                geo.invert_T(spec.camera.T))
+    pix = np.round(geo.project(p.K, geo.transform_points(p.T, X_cam))).astype(int)
+    em = np.zeros((p.height, p.width, 3), np.float32)
+    em[pix[:, 1], pix[:, 0]] = 40.0  # bright: one projector pixel is ~0.2 camera px of area
+    img = render_linear(spec, em, SETTINGS)["Combined"][..., :3].sum(axis=2)
+    want = pat.proj_pixels_to_cam_px(spec, pix, T_world_from_plane=np.eye(4))
+    for (u, v) in want:
+        x0, y0 = int(round(u)) - 3, int(round(v)) - 3
+        win = img[y0:y0 + 7, x0:x0 + 7]
+        yy, xx = np.mgrid[y0:y0 + 7, x0:x0 + 7]
+        got = np.array([(win * xx).sum(), (win * yy).sum()]) / win.sum()
+        assert win.max() > 0.05, "spot not found"
+        assert np.abs(got - [u, v]).max() < 0.5, (got, (u, v))
+
+
+def test_red_region_at_zero_offset_matches_the_tag(small_spec, frames):
+    """Offset 0: the highlight covers exactly the tag's black square.
+
+    1.0 px bound: here every highlight edge lies on the ink/paper edge, where a mixed
+    pixel's redness is not linear in coverage (lit ink beside unlit paper reads as ~5 %),
+    so the detected edge moves up to half a pixel inwards (measured 0.45-0.83 px), on top
+    of ~0.3 px of sampling noise. Away from albedo edges the bound is 0.5 px (below)."""
+    _, img = frames[(0.0, 0.0)]
+    tag = pat.tag_corners_px(small_spec)
+    red = detect.highlight_corners(img, tag)
+    assert red is not None
+    assert np.abs(red - tag).max() < 1.0
+
+
+@pytest.mark.parametrize("off", [(0.006, 0.004), (-0.004, 0.007)])
+def test_red_region_with_offset_matches_highlight_corners(small_spec, frames, off):
+    """With an offset the red corners land on highlight_corners_px (0.5 px, measured
+    <= 0.4 px), and they moved away from the tag against the offset (DESIGN.md sign)."""
+    T_b, img = frames[off]
+    tag = pat.tag_corners_px(small_spec)
+    want = pat.highlight_corners_px(small_spec, T_b)
+    red = detect.highlight_corners(img, tag)
+    assert red is not None
+    assert np.abs(red - want).max() < 0.5, red - want
+    # the shift is several px, so the comparison above is not the zero-offset one again
+    shift = (red - tag).mean(axis=0)
+    assert np.linalg.norm(shift) > 3.0
+    # believed moved +x/+y in the camera frame -> highlight moves -x/-y in the image
+    # (camera x right, y down: image axes follow the camera's)
+    assert np.sign(shift[0]) == -np.sign(off[0]) and np.sign(shift[1]) == -np.sign(off[1])
