@@ -74,7 +74,6 @@ def _image(name: str, rgb: np.ndarray, colorspace: str = "Non-Color"):
 
 def _principled(name, color, roughness, specular):
     mat = bpy.data.materials.new(name)
-    mat.use_nodes = True
     bsdf = mat.node_tree.nodes["Principled BSDF"]
     bsdf.inputs["Base Color"].default_value = (*color, 1.0)
     bsdf.inputs["Roughness"].default_value = roughness
@@ -276,7 +275,6 @@ def _lights(spec: SceneSpec):
 
 def _world(spec: SceneSpec):
     world = bpy.data.worlds.new("world")
-    world.use_nodes = True
     bg = world.node_tree.nodes["Background"]
     bg.inputs["Color"].default_value = (*spec.world.color, 1.0)
     bg.inputs["Strength"].default_value = spec.world.strength
@@ -341,17 +339,15 @@ def render(spec: SceneSpec, emission: np.ndarray, settings: RenderSettings, exr_
     """Render ``spec`` with Cycles to a multilayer half-float EXR at ``exr_path``.
 
     Always writes the Combined pass and the light-group passes ``Combined_ambient`` and
-    ``Combined_projector``; ``data_passes`` adds Position (world, m), Normal and
-    Denoising Albedo for the transport bases.
+    ``Combined_projector``; ``data_passes`` adds Position (world, m) for the transport
+    bases, and with ``settings.denoise`` the Normal and Denoising Albedo/Normal passes.
     """
     scene = build_scene(spec, emission, settings)
     vl = scene.view_layers[0]
     vl.use_pass_combined = True
     vl.use_pass_position = data_passes
-    vl.use_pass_normal = data_passes
-    vl.use_pass_z = data_passes
-    if data_passes:
-        vl.cycles.denoising_store_passes = True
+    vl.use_pass_normal = data_passes and settings.denoise
+    vl.cycles.denoising_store_passes = data_passes and settings.denoise
     r = scene.render
     r.image_settings.media_type = "MULTI_LAYER_IMAGE"
     r.image_settings.file_format = "OPEN_EXR_MULTILAYER"

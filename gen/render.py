@@ -14,6 +14,7 @@ import numpy as np
 from . import geometry as geo
 from . import pattern as pat
 from .io import read_exr
+from .labels import frame_labels  # noqa: F401  (re-exported)
 from .spec import RenderSettings, SceneSpec
 
 
@@ -44,32 +45,47 @@ def render_cycles_frame(spec: SceneSpec, settings: RenderSettings, T_proj_from_c
     return layers["Combined"][..., :3]
 
 
-def frame_labels(spec: SceneSpec, T_proj_from_cam_believed: np.ndarray,
-                 T_cam_from_tag: np.ndarray | None = None, dof: str = "xy") -> dict:
-    """Ground truth of one frame, JSON-ready (units in the key names or DESIGN.md).
+def render_bases(spec: SceneSpec, settings: RenderSettings):
+    """One Cycles render with the projector emitting white -> transport Bases."""
+    from .transport import Bases
 
-    ``offset`` = error of the believed extrinsic (believed = true ⊕ offset), ``label`` =
-    the correction (believed ⊕ label = true), both over ``dof``'s axes, m and rad.
+    white = np.ones((spec.projector.height, spec.projector.width, 3), np.float32)
+    return Bases.from_render(render_linear(spec, white, settings, data_passes=True))
+
+
+class FrameRenderer:
+    """One interface over both renderers for a scene: ``frame(T_believed) -> linear``.
+
+    ``transport`` renders the bases once (lazily) and composites every frame;
+    ``cycles`` runs a full Cycles render per frame (the reference).
     """
-    err = geo.extrinsic_error(T_proj_from_cam_believed, spec.projector.T)
-    n = len(geo.DOF_AXES[dof])
-    return {
-        "dof": dof,
-        "axes": list(geo.DOF_AXES[dof]),
-        "offset": [float(v) for v in err[:n]],
-        "label": [float(-v) for v in err[:n]],
-        "offset_units": "m (x, y, z), rad (rx, ry, rz); camera frame",
-        "K_cam": spec.camera.K.tolist(),
-        "K_proj": spec.projector.K.tolist(),
-        "proj_size": [spec.projector.width, spec.projector.height],
-        "T_proj_from_cam_true": spec.projector.T.tolist(),
-        "T_proj_from_cam_believed": np.asarray(T_proj_from_cam_believed).tolist(),
-        "image_size": [spec.camera.width, spec.camera.height],
-        "tag_family": spec.tag.family,
-        "tag_id": spec.tag.tag_id,
-        "tag_size_m": spec.tag.size_m,
-        "highlight_size_m": spec.highlight.size_m,
-        "highlight_color": list(spec.highlight.color),
-        "tag_corners_px": pat.tag_corners_px(spec).tolist(),
-        "highlight_corners_px": pat.highlight_corners_px(spec, T_proj_from_cam_believed, T_cam_from_tag).tolist(),
-    }
+
+    def __init__(self, spec: SceneSpec, settings: RenderSettings, renderer: str = "transport", bases=None):
+        if renderer not in ("transport", "cycles"):
+            from .errors import ProcamError
+
+            raise ProcamError("--renderer", "must be transport or cycles", renderer)
+        self.spec, self.settings, self.renderer = spec, settings, renderer
+        self._compositor = None
+        if bases is not None:
+            from .transport import Compositor
+
+            self._compositor = Compositor(spec, bases)
+
+    @property
+    def compositor(self):
+        if self._compositor is None:
+            from .transport import Compositor
+
+            self._compositor = Compositor(self.spec, render_bases(self.spec, self.settings))
+        return self._compositor
+
+    def emission(self, T_proj_from_cam_believed, T_cam_from_tag=None) -> np.ndarray:
+        return pat.projector_emission(self.spec.projector,
+                                      pat.highlight_pattern(self.spec, T_proj_from_cam_believed, T_cam_from_tag))
+
+    def frame(self, T_proj_from_cam_believed, T_cam_from_tag=None) -> np.ndarray:
+        """Linear (H, W, 3) float32 frame of the highlight placed with the believed extrinsic."""
+        if self.renderer == "cycles":
+            return render_cycles_frame(self.spec, self.settings, T_proj_from_cam_believed, T_cam_from_tag)
+        return self.compositor.composite(self.emission(T_proj_from_cam_believed, T_cam_from_tag))

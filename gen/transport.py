@@ -1,0 +1,135 @@
+"""Render once, relight many: frames composited from light-transport bases (no bpy).
+
+For direct light from a point projector (DESIGN.md):
+
+    frame = ambient + projector_white ⊙ emission(π_proj(X))
+
+``ambient`` and ``projector_white`` are the Cycles light-group passes of one render with
+the projector emitting white, ``X`` is the Position pass (world, m) and π_proj projects
+into the projector image with the *true* extrinsic. Sampling uses the same filtering as
+Blender's Image Texture (Linear = bilinear between pixel centres, Closest = nearest, CLIP =
+black outside).
+
+Limits (measured in tests/test_transport.py and benchmarks/relight.py):
+- light that bounces off the lit scene is rendered with a white pattern, so indirect
+  light from the pattern is approximated by ``projector_white``'s indirect part scaled
+  by the pattern at the *receiving* point;
+- pixels on object silhouettes average the positions of two surfaces, so the pattern is
+  sampled at a point between them.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from . import geometry as geo
+from .io import read_exr, write_exr
+from .spec import SceneSpec
+
+BASES_FILE = "bases.exr"
+
+
+@dataclass(frozen=True)
+class Bases:
+    """Per-scene light-transport bases, all (H, W, 3) float32 linear, camera image grid."""
+
+    ambient: np.ndarray
+    """Everything but the projector (world, lamps), linear radiance."""
+    projector: np.ndarray
+    """The projector alone, emitting white (1.0) over its whole image."""
+    position: np.ndarray
+    """World position of the first hit (m); zeros where nothing was hit."""
+
+    def save(self, path) -> None:
+        """Half-float colour, float32 position (half would be 0.2 mm at 0.5 m), ZIP."""
+        write_exr(path, {"ambient": self.ambient, "projector": self.projector, "position": self.position},
+                  half=("ambient", "projector"))
+
+    @staticmethod
+    def load(path) -> "Bases":
+        layers = read_exr(path)
+        return Bases(layers["ambient"][..., :3], layers["projector"][..., :3], layers["position"][..., :3])
+
+    @staticmethod
+    def from_render(layers: dict[str, np.ndarray]) -> "Bases":
+        """From blender_scenes.render(data_passes=True) layers."""
+        return Bases(layers["Combined_ambient"][..., :3], layers["Combined_projector"][..., :3],
+                     layers["Position"][..., :3])
+
+
+def projector_maps(spec: SceneSpec, position: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """π_proj of each pixel's world position with the true extrinsic -> (map_u, map_v).
+
+    Both (H, W) float32 projector pixel coordinates (OpenCV convention), for cv2.remap;
+    pixels behind the projector get -1e6 (sampled as black).
+    """
+    h, w = position.shape[:2]
+    X = geo.transform_points(geo.invert_T(spec.T_world_from_proj), position.reshape(-1, 3))
+    K = spec.projector.K
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2]
+        v = K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]
+    bad = ~(X[:, 2] > 1e-6)
+    u[bad] = -1e6
+    v[bad] = -1e6
+    return u.reshape(h, w).astype(np.float32), v.reshape(h, w).astype(np.float32)
+
+
+class Compositor:
+    """Composites any projector emission for one scene in a few milliseconds."""
+
+    def __init__(self, spec: SceneSpec, bases: Bases):
+        self.spec = spec
+        self.bases = bases
+        self.map_u, self.map_v = projector_maps(spec, bases.position)
+        self._interp = cv2.INTER_LINEAR if spec.projector.interpolation == "Linear" else cv2.INTER_NEAREST
+
+    def sample(self, emission: np.ndarray) -> np.ndarray:
+        """emission(π_proj(X)): the projector image sampled per camera pixel (H, W, C)."""
+        e = np.ascontiguousarray(emission, dtype=np.float32)
+        s = cv2.remap(e, self.map_u, self.map_v, self._interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        return s if s.ndim == 3 else s[..., None]
+
+    def composite(self, emission: np.ndarray) -> np.ndarray:
+        """Linear frame (H, W, 3) float32 for a projector emission (H_p, W_p, 3|1).
+
+        ``emission`` is what :func:`gen.pattern.projector_emission` returns.
+        """
+        return self.bases.ambient + self.bases.projector * self.sample(emission)
+
+
+def load_compositor(scene_dir) -> Compositor:
+    """A Compositor from a dataset's ``scenes/<id>/`` (spec.json + bases.exr)."""
+    scene_dir = Path(scene_dir)
+    spec = SceneSpec.from_json((scene_dir / "spec.json").read_text())
+    return Compositor(spec, Bases.load(scene_dir / BASES_FILE))
+
+
+def draw_offset(rng: np.random.Generator, dof: str, offset_range_m: float, rot_range_rad: float = 0.0) -> np.ndarray:
+    """A uniform offset over ``dof``'s axes: translations in ±offset_range_m, rotations in
+    ±rot_range_rad. Returns (n,) with n = 2, 3 or 6."""
+    axes = geo.DOF_AXES[dof]
+    lim = np.array([offset_range_m if a in "xyz" else rot_range_rad for a in axes])
+    return rng.uniform(-1.0, 1.0, len(axes)) * lim
+
+
+def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m: float, dof: str = "xy",
+               rot_range_rad: float = 0.0, pipeline=None, T_cam_from_tag: np.ndarray | None = None):
+    """An on-the-fly training frame: a new offset, composited (milliseconds).
+
+    Returns (sRGB (H, W, 3) uint8, labels dict as :func:`gen.labels.frame_labels`).
+    ``pipeline`` is a :class:`gen.camera_pipeline.CameraPipeline` (default: identity).
+    """
+    from .camera_pipeline import CameraPipeline, apply
+    from .labels import frame_labels
+    from .pattern import highlight_pattern, projector_emission
+
+    spec = compositor.spec
+    offset = draw_offset(rng, dof, offset_range_m, rot_range_rad)
+    T_b = geo.apply_offset(spec.projector.T, offset)
+    emission = projector_emission(spec.projector, highlight_pattern(spec, T_b, T_cam_from_tag))
+    img = apply(compositor.composite(emission), pipeline or CameraPipeline(), rng)
+    return img, frame_labels(spec, T_b, T_cam_from_tag, dof=dof)
