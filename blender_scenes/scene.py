@@ -6,8 +6,10 @@ lights look down their local -Z with +Y up. The single conversion is
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import sys
 from pathlib import Path
 
 import bpy
@@ -307,6 +309,7 @@ def build_scene(spec: SceneSpec, emission: np.ndarray, settings: RenderSettings)
     cy.use_adaptive_sampling = False
     cy.use_denoising = settings.denoise
     cy.max_bounces = settings.max_bounces
+    cy.sample_clamp_indirect = 10.0  # tames fireflies from small glossy highlights
     _device(scene, settings)
     r = scene.render
     if settings.threads:
@@ -356,8 +359,27 @@ def render(spec: SceneSpec, emission: np.ndarray, settings: RenderSettings, exr_
     exr_path = Path(exr_path)
     r.filepath = str(exr_path)
     r.use_file_extension = False
-    bpy.ops.render.render(write_still=True)
+    with _quiet():
+        bpy.ops.render.render(write_still=True)
     return exr_path
+
+
+@contextlib.contextmanager
+def _quiet():
+    """Silence Blender's per-tile log on stdout (fd 1) unless PROCAM_BLENDER_LOG=1."""
+    if os.environ.get("PROCAM_BLENDER_LOG") == "1":
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
 
 
 def world_to_camera_px(spec: SceneSpec, X_world: np.ndarray) -> np.ndarray:

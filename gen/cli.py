@@ -45,6 +45,31 @@ def cmd_render_frame(args) -> int:
     return 0
 
 
+def cmd_gen(args) -> int:
+    from .config import load_config, override
+    from .dataset import generate
+
+    cfg = override(load_config(args.config), width=args.width, height=args.height, samples=args.samples)
+    seed = cfg.seed if args.seed is None else args.seed
+    if args.sequences is not None and args.sequences < 0:
+        from .errors import ProcamError
+
+        raise ProcamError("--sequences", "must be >= 0", args.sequences)
+    man = generate(cfg, args.out, seed=seed, sequences=args.sequences, renderer=args.renderer, resume=args.resume)
+    c = man["counts"]
+    print(f"wrote {c['frames']} frames of {c['sequences']} sequences ({c['train_frames']} train, "
+          f"{c['test_frames']} test) to {args.out}")
+    return 0
+
+
+def cmd_preview(args) -> int:
+    from .dataset import contact_sheet, load_manifest
+
+    load_manifest(args.dataset)
+    print(contact_sheet(args.dataset, args.out, n=args.n))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="procam", description="Physically based camera-projector calibration data, training and closed-loop evaluation.")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
@@ -56,6 +81,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="Cycles seed (default: the config's seed)")
     _add_size_overrides(p)
     p.set_defaults(func=cmd_render_frame)
+
+    p = sub.add_parser("gen", help="generate a domain-randomized dataset of offset sequences")
+    p.add_argument("--config", required=True, help="TOML config ([randomize], [sequence], [dataset] sections)")
+    p.add_argument("--out", required=True, help="dataset folder (created; an interrupted run resumes)")
+    p.add_argument("--sequences", type=int, help="number of sequences (default: dataset.sequences)")
+    p.add_argument("--seed", type=int, help="run seed (default: the config's seed)")
+    p.add_argument("--renderer", choices=["transport", "cycles"], help="default: dataset.renderer (transport)")
+    p.add_argument("--resume", action="store_true", help="finish an interrupted run (the same command also resumes)")
+    _add_size_overrides(p)
+    p.set_defaults(func=cmd_gen)
+
+    p = sub.add_parser("preview", help="contact sheet of a dataset's frames with their offsets")
+    p.add_argument("dataset", help="dataset folder")
+    p.add_argument("--out", required=True, help="output PNG")
+    p.add_argument("--n", type=int, default=16, help="number of frames")
+    p.set_defaults(func=cmd_preview)
     return ap
 
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from . import geometry as geo
 from .errors import ProcamError
+from .randomize import RandomizeConfig
 from .serde import from_dict
 from .spec import (
     CameraSpec, DistractorSpec, HighlightSpec, LightSpec, ProjectorSpec, RenderSettings,
@@ -100,6 +101,58 @@ class TagConfig:
     """Paper specular level."""
 
 
+@dataclass(frozen=True)
+class SequenceConfig:
+    steps: int = 5
+    """Frames per sequence; the last one has zero offset."""
+    schedule: Literal["linear", "geometric"] = "linear"
+    """How the offset shrinks: linear (o0 * (1 - k/(steps-1))) or geometric (halving), ending at 0."""
+    dof: Literal["xy", "xyz", "6dof"] = "xy"
+    """Which extrinsic errors are injected."""
+    offset_range_m: float = 0.03
+    """Initial offset: each translation axis uniform in ±this (m)."""
+    rot_range_rad: float = 0.02
+    """Initial offset: each rotation axis uniform in ±this (rad), for dof = 6dof."""
+
+    def check(self):
+        out = [] if self.steps >= 1 else [("steps", "must be >= 1", self.steps)]
+        if self.offset_range_m < 0:
+            out.append(("offset_range_m", "must be >= 0", self.offset_range_m))
+        if self.rot_range_rad < 0:
+            out.append(("rot_range_rad", "must be >= 0", self.rot_range_rad))
+        return out
+
+    def offsets(self, o0):
+        """The sequence's offsets (steps, n) from the initial one (n,)."""
+        o0 = np.asarray(o0, float)
+        k = np.arange(self.steps)
+        if self.steps == 1:
+            f = np.zeros(1)
+        elif self.schedule == "linear":
+            f = 1.0 - k / (self.steps - 1)
+        else:
+            f = np.where(k < self.steps - 1, 0.5 ** k, 0.0)
+        return f[:, None] * o0[None, :]
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    sequences: int = 12
+    """Number of sequences (one scene each)."""
+    test_fraction: float = 0.3
+    """Share of sequences in the test split (the last ones by index)."""
+    renderer: Literal["transport", "cycles"] = "transport"
+    """transport: one Cycles render per scene, frames composited; cycles: a render per frame."""
+    write_exr: bool = False
+    """Also write each frame as linear EXR (frames/<id>.exr)."""
+
+    def check(self):
+        out = [] if self.sequences >= 0 else [("sequences", "must be >= 0", self.sequences)]
+        if not 0.0 <= self.test_fraction <= 1.0:
+            out.append(("test_fraction", "must lie in [0, 1]", self.test_fraction))
+        return out
+
+
 #: The paper lies this far above the table top (m), so the two never z-fight.
 PAPER_HEIGHT_M = 1e-4
 
@@ -126,6 +179,12 @@ class Config:
     """The projected highlight."""
     render: RenderSettings = field(default_factory=RenderSettings)
     """Cycles settings."""
+    randomize: RandomizeConfig = field(default_factory=RandomizeConfig)
+    """Domain-randomization ranges used by ``procam gen``."""
+    sequence: SequenceConfig = field(default_factory=SequenceConfig)
+    """Offset sequences used by ``procam gen``."""
+    dataset: DatasetConfig = field(default_factory=DatasetConfig)
+    """Dataset size and split used by ``procam gen``."""
 
     def check(self):
         return [] if self.seed >= 0 else [("seed", "must be >= 0", self.seed)]
