@@ -113,7 +113,7 @@ def highlight_pattern(spec: SceneSpec, T_proj_from_cam_believed: np.ndarray,
         T_cam_from_tag = spec.T_cam_from_tag
     p = spec.projector
     cov = rasterize_polygon(highlight_proj_corners(spec, T_proj_from_cam_believed, T_cam_from_tag), p.width, p.height)
-    return cov[..., None] * np.asarray(spec.highlight.color, np.float32)
+    return cv2.merge([cov * np.float32(c) for c in spec.highlight.color])
 
 
 def projector_emission(proj: ProjectorSpec, pattern: np.ndarray) -> np.ndarray:
@@ -123,7 +123,11 @@ def projector_emission(proj: ProjectorSpec, pattern: np.ndarray) -> np.ndarray:
     of ``blur_px``. Both the Cycles renderer and the compositor go through this one
     function.
     """
-    v = np.clip(np.asarray(pattern, np.float32), 0.0, 1.0)
+    v = np.asarray(pattern, np.float32)
+    if v.min() < 0.0 or v.max() > 1.0:
+        v = np.clip(v, 0.0, 1.0)
+    if proj.black_level == 0.0 and proj.gamma == 1.0 and proj.blur_px == 0.0:
+        return v  # an ideal projector: emitted = value
     if proj.gamma != 1.0:
         v = v ** np.float32(proj.gamma)
     e = proj.black_level + (1.0 - proj.black_level) * v

@@ -86,11 +86,13 @@ class Compositor:
         self.bases = bases
         self.map_u, self.map_v = projector_maps(spec, bases.position)
         self._interp = cv2.INTER_LINEAR if spec.projector.interpolation == "Linear" else cv2.INTER_NEAREST
+        # fixed-point maps: about twice as fast to remap, 1/32 px interpolation steps
+        self._m1, self._m2 = cv2.convertMaps(self.map_u, self.map_v, cv2.CV_16SC2)
 
     def sample(self, emission: np.ndarray) -> np.ndarray:
         """emission(π_proj(X)): the projector image sampled per camera pixel (H, W, C)."""
         e = np.ascontiguousarray(emission, dtype=np.float32)
-        s = cv2.remap(e, self.map_u, self.map_v, self._interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        s = cv2.remap(e, self._m1, self._m2, self._interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         return s if s.ndim == 3 else s[..., None]
 
     def composite(self, emission: np.ndarray) -> np.ndarray:
@@ -98,7 +100,13 @@ class Compositor:
 
         ``emission`` is what :func:`gen.pattern.projector_emission` returns.
         """
-        return self.bases.ambient + self.bases.projector * self.sample(emission)
+        s = self.sample(emission)
+        if s.shape[2] == 1:
+            s = s * self.bases.projector
+        else:
+            s *= self.bases.projector
+        s += self.bases.ambient
+        return s
 
 
 def load_compositor(scene_dir) -> Compositor:
