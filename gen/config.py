@@ -190,16 +190,40 @@ class Config:
         return [] if self.seed >= 0 else [("seed", "must be >= 0", self.seed)]
 
 
-def load_config(path: str | Path) -> Config:
-    """Read and validate a TOML config. Raises ProcamError on any problem."""
-    path = Path(path)
+def _read_toml(path: Path, field: str, seen=()) -> dict:
     if not path.is_file():
-        raise ProcamError("--config", "no such file", str(path))
+        raise ProcamError(field, "no such file", str(path))
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ProcamError(str(path), f"invalid TOML: {e}") from None
-    return config_from_dict(data)
+    parent = data.pop("extends", None)
+    if parent is None:
+        return data
+    if not isinstance(parent, str):
+        raise ProcamError("extends", "expected a file name", parent)
+    ppath = (path.parent / parent).resolve()
+    if ppath in seen:
+        raise ProcamError("extends", "cycle", str(ppath))
+    return _merge(_read_toml(ppath, "extends", seen + (ppath,)), data)
+
+
+def _merge(base: dict, over: dict) -> dict:
+    """Deep merge of tables; lists and values in ``over`` replace those in ``base``."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load_config(path: str | Path) -> Config:
+    """Read and validate a TOML config. Raises ProcamError on any problem.
+
+    A top-level ``extends = "other.toml"`` (relative to this file) starts from that
+    config and deep-merges this one's tables over it.
+    """
+    path = Path(path)
+    return config_from_dict(_read_toml(path, "--config", (path.resolve(),)))
 
 
 def config_from_dict(data: dict) -> Config:

@@ -73,3 +73,22 @@ def test_help_is_fast_and_light():
     r = run_cli("--help")
     assert r.returncode == 0 and "render-frame" in r.stdout
     assert time.perf_counter() - t < 5.0  # generous: a cold interpreter on a shared 2-core machine
+
+
+def test_paper_preset_extends_default():
+    from conftest import ROOT
+
+    cfg = load_config(ROOT / "configs" / "paper.toml")
+    base = load_config(DEFAULT_CONFIG)
+    assert (cfg.dataset.sequences, cfg.dataset.test_fraction) == (100, 0.3)
+    assert (cfg.camera.width, cfg.camera.height) == (700, 700)
+    assert cfg.sequence.steps == 5 and cfg.sequence.offset_range_m == 0.04
+    assert cfg.tag == base.tag and cfg.randomize == base.randomize  # inherited
+
+
+def test_extends_bad_parent(tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_text('extends = "missing.toml"\n')
+    with pytest.raises(ProcamError) as e:
+        load_config(p)
+    assert e.value.field == "extends"

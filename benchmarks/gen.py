@@ -1,0 +1,72 @@
+"""Generation speed and memory: a small paper-like dataset at full size, then memory over
+many scenes.
+
+Part 1: N scenes (default 5) of configs/paper.toml at 700x700 with the transport renderer,
+and one scene with the cycles renderer as the baseline: frames/min, s/scene, ratio.
+Part 2: 50 scenes at 128x128 in the same process: peak RSS after 5 and after 50 scenes
+(memory growth is about Blender data blocks, which do not depend on the image size).
+Prints an estimate for the 100-sequence preset. Usage: .venv/bin/python benchmarks/gen.py
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import resource
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+from gen.config import load_config, override
+from gen.dataset import generate
+
+
+def rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def current_rss_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--config", default="configs/paper.toml")
+    ap.add_argument("--scenes", type=int, default=5)
+    ap.add_argument("--memory-scenes", type=int, default=50)
+    args = ap.parse_args()
+    cfg = load_config(args.config)
+    tmp = Path(tempfile.mkdtemp(prefix="procam_bench_gen_"))
+    try:
+        t = time.perf_counter()
+        man = generate(cfg, tmp / "transport", seed=0, sequences=args.scenes, progress=False)
+        t_tr = time.perf_counter() - t
+        frames = man["counts"]["frames"]
+        t = time.perf_counter()
+        man_c = generate(cfg, tmp / "cycles", seed=0, sequences=1, renderer="cycles", progress=False)
+        t_cy = time.perf_counter() - t
+        steps = man_c["counts"]["frames"]
+        fpm_tr, fpm_cy = frames / t_tr * 60, steps / t_cy * 60
+        print(f"{cfg.camera.width}x{cfg.camera.height}, {cfg.render.samples} samples, {cfg.sequence.steps} steps/sequence, CPU")
+        print(f"transport: {args.scenes} scenes in {t_tr:.1f} s -> {t_tr / args.scenes:.2f} s/scene, {fpm_tr:.1f} frames/min")
+        print(f"cycles (baseline): 1 scene in {t_cy:.1f} s -> {fpm_cy:.1f} frames/min")
+        print(f"ratio transport/cycles frames per minute: {fpm_tr / fpm_cy:.2f}x")
+        print(f"estimate for {cfg.dataset.sequences} sequences (transport): {cfg.dataset.sequences * t_tr / args.scenes / 60:.1f} min")
+        print(f"peak RSS after the full-size runs: {rss_mb():.0f} MB")
+
+        small = override(cfg, width=128, height=128, samples=4)
+        rss = {}
+        for n in (5, args.memory_scenes):
+            generate(small, tmp / "mem", seed=1, sequences=n, progress=False)
+            rss[n] = current_rss_mb()
+        print(f"RSS at 128x128: after 5 scenes {rss[5]:.0f} MB, after {args.memory_scenes} scenes "
+              f"{rss[args.memory_scenes]:.0f} MB (ratio {rss[args.memory_scenes] / rss[5]:.2f})")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
