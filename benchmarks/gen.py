@@ -60,9 +60,9 @@ def main():
         small = override(cfg, width=128, height=128, samples=4)
         rss = {}
         for n in (5, args.memory_scenes):
-            generate(small, tmp / "mem", seed=1, sequences=n, progress=False)
+            generate(small, tmp / f"mem{n}", seed=1, sequences=n, progress=False)
             rss[n] = current_rss_mb()
-        print(f"RSS at 128x128: after 5 scenes {rss[5]:.0f} MB, after {args.memory_scenes} scenes "
+        print(f"RSS at 128x128: after 5 scenes {rss[5]:.0f} MB, after 5 + {args.memory_scenes} scenes "
               f"{rss[args.memory_scenes]:.0f} MB (ratio {rss[args.memory_scenes] / rss[5]:.2f})")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -30,10 +30,8 @@ FORMAT = "procam-dataset/1"
 
 
 def config_hash(cfg) -> str:
-    """Hash of everything that changes the dataset's content (not its length)."""
-    d = to_dict(cfg)
-    d["dataset"] = {k: v for k, v in d["dataset"].items() if k != "sequences"}
-    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+    """Hash of the whole validated config (the count too: it sets the split)."""
+    return hashlib.sha256(json.dumps(to_dict(cfg), sort_keys=True).encode()).hexdigest()[:16]
 
 
 def scene_rng(seed: int, index: int) -> np.random.Generator:
