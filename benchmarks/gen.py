@@ -9,6 +9,12 @@ Prints an estimate for the 100-sequence preset. Usage: .venv/bin/python benchmar
 """
 from __future__ import annotations
 
+import os
+import sys
+
+# this file is named like the `gen` package: keep its own folder off the import path
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
+
 import argparse
 import dataclasses
 import resource

@@ -70,6 +70,60 @@ def cmd_preview(args) -> int:
     return 0
 
 
+_TRAIN_FLAGS = {  # flag -> TrainConfig field
+    "data": "data", "out": "out", "backbone": "backbone", "weights": "weights", "input": "input",
+    "epochs": "epochs", "batch_size": "batch_size", "device": "device", "source": "source", "lr": "lr",
+    "workers": "workers", "frames_per_epoch": "frames_per_epoch", "max_steps": "max_steps", "seed": "seed",
+    "roi_size": "roi_size", "threads": "threads",
+}
+
+
+def train_config_from_args(args):
+    """TrainConfig from an optional --config TOML ([train] table or top level), then flags."""
+    import tomllib
+    from pathlib import Path
+
+    from .errors import ProcamError
+    from .serde import from_dict
+    from train.config import TrainConfig
+
+    data = {}
+    if args.config:
+        p = Path(args.config)
+        if not p.is_file():
+            raise ProcamError("--config", "no such file", str(p))
+        data = tomllib.loads(p.read_text())
+        data = data.get("train", data)
+    for flag, field in _TRAIN_FLAGS.items():
+        v = getattr(args, flag, None)
+        if v is not None:
+            data[field] = v
+    for need in ("data", "out"):
+        if not data.get(need):
+            raise ProcamError(f"--{need}", "is required (flag or config)")
+    return from_dict(TrainConfig, data)
+
+
+def cmd_train(args) -> int:
+    import json
+
+    from train.loop import train
+
+    cfg = train_config_from_args(args)
+    last = train(cfg, resume=args.resume)
+    print(json.dumps({"run": cfg.out, **{k: round(v, 4) if isinstance(v, float) else v for k, v in last.items()}}))
+    return 0
+
+
+def cmd_predict(args) -> int:
+    import json
+
+    from train.predict import predict_image
+
+    print(json.dumps(predict_image(args.model, args.image, tag_size_m=args.tag_size, device=args.device), indent=1))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="procam", description="Physically based camera-projector calibration data, training and closed-loop evaluation.")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
@@ -91,6 +145,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="finish an interrupted run (the same command also resumes)")
     _add_size_overrides(p)
     p.set_defaults(func=cmd_gen)
+
+    p = sub.add_parser("train", help="train the ResNet offset regressor")
+    p.add_argument("--config", help="TOML with TrainConfig fields (top level or a [train] table)")
+    p.add_argument("--data", help="dataset folder (procam gen)")
+    p.add_argument("--out", help="run folder")
+    p.add_argument("--backbone", choices=["resnet50", "resnet34", "resnet18"])
+    p.add_argument("--weights", help="imagenet (default) | none | PATH")
+    p.add_argument("--input", choices=["full", "roi"])
+    p.add_argument("--source", choices=["disk", "onthefly"], help="default onthefly: new offsets composited per epoch")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--frames-per-epoch", type=int)
+    p.add_argument("--max-steps", type=int)
+    p.add_argument("--roi-size", type=int)
+    p.add_argument("--workers", type=int)
+    p.add_argument("--threads", type=int)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--resume", action="store_true", help="continue RUN/last.pt exactly where it stopped")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("predict", help="predict the extrinsic correction for one camera image")
+    p.add_argument("--model", required=True, help="checkpoint (RUN/best.pt)")
+    p.add_argument("--image", required=True, help="camera image (sRGB PNG/JPEG)")
+    p.add_argument("--tag-size", type=float, help="tag side (m), needed for roi models (default: training median)")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.set_defaults(func=cmd_predict)
 
     p = sub.add_parser("preview", help="contact sheet of a dataset's frames with their offsets")
     p.add_argument("dataset", help="dataset folder")

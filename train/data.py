@@ -1,4 +1,8 @@
-"""PyTorch datasets over a procam dataset (no bpy): frames from disk, or on the fly."""
+"""PyTorch datasets over a procam dataset (no bpy): frames from disk, or on the fly.
+
+Both return ``(image (3, S, S) float in [0, 1], label (n,) float)``; the label is the
+correction over the dataset's dof axes in metres/radians times ``label_scale``.
+"""
 from __future__ import annotations
 
 from pathlib import Path
@@ -8,7 +12,10 @@ import torch
 from torch.utils.data import Dataset
 
 from gen.dataset import load_manifest, read_labels
+from gen.errors import ProcamError
 from gen.io import read_image_rgb
+
+from .roi import augment, full_frame, roi_crop
 
 
 def to_tensor(img_u8: np.ndarray) -> torch.Tensor:
@@ -16,22 +23,64 @@ def to_tensor(img_u8: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(img_u8)).permute(2, 0, 1).float().div_(255.0)
 
 
-class FrameDataset(Dataset):
-    """The dataset's PNG frames of one split: ``(image (3, H, W) float, label (n,) float, row)``.
+class InputTransform:
+    """Frame -> network input, as recorded in a checkpoint: ``full`` or ``roi``.
 
-    ``label`` is the correction (m, rad) over the dataset's dof axes; ``transform`` maps
-    ``(img_u8, row) -> tensor`` (default: the whole frame).
+    ``roi`` centres a metric crop on the tag corners found by OpenCV's detector
+    (``corners="detect"``), falling back to the label's corners when the detector misses
+    (training only); ``corners="label"`` uses the label's corners with ``jitter_px`` of
+    Gaussian noise, standing in for the detector's error.
     """
 
-    def __init__(self, root, split: str = "train", transform=None):
+    def __init__(self, mode: str, full_size: int = 700, roi_size: int = 128, roi_side_m: float = 0.25,
+                 corners: str = "detect", jitter_px: float = 0.0):
+        self.mode, self.full_size, self.roi_size, self.roi_side_m = mode, full_size, roi_size, roi_side_m
+        self.corners, self.jitter_px = corners, jitter_px
+
+    @property
+    def size(self) -> int:
+        return self.roi_size if self.mode == "roi" else self.full_size
+
+    def tag_corners(self, img, row, rng=None):
+        if self.corners == "detect":
+            from gen.detect import detect_tags
+
+            dets = [d for d in detect_tags(img, refine="none") if d.tag_id == row.get("tag_id", d.tag_id)]
+            if dets:
+                return dets[0].corners_px
+            if "tag_corners_px" not in row:
+                return None
+        c = np.asarray(row["tag_corners_px"], float)
+        if self.jitter_px > 0 and rng is not None:
+            c = c + rng.normal(0.0, self.jitter_px, c.shape)
+        return c
+
+    def __call__(self, img: np.ndarray, row: dict, rng=None) -> np.ndarray:
+        if self.mode == "full":
+            return full_frame(img, self.full_size)
+        c = self.tag_corners(img, row, rng)
+        if c is None:
+            raise ProcamError("image", "no AprilTag found for the ROI input")
+        return roi_crop(img, c, row["tag_size_m"], self.roi_side_m, self.roi_size)
+
+
+class FrameDataset(Dataset):
+    """The dataset's PNG frames of one split (``train``, ``test`` or ``all``)."""
+
+    def __init__(self, root, split: str = "train", transform: InputTransform | None = None,
+                 label_scale: float = 1.0, augment_seed: int | None = None):
         self.root = Path(root)
         self.manifest = load_manifest(self.root)
         if split not in ("train", "test", "all"):
-            from gen.errors import ProcamError
-
             raise ProcamError("split", "must be train, test or all", split)
         self.rows = read_labels(self.root, split)
         self.transform = transform
+        self.label_scale = label_scale
+        self.augment_seed = augment_seed
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -39,5 +88,91 @@ class FrameDataset(Dataset):
     def __getitem__(self, i):
         row = self.rows[i]
         img = read_image_rgb(self.root / row["frame"])
-        x = self.transform(img, row) if self.transform else to_tensor(img)
-        return x, torch.tensor(row["label"], dtype=torch.float32)
+        rng = None if self.augment_seed is None else np.random.default_rng([self.augment_seed, self.epoch, i])
+        x = self.transform(img, row, rng) if self.transform else img
+        if rng is not None:
+            x = augment(x, rng)
+        return to_tensor(x), torch.tensor(row["label"], dtype=torch.float32) * self.label_scale
+
+
+class OnTheFlyDataset(Dataset):
+    """Unlimited frames: each item draws a new offset for a stored scene and composites it.
+
+    Item ``i`` of epoch ``e`` is drawn from ``default_rng([seed, e, i])``, so an epoch is
+    reproducible (also across workers and after ``--resume``). Half of the offsets are
+    uniform over the dataset's range, half over a fifth of it (the loop's endgame). The
+    scene's own camera pipeline is applied, then photometric augmentation.
+    """
+
+    def __init__(self, root, split: str, frames_per_epoch: int, seed: int, transform: InputTransform,
+                 label_scale: float = 1.0, do_augment: bool = True):
+        self.root = Path(root)
+        man = load_manifest(self.root)
+        rows = read_labels(self.root, split)
+        self.scene_ids = sorted({r["scene_id"] for r in rows})
+        if not self.scene_ids:
+            raise ProcamError("--data", f"has no {split} scenes", str(root))
+        if man["renderer"] != "transport":
+            missing = [s for s in self.scene_ids if not (self.root / "scenes" / s / "bases.exr").is_file()]
+            if missing:
+                raise ProcamError("--source", "onthefly needs transport bases (scenes/<id>/bases.exr)",
+                                  str(root), hint="generate with --renderer transport or use --source disk")
+        self.pipelines = {r["scene_id"]: r["camera_pipeline"] for r in rows}
+        seq = man["config"]["sequence"]
+        self.dof, self.range_m, self.rot_rad = seq["dof"], seq["offset_range_m"], seq["rot_range_rad"]
+        self.n, self.seed, self.transform = frames_per_epoch, seed, transform
+        self.label_scale, self.do_augment = label_scale, do_augment
+        self.epoch = 0
+        self._cache: dict = {}
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.n
+
+    def _compositor(self, sid):
+        from gen.transport import load_compositor
+
+        if sid not in self._cache:
+            if len(self._cache) >= 64:
+                self._cache.pop(next(iter(self._cache)))
+            self._cache[sid] = load_compositor(self.root / "scenes" / sid)
+        return self._cache[sid]
+
+    def draw(self, i):
+        """(sRGB frame, labels row) of item ``i`` in the current epoch."""
+        from gen.camera_pipeline import CameraPipeline
+        from gen.transport import draw_frame
+
+        rng = np.random.default_rng([self.seed, self.epoch, i])
+        sid = self.scene_ids[int(rng.integers(len(self.scene_ids)))]
+        shrink = 1.0 if rng.random() < 0.5 else 0.2
+        pipe = CameraPipeline(**{k: tuple(v) if isinstance(v, list) else v for k, v in self.pipelines[sid].items()})
+        img, row = draw_frame(self._compositor(sid), rng, self.range_m * shrink, self.dof,
+                              self.rot_rad * shrink, pipeline=pipe)
+        return img, row, rng
+
+    def __getitem__(self, i):
+        img, row, rng = self.draw(i)
+        x = self.transform(img, row, rng)
+        if self.do_augment:
+            x = augment(x, rng)
+        return to_tensor(x), torch.tensor(row["label"], dtype=torch.float32) * self.label_scale
+
+
+def manifest_hash(root) -> str:
+    import hashlib
+
+    return hashlib.sha256((Path(root) / "manifest.json").read_bytes()).hexdigest()[:16]
+
+
+def dataset_dof(root) -> tuple[str, list[str]]:
+    man = load_manifest(root)
+    dof = man["config"]["sequence"]["dof"]
+    from gen.geometry import DOF_AXES
+
+    return dof, list(DOF_AXES[dof])
+
+
+

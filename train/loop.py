@@ -1,0 +1,219 @@
+"""The training loop: AdamW + cosine, validation per epoch, checkpoints, exact resume."""
+from __future__ import annotations
+
+import csv
+import io
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+from torch.utils.data import DataLoader
+
+from gen.errors import ProcamError
+from gen.serde import to_dict
+
+from .config import TrainConfig, resolve_device
+from .data import FrameDataset, InputTransform, OnTheFlyDataset, dataset_dof, manifest_hash
+from .model import OffsetRegressor, load_backbone_weights, load_checkpoint, save_checkpoint
+
+METRICS = "metrics.csv"
+
+
+def input_transform(meta: dict, train: bool) -> InputTransform:
+    """The input pipeline a checkpoint's meta describes (training adds corner jitter)."""
+    return InputTransform(meta["input"], meta["full_size"], meta["roi_size"], meta["roi_side_m"],
+                          corners="label" if train else "detect", jitter_px=0.5 if train else 0.0)
+
+
+def make_meta(cfg: TrainConfig) -> dict:
+    dof, axes = dataset_dof(cfg.data)
+    from gen.versions import versions
+
+    return {"backbone": cfg.backbone, "dof": dof, "axes": axes, "label_scale": cfg.label_scale,
+            "label_units": "m * label_scale (x, y, z); rad * label_scale (rx, ry, rz); correction, camera frame",
+            "input": cfg.input, "full_size": cfg.full_size, "roi_size": cfg.roi_size, "roi_side_m": cfg.roi_side_m,
+            "normalization": "ImageNet mean/std inside the model; input RGB in [0, 1]",
+            "manifest_hash": manifest_hash(cfg.data), "config": to_dict(cfg), "versions": versions()}
+
+
+def _loader(ds, cfg: TrainConfig, shuffle: bool, epoch: int, sampler=None):
+    g = torch.Generator()
+    g.manual_seed(cfg.seed * 1000003 + epoch)
+    return DataLoader(ds, batch_size=cfg.batch_size, shuffle=shuffle and sampler is None, sampler=sampler,
+                      num_workers=cfg.workers, generator=g, drop_last=shuffle, persistent_workers=False,
+                      pin_memory=torch.cuda.is_available())
+
+
+@torch.no_grad()
+def evaluate(model, loader, device, label_scale: float, axes) -> dict:
+    """Per-axis mean absolute error and L2 error of predictions, in mm (or mrad)."""
+    model.eval()
+    errs = []
+    for x, y in loader:
+        p = model(x.to(device, non_blocking=True)).float().cpu()
+        errs.append((p - y) / label_scale)
+    e = torch.cat(errs).numpy() * 1e3  # m -> mm
+    out = {f"val_mae_{a}_mm": float(np.abs(e[:, k]).mean()) for k, a in enumerate(axes)}
+    t = e[:, : min(3, e.shape[1])]
+    l2 = np.linalg.norm(t, axis=1)
+    out.update(val_l2_mean_mm=float(l2.mean()), val_l2_median_mm=float(np.median(l2)), val_frames=int(len(e)))
+    return out
+
+
+def _write_metrics(path: Path, rows: list[dict]) -> None:
+    from gen.io import write_text
+
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=keys)
+    w.writeheader()
+    w.writerows(rows)
+    write_text(path, buf.getvalue())
+
+
+def _read_metrics(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    return [{k: (float(v) if k != "epoch" else int(v)) for k, v in r.items()} for r in csv.DictReader(path.open())]
+
+
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: int = 0, world: int = 1) -> dict:
+    """Train per ``cfg``; returns the last epoch's metrics. Writes only on rank 0."""
+    from tqdm import tqdm
+
+    device = resolve_device(cfg.device)
+    out = Path(cfg.out)
+    meta = make_meta(cfg)
+    start_epoch, step, best = 0, 0, math.inf
+    ck = None
+    if resume:
+        ck = load_checkpoint(out / "last.pt", "--resume")
+        old = ck["meta"]
+        if old["dof"] != meta["dof"]:
+            raise ProcamError("--data", f"dof {meta['dof']!r} does not match the run's model ({old['dof']!r})", cfg.data)
+        if old["manifest_hash"] != meta["manifest_hash"]:
+            raise ProcamError("--data", "is not the dataset this run was trained on", cfg.data,
+                              hint="resume with the same --data, or start a new --out")
+        start_epoch, step, best = ck["epoch"] + 1, ck["step"], ck["best"]
+    elif (out / "last.pt").exists():
+        raise ProcamError("--out", "already holds a run", str(out), hint="pass --resume to continue it, or choose a new folder")
+
+    torch.manual_seed(cfg.seed)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    model = OffsetRegressor(cfg.backbone, len(meta["axes"]))
+    if ck is None:
+        load_backbone_weights(model, cfg.backbone, cfg.weights)
+    else:
+        model.load_state_dict(ck["model"])
+    model.to(device)
+    cuda = device.type == "cuda"
+    if cuda:
+        model = model.to(memory_format=torch.channels_last)
+    net = model
+    if world > 1:
+        net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if cuda else None)
+
+    tf_train, tf_val = input_transform(meta, True), input_transform(meta, False)
+    if cfg.source == "onthefly":
+        train_ds = OnTheFlyDataset(cfg.data, "train", cfg.frames_per_epoch, cfg.seed, tf_train, cfg.label_scale, cfg.augment)
+    else:
+        train_ds = FrameDataset(cfg.data, "train", tf_train, cfg.label_scale, cfg.seed if cfg.augment else None)
+    if len(train_ds) == 0:
+        raise ProcamError("--data", "has no training frames", cfg.data)
+    val_ds = FrameDataset(cfg.data, "test", tf_val, cfg.label_scale)
+    if len(val_ds) == 0:
+        val_ds = None
+
+    steps_per_epoch = max(1, len(train_ds) // (cfg.batch_size * world))
+    total = cfg.epochs * steps_per_epoch
+    if cfg.max_steps:
+        total = min(total, cfg.max_steps)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    warm = max(1, total // 100)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / warm) * 0.5 * (1 + math.cos(math.pi * min(s, total) / total)))
+    if ck is not None:
+        opt.load_state_dict(ck["optimizer"])
+        sched.load_state_dict(ck["scheduler"])
+    scaler = torch.amp.GradScaler("cuda", enabled=cuda)
+    loss_fn = nn.SmoothL1Loss(beta=1.0)
+
+    writer = None
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        import tomli_w
+
+        from gen.io import write_text
+
+        write_text(out / "config.toml", tomli_w.dumps({k: v for k, v in to_dict(cfg).items()}))
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            writer = SummaryWriter(str(out / "tb"), purge_step=step or None)
+        except ImportError:
+            writer = None
+    metrics = _read_metrics(out / METRICS)[:start_epoch] if rank == 0 else []
+    last = {}
+    for epoch in range(start_epoch, cfg.epochs):
+        if cfg.max_steps and step >= total:
+            break
+        train_ds.set_epoch(epoch)
+        sampler = None
+        if world > 1:
+            sampler = torch.utils.data.distributed.DistributedSampler(train_ds, num_replicas=world, rank=rank,
+                                                                      shuffle=True, seed=cfg.seed, drop_last=True)
+            sampler.set_epoch(epoch)
+        net.train()
+        t0, seen, run = time.perf_counter(), 0, None
+        bar = tqdm(_loader(train_ds, cfg, True, epoch, sampler), total=steps_per_epoch, desc=f"epoch {epoch}",
+                   disable=not progress or rank != 0, unit="batch")
+        for x, y in bar:
+            x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
+            if cuda:
+                x = x.contiguous(memory_format=torch.channels_last)
+            with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=cuda):
+                loss = loss_fn(net(x).float(), y)
+            opt.zero_grad(set_to_none=True)
+            scaler.scale(loss).backward()
+            scaler.step(opt)
+            scaler.update()
+            sched.step()
+            step += 1
+            seen += len(x)
+            lv = loss.item()
+            run = lv if run is None else 0.9 * run + 0.1 * lv
+            bar.set_postfix(loss=f"{run:.4f}", lr=f"{sched.get_last_lr()[0]:.2e}")
+            if writer:
+                writer.add_scalar("train/loss", lv, step)
+            if cfg.max_steps and step >= total:
+                break
+        bar.close()
+        last = {"epoch": epoch, "step": step, "train_loss": run if run is not None else float("nan"),
+                "lr": sched.get_last_lr()[0], "train_img_per_s": seen * world / (time.perf_counter() - t0)}
+        if rank == 0:
+            if val_ds is not None:
+                last.update(evaluate(model, _loader(val_ds, cfg, False, 0), device, cfg.label_scale, meta["axes"]))
+            score = last.get("val_l2_mean_mm", last["train_loss"])
+            metrics.append(last)
+            _write_metrics(out / METRICS, metrics)
+            if writer:
+                for k, v in last.items():
+                    if k not in ("epoch", "step"):
+                        writer.add_scalar(f"epoch/{k}", v, step)
+                writer.flush()
+            if score < best:
+                best = score
+                save_checkpoint(out / "best.pt", model, opt, sched, epoch, step, meta, best)
+            save_checkpoint(out / "last.pt", model, opt, sched, epoch, step, meta, best)
+        if world > 1:
+            torch.distributed.barrier()
+    if writer:
+        writer.close()
+    return last
+
+
+

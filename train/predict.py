@@ -1,0 +1,63 @@
+"""Prediction for a real rig: one image -> the correction, in metres and radians."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from gen.errors import ProcamError
+
+from .config import resolve_device
+from .data import to_tensor
+from .model import load_checkpoint, model_from_checkpoint
+
+
+class Predictor:
+    """A loaded checkpoint with its own input pipeline. ``__call__(img, tag_size_m) -> (n,)``.
+
+    Returns the correction (m, rad): ``believed ⊕ correction = true`` (DESIGN.md).
+    """
+
+    def __init__(self, path, device: str = "cpu"):
+        from .loop import input_transform
+
+        ck = load_checkpoint(path)
+        self.meta = ck["meta"]
+        self.device = resolve_device(device)
+        self.model = model_from_checkpoint(ck).to(self.device)
+        self.transform = input_transform(self.meta, train=False)
+        self.axes = self.meta["axes"]
+
+    @property
+    def dof(self) -> str:
+        return self.meta["dof"]
+
+    @torch.no_grad()
+    def __call__(self, img_rgb: np.ndarray, tag_size_m: float, tag_id: int | None = None,
+                 tag_corners_px: np.ndarray | None = None) -> np.ndarray:
+        row = {"tag_size_m": tag_size_m}
+        if tag_id is not None:
+            row["tag_id"] = tag_id
+        if tag_corners_px is not None:
+            row["tag_corners_px"] = np.asarray(tag_corners_px).tolist()
+        x = to_tensor(self.transform(img_rgb, row))[None].to(self.device)
+        return self.model(x)[0].float().cpu().numpy().astype(np.float64) / self.meta["label_scale"]
+
+
+def predict_image(model_path, image_path, tag_size_m=None, device="auto") -> dict:
+    from gen.io import read_image_rgb
+
+    pred = Predictor(model_path, device)
+    try:
+        img = read_image_rgb(image_path)
+    except ValueError:
+        raise ProcamError("--image", "unreadable image", str(image_path)) from None
+    if tag_size_m is None:
+        tag_size_m = pred.meta.get("tag_size_m", 0.10)
+    c = pred(img, tag_size_m)
+    return {"correction": dict(zip(pred.axes, map(float, c))), "dof": pred.dof,
+            "units": "m for x, y, z; rad for rx, ry, rz; camera frame",
+            "convention": "believed ⊕ correction = true: move the believed projector centre by (x, y, z)",
+            "model": str(model_path), "image": str(image_path)}
+
+
+
