@@ -84,6 +84,12 @@ class FrameRenderer:
         return pat.projector_emission(self.spec.projector,
                                       pat.highlight_pattern(self.spec, T_proj_from_cam_believed, T_cam_from_tag))
 
+    def frame_emission(self, emission: np.ndarray) -> np.ndarray:
+        """Linear frame for any projector emission (H_p, W_p, 3)."""
+        if self.renderer == "cycles":
+            return render_linear(self.spec, emission, self.settings)["Combined"][..., :3]
+        return self.compositor.composite(emission)
+
     def frame(self, T_proj_from_cam_believed, T_cam_from_tag=None) -> np.ndarray:
         """Linear (H, W, 3) float32 frame of the highlight placed with the believed extrinsic."""
         if self.renderer == "cycles":

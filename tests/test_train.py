@@ -1,0 +1,153 @@
+"""Training smoke tests on a tiny generated dataset (CPU)."""
+import dataclasses
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from gen.errors import ProcamError
+from train.config import TrainConfig
+from train.loop import train
+from train.model import load_checkpoint, model_from_checkpoint
+
+from conftest import DEFAULT_CONFIG, ROOT, run_cli
+
+
+@pytest.fixture(scope="module")
+def tiny_ds(tmp_path_factory):
+    """6 sequences x 5 frames at 160x160 (4 train scenes, 2 test), transport renderer."""
+    out = tmp_path_factory.mktemp("tinyds") / "ds"
+    r = run_cli("gen", "--config", DEFAULT_CONFIG, "--out", out, "--sequences", "6", "--seed", "3",
+                "--width", "160", "--height", "160", "--samples", "8")
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def small_cfg(data, out, **kw):
+    base = dict(data=str(data), out=str(out), backbone="resnet18", weights="none", input="roi", roi_size=64,
+                source="disk", augment=False, epochs=1, batch_size=8, lr=2e-3, workers=0, threads=2, seed=0)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_training_loss_falls(tiny_ds, tmp_path):
+    """ResNet-18 from scratch, ROI 64 px, 150 steps (30 epochs x 5 batches of 4) on the 20
+    training frames, disk source, no augmentation. The L2 error on those frames, in eval
+    mode, falls by at least 3x (seed 0: measured 12.1 mm -> 2.6 mm)."""
+    from torch.utils.data import DataLoader
+
+    from train.data import FrameDataset
+    from train.loop import evaluate, input_transform, make_meta
+    from train.model import OffsetRegressor
+
+    cfg = small_cfg(tiny_ds, tmp_path / "run", epochs=30, batch_size=4, lr=1e-3)
+    ds = FrameDataset(tiny_ds, "train", input_transform(make_meta(cfg), train=False), cfg.label_scale)
+    dl = DataLoader(ds, batch_size=20)
+    torch.manual_seed(cfg.seed)
+    before = evaluate(OffsetRegressor("resnet18", 2), dl, "cpu", cfg.label_scale, ["x", "y"])["val_l2_mean_mm"]
+    train(cfg, progress=False)
+    after_model = model_from_checkpoint(load_checkpoint(tmp_path / "run" / "last.pt"))
+    after = evaluate(after_model, dl, "cpu", cfg.label_scale, ["x", "y"])["val_l2_mean_mm"]
+    assert after < before / 3.0, (before, after)
+    assert len((tmp_path / "run" / "metrics.csv").read_text().splitlines()) == 31
+
+
+def test_checkpoint_round_trip_and_exact_resume(tiny_ds, tmp_path):
+    """A run SIGKILLed after its first epochs and resumed ends with the same weights and
+    optimizer state as an uninterrupted run (on-the-fly data: epoch e, item i is drawn
+    from (seed, e, i), so nothing depends on when the process started)."""
+    import signal
+    import time
+
+    args = ["--data", tiny_ds, "--backbone", "resnet18", "--weights", "none", "--input", "roi", "--roi-size", "64",
+            "--source", "onthefly", "--frames-per-epoch", "64", "--epochs", "3", "--batch-size", "8", "--workers", "0",
+            "--threads", "2"]
+    r = run_cli("train", *args, "--out", tmp_path / "a")
+    assert r.returncode == 0, r.stderr
+    p = subprocess.Popen([sys.executable, "-m", "gen.cli", "train", *map(str, args), "--out", str(tmp_path / "b")],
+                         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    metrics = tmp_path / "b" / "metrics.csv"
+    deadline = time.time() + 300
+    while not (metrics.exists() and len(metrics.read_text().splitlines()) >= 2 and (tmp_path / "b" / "last.pt").exists()):
+        assert p.poll() is None and time.time() < deadline, "training ended before it could be killed"
+        time.sleep(0.02)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    ck_b = load_checkpoint(tmp_path / "b" / "last.pt")
+    assert ck_b["epoch"] < 2  # stopped before the end
+    r = run_cli("train", *args, "--out", tmp_path / "b", "--resume")
+    assert r.returncode == 0, r.stderr
+    ck_a, ck_c = load_checkpoint(tmp_path / "a" / "last.pt"), load_checkpoint(tmp_path / "b" / "last.pt")
+    assert ck_c["epoch"] == ck_a["epoch"] == 2 and ck_c["step"] == ck_a["step"] == 24
+    for k, v in ck_a["model"].items():
+        assert torch.allclose(v.float(), ck_c["model"][k].float(), atol=1e-5), k
+    sa, sc = ck_a["optimizer"]["state"], ck_c["optimizer"]["state"]
+    assert sa.keys() == sc.keys()
+    assert all(torch.allclose(sa[i]["exp_avg"], sc[i]["exp_avg"], atol=1e-6) for i in sa)
+    # the metrics file has one row per epoch, resumed rows included
+    assert len((tmp_path / "b" / "metrics.csv").read_text().splitlines()) == 4
+    # saving and loading gives identical predictions
+    m1, m2 = model_from_checkpoint(ck_a), model_from_checkpoint(load_checkpoint(tmp_path / "a" / "last.pt"))
+    x = torch.rand(2, 3, 64, 64)
+    assert torch.equal(m1(x), m2(x))
+    assert ck_a["meta"]["dof"] == "xy" and ck_a["meta"]["label_scale"] == 1000.0 and ck_a["meta"]["input"] == "roi"
+
+
+def test_predict_cli_prints_the_correction(tiny_ds, tmp_path):
+    train(small_cfg(tiny_ds, tmp_path / "run", max_steps=2), progress=False)
+    from gen.dataset import read_labels
+    from gen.detect import detect_tags
+    from gen.io import read_image_rgb
+
+    # a frame where the detector finds the tag at this tiny size (tag ~20 px)
+    rows = [r for r in read_labels(tiny_ds) if detect_tags(read_image_rgb(tiny_ds / r["frame"]), refine="none")]
+    assert rows
+    row = rows[0]
+    r = run_cli("predict", "--model", tmp_path / "run" / "best.pt", "--image", tiny_ds / row["frame"],
+                "--tag-size", row["tag_size_m"], "--device", "cpu")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert set(out["correction"]) == {"x", "y"} and "m" in out["units"]
+
+
+def test_train_bad_input(tiny_ds, tmp_path):
+    def fails(*args):
+        r = run_cli("train", *args, "--backbone", "resnet18", "--weights", "none", "--input", "roi", "--max-steps", "1",
+                    "--workers", "0")
+        assert r.returncode == 2, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+        return r.stderr
+
+    assert "--data" in fails("--data", tmp_path / "nothing", "--out", tmp_path / "r1")
+    corrupt = tmp_path / "corrupt"
+    corrupt.mkdir()
+    (corrupt / "manifest.json").write_text("{not json")
+    assert "--data" in fails("--data", corrupt, "--out", tmp_path / "r2")
+    if not torch.cuda.is_available():
+        assert "--device" in fails("--data", tiny_ds, "--out", tmp_path / "r3", "--device", "cuda")
+    # corrupt checkpoint
+    (tmp_path / "bad.pt").write_bytes(b"garbage")
+    r = run_cli("predict", "--model", tmp_path / "bad.pt", "--image", tiny_ds / "frames" / "000000_00.png")
+    assert r.returncode == 2 and "--model" in r.stderr and "corrupt" in r.stderr
+    r = run_cli("train", "--data", tiny_ds, "--out", tmp_path / "r4", "--resume", "--workers", "0")
+    assert r.returncode == 2 and "--resume" in r.stderr
+    # ImageNet weights without a network: a one-line hint
+    r = run_cli("train", "--data", tiny_ds, "--out", tmp_path / "r5", "--backbone", "resnet18", "--max-steps", "1", "--workers", "0")
+    if r.returncode == 2:
+        assert "--weights none" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_model_dof_must_match_the_data(tiny_ds, tmp_path):
+    train(small_cfg(tiny_ds, tmp_path / "run", max_steps=1), progress=False)
+    # a dataset with another dof, same run folder -> refused on resume
+    other = tmp_path / "xyz.toml"
+    other.write_text(DEFAULT_CONFIG.read_text().replace('dof = "xy"', 'dof = "xyz"'))
+    ds2 = tmp_path / "ds_xyz"
+    r = run_cli("gen", "--config", other, "--out", ds2, "--sequences", "2", "--width", "96", "--height", "96", "--samples", "2")
+    assert r.returncode == 0, r.stderr
+    with pytest.raises(ProcamError) as e:
+        train(small_cfg(ds2, tmp_path / "run", max_steps=2), resume=True, progress=False)
+    assert e.value.field == "--data" and "dof" in str(e.value)
