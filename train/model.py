@@ -49,8 +49,12 @@ def load_backbone_weights(model: OffsetRegressor, backbone: str, weights: str) -
         return
     if weights == "imagenet":
         enum = getattr(torchvision.models, _WEIGHTS[backbone]).IMAGENET1K_V1
+        import contextlib
+        import io
+
         try:
-            state = enum.get_state_dict(progress=False)
+            with contextlib.redirect_stdout(io.StringIO()):  # torch prints "Downloading: ..." first
+                state = enum.get_state_dict(progress=False)
         except Exception as e:  # no network and no cached copy
             raise ProcamError("--weights", f"ImageNet weights for {backbone} are not available offline ({type(e).__name__})",
                               "imagenet", hint="pass --weights none or --weights PATH to a local state dict") from None
