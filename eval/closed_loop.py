@@ -71,6 +71,10 @@ class Context:
     image: np.ndarray
     T_true: np.ndarray
     T_believed: np.ndarray
+    ambient: np.ndarray | None = None
+    """The trial's frame with the projector showing black (sRGB uint8)."""
+    tag_corners_px: np.ndarray | None = None
+    """The tag's corners detected in ``ambient`` (4, 2) px."""
     renderer: object = None
     pipeline: object = None
     rng: object = None
@@ -123,20 +127,22 @@ def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool =
     noise_seed = int(rng.integers(0, 2**63 - 1))
     fr = FrameRenderer(spec, cfg.render, ecfg.renderer)
     T_true = spec.projector.T
+    black = projector_emission(spec.projector, np.zeros((spec.projector.height, spec.projector.width, 3), np.float32))
+    amb = apply(fr.frame_emission(black), pipe, np.random.default_rng(noise_seed))
+    # the tag is found once per trial, in the ambient frame (the highlight can hide its code)
+    dets = [d for d in detect_tags(amb, spec.tag.family) if d.tag_id == spec.tag.tag_id]
+    tag_px = dets[0].corners_px if dets else None
     if ecfg.tag_pose == "truth":
         T_cam_from_tag = spec.T_cam_from_tag
     else:
-        black = projector_emission(spec.projector, np.zeros((spec.projector.height, spec.projector.width, 3), np.float32))
-        amb = apply(fr.frame_emission(black), pipe, np.random.default_rng(noise_seed))
-        dets = [d for d in detect_tags(amb, spec.tag.family) if d.tag_id == spec.tag.tag_id]
-        T_cam_from_tag = tag_pose_from_corners(dets[0].corners_px, spec.camera.K, spec.tag.size_m) if dets else None
+        T_cam_from_tag = tag_pose_from_corners(tag_px, spec.camera.K, spec.tag.size_m) if dets else None
     results = []
     for name, policy in policies.items():
         res = TrialResult(i, name, factors=dict(factors, dof=seq.dof))
         frame_rng = np.random.default_rng(noise_seed + 1)
         T_b = geo.apply_offset(T_true, o0)
         t0 = time.perf_counter()
-        if T_cam_from_tag is None:
+        if T_cam_from_tag is None or tag_px is None:
             res.lost = True
             e, r = _err(T_b, T_true)
             res.errors_m, res.rot_errors_rad = [e], [r]
@@ -162,7 +168,7 @@ def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool =
             res.images += 1
             if keep_frames:
                 res.frames.append(img)
-            pred = policy(Context(spec, img, T_true, T_b, fr, pipe, frame_rng))
+            pred = policy(Context(spec, img, T_true, T_b, amb, tag_px, fr, pipe, frame_rng))
             if pred is None:
                 res.lost = True
                 break

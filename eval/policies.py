@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from gen import geometry as geo
-from gen.detect import detect_tags, highlight_corners, tag_pose_from_corners
+from gen.detect import highlight_corners, tag_pose_from_corners
 
 
 class OraclePolicy:
@@ -26,7 +26,8 @@ class GeometricPolicy:
     """No learning: the highlight's offset from the tag, measured on the table.
 
     Detects the tag (cv2.aruco) and the highlight's corners (by colour), maps both into
-    the tag plane with the homography the tag gives, and converts the metric offset Δ of
+    the tag plane with the homography the tag gives (the highlight is segmented against the
+    trial's ambient frame, projector black, which a rig captures once), and converts the metric offset Δ of
     the highlight's centre into a projector-position correction c. With the believed
     projector ray r towards the tag and the plane normal n (camera frame), moving the
     projector centre by c moves the landing point by ``Δ = (I - r nᵀ / nᵀr) c``; c is the
@@ -43,11 +44,8 @@ class GeometricPolicy:
         import cv2
 
         spec = ctx.spec
-        dets = [d for d in detect_tags(ctx.image, spec.tag.family) if d.tag_id == spec.tag.tag_id]
-        if not dets:
-            return None
-        tag_px = dets[0].corners_px
-        hl = highlight_corners(ctx.image, tag_px, spec.highlight.color)
+        tag_px = ctx.tag_corners_px
+        hl = highlight_corners(ctx.image, tag_px, spec.highlight.color, ambient_rgb_u8=ctx.ambient)
         if hl is None:
             return None
         obj = geo.square_corners(spec.tag.size_m)[:, :2]
@@ -80,7 +78,7 @@ class ModelPolicy:
     def __call__(self, ctx) -> np.ndarray | None:
         spec = ctx.spec
         try:
-            return self.predictor(ctx.image, spec.tag.size_m, tag_id=spec.tag.tag_id)
+            return self.predictor(ctx.image, spec.tag.size_m, tag_id=spec.tag.tag_id, tag_corners_px=ctx.tag_corners_px)
         except Exception as e:  # no tag found for the ROI
             from gen.errors import ProcamError
 

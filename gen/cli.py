@@ -124,6 +124,33 @@ def cmd_predict(args) -> int:
     return 0
 
 
+def cmd_eval(args) -> int:
+    import dataclasses
+
+    from .config import load_config, override
+    from .errors import ProcamError
+    from .serde import from_dict, to_dict
+    from .versions import versions
+    from eval.closed_loop import EvalConfig, evaluate
+    from eval.report import write_report
+
+    cfg = override(load_config(args.config), width=args.width, height=args.height, samples=args.samples)
+    d = {"trials": args.trials, "step": args.step, "eps_m": args.eps, "max_iters": args.max_iters,
+         "seed": args.seed, "renderer": args.renderer, "policies": args.policy, "success_m": args.success,
+         "tag_pose": args.tag_pose}
+    ecfg = from_dict(EvalConfig, {k: v for k, v in d.items() if v is not None})
+    if "model" in ecfg.policies and not args.model:
+        raise ProcamError("--model", "is required for --policy model", hint="pass --model RUN/best.pt or drop the model policy")
+    results, summary = evaluate(cfg, ecfg, args.model, device=args.device)
+    meta = {"config": to_dict(cfg), "eval": to_dict(ecfg), "model": args.model, "versions": versions()}
+    path = write_report(results, summary, args.out, meta)
+    for row in summary:
+        print(f"{row['policy']:>16}: median {row['median_final_error_m'] * 1e3:.3f} mm, p95 {row['p95_final_error_m'] * 1e3:.3f} mm, "
+              f"success {row['success_rate']:.0%}, median iterations {row['median_iterations']}")
+    print(path)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="procam", description="Physically based camera-projector calibration data, training and closed-loop evaluation.")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
@@ -173,6 +200,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tag-size", type=float, help="tag side (m), needed for roi models (default: training median)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.set_defaults(func=cmd_predict)
+
+    p = sub.add_parser("eval", help="closed-loop correction through re-rendering, against baselines")
+    p.add_argument("--model", help="checkpoint for --policy model (RUN/best.pt)")
+    p.add_argument("--config", required=True, help="scene/randomization config (the test scenes are new draws)")
+    p.add_argument("--trials", type=int, help="number of trials (default 30)")
+    p.add_argument("--out", required=True, help="report folder")
+    p.add_argument("--policy", nargs="+", help="model geometric oracle structured-light (default: model geometric oracle)")
+    p.add_argument("--renderer", choices=["transport", "cycles"])
+    p.add_argument("--step", type=float, help="ALPHA in (0, 1] (default 0.5)")
+    p.add_argument("--eps", type=float, help="stop when the predicted correction is below this (m, default 2e-4)")
+    p.add_argument("--max-iters", type=int, help="at most K updates (default 20)")
+    p.add_argument("--success", type=float, help="success threshold on the final error (m, default 1e-3)")
+    p.add_argument("--tag-pose", choices=["detector", "truth"], help="tag pose for the pattern (default detector)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--device", default="cpu", choices=["auto", "cpu", "cuda"])
+    _add_size_overrides(p)
+    p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("preview", help="contact sheet of a dataset's frames with their offsets")
     p.add_argument("dataset", help="dataset folder")

@@ -82,30 +82,37 @@ def _order_like(quad: np.ndarray, reference: np.ndarray) -> np.ndarray:
     return np.roll(quad, -best, axis=0)
 
 
-def redness(image_rgb_u8: np.ndarray, color=(1.0, 0.0, 0.0)) -> np.ndarray:
+def redness(image_rgb_u8: np.ndarray, color=(1.0, 0.0, 0.0), ambient_rgb_u8: np.ndarray | None = None) -> np.ndarray:
     """Albedo-invariant highlight strength (H, W) float32 from an sRGB uint8 image.
 
     In linear light, a neutral surface of albedo a under ambient A and highlight P in
     channel c gives I_c = a (A + P), I_other = a A; so I_c / I_other - 1 = P / A is the
-    same on ink and paper, and linear in the highlight's pixel coverage.
+    same on ink and paper, and linear in the highlight's pixel coverage. With a reference
+    frame of the projector showing black (``ambient_rgb_u8``), I_c / I_ambient,c - 1 is
+    used instead: it also cancels coloured surfaces (a table that is itself reddish).
     """
     lin = srgb_to_linear(image_rgb_u8)
     c = int(np.argmax(color))
+    if ambient_rgb_u8 is not None:
+        amb = srgb_to_linear(ambient_rgb_u8)[..., c]
+        return lin[..., c] / np.maximum(amb, 2e-3) - 1.0
     others = [i for i in range(3) if i != c and color[i] < 0.5 * color[c]]
     denom = np.max(lin[..., others], axis=-1) if others else lin.mean(axis=-1)
     return lin[..., c] / np.maximum(denom, 2e-3) - 1.0
 
 
 def highlight_corners(image_rgb_u8: np.ndarray, reference_corners: np.ndarray,
-                      color=(1.0, 0.0, 0.0), upsample: int = 8) -> np.ndarray | None:
+                      color=(1.0, 0.0, 0.0), upsample: int = 8,
+                      ambient_rgb_u8: np.ndarray | None = None) -> np.ndarray | None:
     """Corners (4, 2) of the projected highlight quadrilateral, ordered like ``reference_corners``.
 
     The highlight strength (:func:`redness`) is thresholded at half of its robust
     maximum on an ``upsample``-times bilinear grid around the region; each side is a
     least-squares line through the contour points away from the corners, and the corners
     are the sides' intersections. Returns None when no quadrilateral is found.
+    ``ambient_rgb_u8``: optional frame with the projector black (see :func:`redness`).
     """
-    s = redness(image_rgb_u8, color)
+    s = redness(image_rgb_u8, color, ambient_rgb_u8)
     s = cv2.medianBlur(s.astype(np.float32), 3)
     hi = np.percentile(s, 99.5)
     if hi <= 0.2:

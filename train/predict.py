@@ -25,6 +25,8 @@ class Predictor:
         self.device = resolve_device(device)
         self.model = model_from_checkpoint(ck).to(self.device)
         self.transform = input_transform(self.meta, train=False)
+        self.transform_given = input_transform(self.meta, train=True)
+        self.transform_given.jitter_px = 0.0  # corners handed in (e.g. from an ambient frame)
         self.axes = self.meta["axes"]
 
     @property
@@ -39,7 +41,8 @@ class Predictor:
             row["tag_id"] = tag_id
         if tag_corners_px is not None:
             row["tag_corners_px"] = np.asarray(tag_corners_px).tolist()
-        x = to_tensor(self.transform(img_rgb, row))[None].to(self.device)
+        tf = self.transform if tag_corners_px is None else self.transform_given
+        x = to_tensor(tf(img_rgb, row))[None].to(self.device)
         return self.model(x)[0].float().cpu().numpy().astype(np.float64) / self.meta["label_scale"]
 
 

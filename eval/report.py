@@ -1,0 +1,151 @@
+"""Closed-loop outputs: summary.json, trials.csv, plots, a GIF and a self-contained report.html."""
+from __future__ import annotations
+
+import base64
+import csv
+import html
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+
+from gen.io import atomic_path, write_json, write_text
+
+from .closed_loop import PAPER_ROW, breakdown
+
+
+def _plots(results, out: Path) -> dict[str, Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pols = list(dict.fromkeys(r.policy for r in results))
+    fig, axes = plt.subplots(1, len(pols), figsize=(4.2 * len(pols), 3.6), squeeze=False, sharey=True)
+    for ax, p in zip(axes[0], pols):
+        rs = [r for r in results if r.policy == p]
+        L = max(len(r.errors_m) for r in rs)
+        for r in rs:
+            ax.plot(np.arange(len(r.errors_m)), np.maximum(r.errors_m, 1e-7), color="0.6", lw=0.7)
+        padded = np.array([r.errors_m + [r.errors_m[-1]] * (L - len(r.errors_m)) for r in rs])
+        ax.plot(np.arange(L), np.maximum(np.median(padded, axis=0), 1e-7), color="C3", lw=2.2, label="median")
+        ax.axhline(1e-3, color="C0", ls="--", lw=0.8, label="1 mm")
+        ax.axhline(PAPER_ROW["median_final_error_m"], color="C2", ls=":", lw=0.8, label="paper 5e-4 m")
+        ax.set_yscale("log")
+        ax.set_title(p)
+        ax.set_xlabel("iteration")
+    axes[0][0].set_ylabel("extrinsic error |Δp| (m)")
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    paths = {"error_vs_iteration": out / "error_vs_iteration.png", "final_error_hist": out / "final_error_hist.png"}
+    with atomic_path(paths["error_vs_iteration"]) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    allv = np.array([max(r.final_error_m, 1e-7) for r in results])
+    bins = np.logspace(np.log10(allv.min()) - 0.1, np.log10(allv.max()) + 0.1, 25)
+    for p in pols:
+        ax.hist([max(r.final_error_m, 1e-7) for r in results if r.policy == p], bins=bins, alpha=0.55, label=p)
+    ax.set_xscale("log")
+    ax.axvline(1e-3, color="k", ls="--", lw=0.8)
+    ax.set_xlabel("final extrinsic error (m)")
+    ax.set_ylabel("trials")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_path(paths["final_error_hist"]) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return paths
+
+
+def _gif(results, out: Path) -> Path | None:
+    from PIL import Image, ImageDraw
+
+    rs = [r for r in results if r.frames]
+    if not rs:
+        return None
+    r = next((x for x in rs if x.policy == "model"), rs[0])
+    frames = []
+    for k, img in enumerate(r.frames):
+        im = Image.fromarray(img)
+        scale = 360 / max(im.size)
+        im = im.resize((int(im.size[0] * scale), int(im.size[1] * scale)))
+        d = ImageDraw.Draw(im)
+        d.rectangle([0, 0, im.size[0], 18], fill=(0, 0, 0))
+        d.text((4, 3), f"{r.policy} trial {r.trial} iter {k}  error {r.errors_m[k] * 1e3:.2f} mm", fill=(255, 255, 255))
+        frames.append(im)
+    path = out / "trial.gif"
+    with atomic_path(path) as tmp:
+        frames[0].save(tmp, format="GIF", save_all=True, append_images=frames[1:], duration=400, loop=0)
+    return path
+
+
+def _b64(path: Path, mime: str) -> str:
+    return f"data:{mime};base64," + base64.b64encode(path.read_bytes()).decode()
+
+
+def _fmt(v, unit=""):
+    if isinstance(v, float):
+        if np.isnan(v):
+            return "–"
+        return f"{v:.3g}{unit}"
+    return html.escape(str(v))
+
+
+def write_report(results, summary: list[dict], out, meta: dict) -> Path:
+    """Write every output into ``out``; returns the report.html path."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "summary.json", summary)
+    bd = breakdown(results)
+    write_json(out / "breakdown.json", bd)
+    write_json(out / "manifest.json", meta)
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["trial", "policy", "iteration", "error_m", "rot_error_rad", "pred_norm_m", "converged", "lost"]
+               + [f"factor_{k}" for k in sorted(results[0].factors)])
+    for r in results:
+        for k, e in enumerate(r.errors_m):
+            pn = r.pred_norms_m[k] if k < len(r.pred_norms_m) else ""
+            w.writerow([r.trial, r.policy, k, e, r.rot_errors_rad[k], pn, r.converged, r.lost]
+                       + [r.factors[f] for f in sorted(results[0].factors)])
+    write_text(out / "trials.csv", buf.getvalue())
+    plots = _plots(results, out)
+    gif = _gif(results, out)
+
+    cols = [("policy", ""), ("trials", ""), ("median_images", " img"), ("median_final_error_m", " m"),
+            ("p95_final_error_m", " m"), ("max_final_error_m", " m"), ("success_rate", ""),
+            ("median_iterations", ""), ("diverged", ""), ("hit_max_iters", ""), ("lost", ""), ("median_wall_s", " s")]
+    head = "".join(f"<th>{html.escape(c)}</th>" for c, _ in cols)
+    body = "".join("<tr>" + "".join(f"<td>{_fmt(row.get(c), u)}</td>" for c, u in cols) + "</tr>" for row in summary)
+    paper = "<tr class='paper'>" + "".join(
+        f"<td>{_fmt(PAPER_ROW.get(c, '–'), u) if c in PAPER_ROW else '–'}</td>" for c, u in cols) + "</tr>"
+    bd_html = ""
+    for f, table in bd.items():
+        pols = list(dict.fromkeys(p for b in table.values() for p in b))
+        rows = "".join(f"<tr><td>{html.escape(b)}</td>" + "".join(
+            f"<td>{_fmt(v[p]['median_final_error_m'], ' m') if p in v else '–'} ({v[p]['trials'] if p in v else 0})</td>"
+            for p in pols) + "</tr>" for b, v in table.items())
+        bd_html += (f"<h3>{html.escape(f)}</h3><table><tr><th>bin</th>"
+                    + "".join(f"<th>{html.escape(p)}</th>" for p in pols) + f"</tr>{rows}</table>")
+    imgs = "".join(f"<figure><img alt='{k}' src='{_b64(p, 'image/png')}'><figcaption>{k}</figcaption></figure>"
+                   for k, p in plots.items())
+    if gif:
+        imgs += f"<figure><img alt='trial animation' src='{_b64(gif, 'image/gif')}'><figcaption>one trial</figcaption></figure>"
+    ev = meta.get("eval", {})
+    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>procam closed-loop report</title>
+<style>body{{font-family:sans-serif;margin:24px;color:#222}} table{{border-collapse:collapse;margin:8px 0 18px}}
+td,th{{border:1px solid #bbb;padding:4px 8px;font-size:13px;text-align:right}} th{{background:#eee}}
+tr.paper td{{background:#f4f8ff;font-style:italic}} figure{{display:inline-block;margin:8px}} img{{max-width:640px}}</style>
+</head><body><h1>procam closed-loop evaluation</h1>
+<p>{len({r.trial for r in results})} trials, renderer <b>{html.escape(str(ev.get('renderer')))}</b>, step α = {ev.get('step')},
+ε = {ev.get('eps_m')} m, at most {ev.get('max_iters')} iterations, tag pose from {html.escape(str(ev.get('tag_pose')))}.
+Final error: |p_believed − p_true| of the projector centre in the camera frame (the paper's L2, metres);
+success: below {ev.get('success_m')} m.</p>
+<h2>Summary</h2><table id="summary"><tr>{head}</tr>{body}{paper}</table>
+<h2>Plots</h2>{imgs}
+<h2>Robustness by domain factor (median final error, trials)</h2>{bd_html}
+</body></html>"""
+    write_text(out / "report.html", page)
+    return out / "report.html"
