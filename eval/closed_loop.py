@@ -44,7 +44,8 @@ class EvalConfig:
     success_m: float = 1e-3
     """A trial succeeds when its final error is below this (m)."""
     tag_pose: Literal["detector", "truth"] = "detector"
-    """Tag pose for the pattern: OpenCV's detector on an ambient frame (as a rig), or truth."""
+    """Tag pose (and corners) for the pattern and policies: OpenCV's detector on an ambient
+    frame (as a rig), or ground truth (isolates the policy's own error)."""
 
     def check(self):
         out = []
@@ -132,8 +133,10 @@ def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool =
     # the tag is found once per trial, in the ambient frame (the highlight can hide its code)
     dets = [d for d in detect_tags(amb, spec.tag.family) if d.tag_id == spec.tag.tag_id]
     tag_px = dets[0].corners_px if dets else None
-    if ecfg.tag_pose == "truth":
-        T_cam_from_tag = spec.T_cam_from_tag
+    if ecfg.tag_pose == "truth":  # the policy's own error: tag pose and corners from truth
+        from gen.pattern import tag_corners_px
+
+        T_cam_from_tag, tag_px = spec.T_cam_from_tag, tag_corners_px(spec)
     else:
         T_cam_from_tag = tag_pose_from_corners(tag_px, spec.camera.K, spec.tag.size_m) if dets else None
     results = []
@@ -262,12 +265,15 @@ def breakdown(results: list[TrialResult]) -> dict:
     return out
 
 
-def evaluate(cfg, ecfg: EvalConfig, model_path=None, device: str = "cpu", progress: bool = True,
-             gif_trial: int = 0) -> tuple[list[TrialResult], list[dict]]:
+def evaluate(cfg, ecfg: EvalConfig, model_path=None, device: str = "cpu",
+             progress: bool = True) -> tuple[list[TrialResult], list[dict]]:
+    """All trials for all policies; frames are kept for the first trial that was not lost (the GIF)."""
     from tqdm import tqdm
 
     policies = make_policies(ecfg.policies, cfg.sequence.dof, model_path, device)
-    results = []
+    results, have_frames = [], False
     for i in tqdm(range(ecfg.trials), desc="trials", unit="trial", disable=not progress):
-        results += run_trial(cfg, ecfg, i, policies, keep_frames=(i == gif_trial))
+        rs = run_trial(cfg, ecfg, i, policies, keep_frames=not have_frames)
+        have_frames = have_frames or any(r.frames for r in rs)
+        results += rs
     return results, summarize(results, ecfg)

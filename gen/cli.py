@@ -151,6 +151,47 @@ def cmd_eval(args) -> int:
     return 0
 
 
+def cmd_demo(args) -> int:
+    """The end-to-end job on the default config: gen -> train (CPU, ResNet-18, ROI) -> eval."""
+    import dataclasses
+    import json
+    import time
+    from pathlib import Path
+
+    from .config import load_config, override
+    from .dataset import generate
+    from .serde import from_dict, to_dict
+    from .versions import versions
+    from eval.closed_loop import EvalConfig, evaluate
+    from eval.report import write_report
+    from train.config import TrainConfig
+    from train.loop import train
+
+    out = Path(args.out)
+    cfg = override(load_config(args.config), width=args.width, height=args.height, samples=args.samples)
+    t0 = time.perf_counter()
+    print(f"[1/3] generating {args.sequences} sequences -> {out / 'dataset'}", flush=True)
+    generate(cfg, out / "dataset", seed=cfg.seed, sequences=args.sequences)
+    print(f"[2/3] training ResNet-18 (ROI, CPU) -> {out / 'run'}", flush=True)
+    run = out / "run"
+    tcfg = TrainConfig(data=str(out / "dataset"), out=str(run), backbone="resnet18", weights="none", input="roi",
+                       source="onthefly", epochs=args.epochs, frames_per_epoch=args.frames_per_epoch,
+                       batch_size=32, lr=1e-3, workers=2, device="cpu", seed=cfg.seed)
+    train(tcfg, resume=(run / "last.pt").exists())
+    print(f"[3/3] closed loop, {args.trials} trials x 3 policies -> {out / 'report'}", flush=True)
+    ecfg = from_dict(EvalConfig, {"trials": args.trials, "seed": cfg.seed})
+    results, summary = evaluate(cfg, ecfg, run / "best.pt")
+    path = write_report(results, summary, out / "report",
+                        {"config": to_dict(cfg), "eval": to_dict(ecfg), "model": str(run / "best.pt"),
+                         "train": to_dict(tcfg), "versions": versions()})
+    for row in summary:
+        print(f"{row['policy']:>10}: median final error {row['median_final_error_m'] * 1e3:.3f} mm, "
+              f"success {row['success_rate']:.0%}")
+    print(f"done in {(time.perf_counter() - t0) / 60:.1f} min")
+    print(path.resolve())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="procam", description="Physically based camera-projector calibration data, training and closed-loop evaluation.")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
@@ -217,6 +258,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", choices=["auto", "cpu", "cuda"])
     _add_size_overrides(p)
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("demo", help="end to end on the default config: generate, train briefly, evaluate, report")
+    p.add_argument("--config", default="configs/default.toml")
+    p.add_argument("--out", default="out/demo")
+    p.add_argument("--sequences", type=int, default=12)
+    p.add_argument("--epochs", type=int, default=8)
+    p.add_argument("--frames-per-epoch", type=int, default=640)
+    p.add_argument("--trials", type=int, default=10)
+    _add_size_overrides(p)
+    p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("preview", help="contact sheet of a dataset's frames with their offsets")
     p.add_argument("dataset", help="dataset folder")

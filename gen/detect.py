@@ -29,14 +29,37 @@ class Detection:
 APRILTAG_PIXEL_ORIGIN = 0.5
 
 
-def detect_tags(image_rgb: np.ndarray, family: str = "tag36h11", refine: str = "apriltag") -> list[Detection]:
+def linear_gray(image_rgb_u8: np.ndarray) -> np.ndarray:
+    """sRGB uint8 -> linear-light grey uint8, stretched so the 99.5th percentile is 255.
+
+    Edge fits on sRGB-encoded blur are pulled towards the dark side (the OETF is concave),
+    which shrinks a black square: about 0.1 px here, a +3 mm depth bias at 1 m. In linear
+    light a symmetric blur keeps the edge where it is.
+    """
+    lin = srgb_to_linear(image_rgb_u8) @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+    hi = max(float(np.percentile(lin, 99.5)), 1e-4)
+    return np.clip(lin * (255.0 / hi), 0, 255).astype(np.uint8)
+
+
+def detect_tags(image_rgb: np.ndarray, family: str = "tag36h11", refine: str = "apriltag",
+                linear: bool = True) -> list[Detection]:
     """Detect AprilTags in an (H, W, 3) uint8 sRGB image with cv2.aruco.
 
     ``refine``: "apriltag" (CORNER_REFINE_APRILTAG, edge fits, corrected to OpenCV's
     pixel origin), "subpix" (CORNER_REFINE_SUBPIX; biased on a tag's L-shaped corners,
-    about 1 px here) or "none".
+    about 1 px here) or "none". ``linear``: detect on :func:`linear_gray` (default), adding
+    the tags that only the sRGB grey shows.
     """
-    gray = cv2.cvtColor(np.asarray(image_rgb), cv2.COLOR_RGB2GRAY)
+    srgb_gray = cv2.cvtColor(np.asarray(image_rgb), cv2.COLOR_RGB2GRAY)
+    if linear:
+        found = _detect(linear_gray(image_rgb), family, refine)
+        have = {d.tag_id for d in found}
+        # small or dark tags: the sRGB grey finds some that the linear one misses
+        return found + [d for d in _detect(srgb_gray, family, refine) if d.tag_id not in have]
+    return _detect(srgb_gray, family, refine)
+
+
+def _detect(gray: np.ndarray, family: str, refine: str) -> list[Detection]:
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = {
         "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,

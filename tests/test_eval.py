@@ -1,0 +1,127 @@
+"""Closed-loop evaluation: the loop's arithmetic, the baselines, the report."""
+import dataclasses
+import json
+import math
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from eval.closed_loop import EvalConfig, evaluate, run_trial, make_policies
+from gen.config import load_config, override
+
+from conftest import DEFAULT_CONFIG, ROOT, run_cli
+
+
+def cfg_at(w, samples):
+    return override(load_config(DEFAULT_CONFIG), width=w, height=w, samples=samples)
+
+
+def test_oracle_converges_in_the_steps_alpha_and_eps_imply():
+    """Oracle: e_k = (1 - α)^k e_0 exactly, so it stops after the first k with
+    e_k < ε: k = ceil(log(ε / e_0) / log(1 - α)) updates, on every trial."""
+    cfg = cfg_at(128, 4)
+    for alpha, eps in [(0.5, 2e-4), (0.3, 1e-4)]:
+        ecfg = EvalConfig(trials=3, step=alpha, eps_m=eps, max_iters=50, policies=("oracle",), tag_pose="truth")
+        results, summary = evaluate(cfg, ecfg, progress=False)
+        for r in results:
+            assert r.converged and not r.lost
+            want = math.ceil(math.log(eps / r.errors_m[0]) / math.log(1 - alpha))
+            assert r.iterations == want, (r.iterations, want)
+            assert np.allclose(r.errors_m, r.errors_m[0] * (1 - alpha) ** np.arange(len(r.errors_m)), rtol=1e-6)
+        assert summary[0]["success_rate"] == 1.0 and summary[0]["diverged"] == 0
+
+
+def test_geometric_baseline_is_submillimetre_at_full_size():
+    """8 trials at 700x700 (16 samples), tag pose from the detector, randomized camera
+    pipeline: the geometric baseline's median final error is under 0.5 mm."""
+    cfg = cfg_at(700, 16)
+    ecfg = EvalConfig(trials=8, policies=("geometric",))
+    _, summary = evaluate(cfg, ecfg, progress=False)
+    assert summary[0]["median_final_error_m"] < 5e-4, summary
+
+
+def test_cycles_trial_agrees_with_its_transport_twin():
+    """One trial, geometric policy, re-rendered fully by Cycles at every iteration and by
+    the transport path: same convergence, final errors within 0.3 mm (the geometric
+    policy's own noise at 350 px is ~0.2 mm per frame)."""
+    cfg = cfg_at(350, 16)
+    out = {}
+    for renderer in ("transport", "cycles"):
+        ecfg = EvalConfig(trials=1, renderer=renderer, policies=("geometric",), max_iters=12)
+        pol = make_policies(ecfg.policies, cfg.sequence.dof)
+        out[renderer] = run_trial(cfg, ecfg, 1, pol)[0]
+    t, c = out["transport"], out["cycles"]
+    assert not t.lost and not c.lost
+    assert abs(t.final_error_m - c.final_error_m) < 3e-4
+    k = min(len(t.errors_m), len(c.errors_m), 4)
+    assert np.allclose(t.errors_m[:k], c.errors_m[:k], rtol=0.1, atol=2e-4)
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("report") / "rep"
+    r = run_cli("eval", "--config", DEFAULT_CONFIG, "--trials", "2", "--out", out, "--policy", "geometric", "oracle",
+                "--width", "256", "--height", "256", "--samples", "8", "--max-iters", "6")
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def test_report_files(report):
+    summary = json.loads((report / "summary.json").read_text())
+    assert [s["policy"] for s in summary] == ["geometric", "oracle"]
+    for s in summary:
+        assert {"policy", "trials", "median_final_error_m", "p95_final_error_m", "max_final_error_m",
+                "success_rate", "median_iterations", "diverged"} <= s.keys()
+    assert (report / "trials.csv").read_text().count("\n") > 4
+    for f in ("error_vs_iteration.png", "final_error_hist.png", "trial.gif", "report.html", "breakdown.json"):
+        assert (report / f).stat().st_size > 0, f
+    html = (report / "report.html").read_text()
+    assert "ResNet-50, 100 real sequences" in html and "0.0005 m" in html
+
+
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian's chromium is installed by .ci/run")
+def test_report_renders_in_headless_chromium(report, tmp_path):
+    from gen.io import read_image_rgb
+
+    shot = tmp_path / "shot.png"
+    base = ["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars"]
+    url = (report / "report.html").resolve().as_uri()
+    subprocess.run(base + [f"--screenshot={shot}", "--window-size=1280,1600", url], capture_output=True, timeout=120)
+    dom = subprocess.run(base + ["--dump-dom", url], capture_output=True, text=True, timeout=120).stdout
+    assert 'id="summary"' in dom and dom.count("<img") >= 3
+    img = read_image_rgb(shot)
+    assert img.shape[0] >= 1000 and img.std() > 10  # not blank
+    # the plots are drawn: a good share of the page is neither white nor one flat colour
+    assert (img.min(axis=2) < 200).mean() > 0.05
+
+
+def test_eval_bad_input(tmp_path):
+    def fails(*args):
+        r = run_cli("eval", "--config", DEFAULT_CONFIG, "--out", tmp_path / "o", *args)
+        assert r.returncode == 2, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1
+        return r.stderr
+
+    assert "step" in fails("--step", "1.5", "--policy", "oracle")
+    assert "step" in fails("--step", "0", "--policy", "oracle")
+    assert "trials" in fails("--trials", "0", "--policy", "oracle")
+    assert "--model" in fails("--policy", "model")
+    assert not (tmp_path / "o").exists()
+
+
+def test_eval_refuses_a_model_of_another_dof(tmp_path):
+    from train.config import TrainConfig
+    from train.loop import train
+
+    ds = tmp_path / "ds"
+    r = run_cli("gen", "--config", DEFAULT_CONFIG, "--out", ds, "--sequences", "2", "--width", "96", "--height", "96",
+                "--samples", "2")
+    assert r.returncode == 0, r.stderr
+    train(TrainConfig(data=str(ds), out=str(tmp_path / "run"), backbone="resnet18", weights="none", input="roi",
+                      roi_size=32, source="disk", max_steps=1, batch_size=2, workers=0), progress=False)
+    xyz = tmp_path / "xyz.toml"
+    xyz.write_text(DEFAULT_CONFIG.read_text().replace('dof = "xy"', 'dof = "xyz"'))
+    r = run_cli("eval", "--config", xyz, "--model", tmp_path / "run" / "best.pt", "--out", tmp_path / "o", "--trials", "1")
+    assert r.returncode == 2 and "--model" in r.stderr and "dof" in r.stderr, r.stderr
