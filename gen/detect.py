@@ -186,3 +186,44 @@ def highlight_corners(image_rgb_u8: np.ndarray, reference_corners: np.ndarray,
     corners = np.array(corners)
     corners = (corners + 0.5) / upsample - 0.5 + [x0, y0]
     return _order_like(corners, np.asarray(reference_corners, float))
+
+
+def refine_corners_ecc(image_rgb_u8: np.ndarray, det: Detection, family: str = "tag36h11",
+                       max_shift_px: float = 1.0) -> np.ndarray:
+    """Sub-pixel tag corners from all of the tag's edges: ECC alignment of its own pattern.
+
+    The tag's known bit pattern (with half a cell of white margin) is warped onto the image by
+    the homography of the detected corners, and cv2.findTransformECC refines that
+    homography over every pixel of the tag, in linear light (invariant to gain and
+    offset). Returns the refined (4, 2) corners, or the detected ones when ECC does not
+    converge or moves a corner by more than ``max_shift_px``.
+    """
+    from .tagimage import CELLS
+
+    cells = CELLS[family]
+    c0 = np.asarray(det.corners_px, float)
+    edge = float(np.mean(np.linalg.norm(c0 - np.roll(c0, -1, axis=0), axis=1)))
+    ppc = int(np.clip(round(edge / cells), 4, 16))
+    marker = cv2.aruco.generateImageMarker(aruco_dictionary(family), det.tag_id, cells * ppc, borderBits=1)
+    m = max(ppc // 2, 2)  # half a cell of margin: the paper's own edge must stay outside
+    tmpl = np.pad(marker, m, constant_values=255).astype(np.float32) / 255.0
+    a, b = m - 0.5, m + cells * ppc - 0.5  # the black square's edges in template pixels
+    sq = np.array([[a, a], [b, a], [b, b], [a, b]], np.float32)
+    H0 = cv2.getPerspectiveTransform(sq, c0.astype(np.float32))
+    lin = srgb_to_linear(image_rgb_u8) @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+    # ECC on a crop around the tag keeps it fast
+    x0, y0 = np.floor(c0.min(axis=0) - 3 * edge / cells).astype(int).clip(0)
+    x1, y1 = np.ceil(c0.max(axis=0) + 3 * edge / cells).astype(int)
+    crop = np.ascontiguousarray(lin[y0:y1, x0:x1])
+    T = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64)
+    warp = (T @ H0).astype(np.float32)
+    try:
+        _, warp = cv2.findTransformECC(tmpl, crop, warp, cv2.MOTION_HOMOGRAPHY,
+                                       (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-6), None, 3)
+    except cv2.error:
+        return c0
+    H = np.linalg.inv(T) @ warp.astype(np.float64)
+    c1 = cv2.perspectiveTransform(sq.reshape(-1, 1, 2).astype(np.float64), H).reshape(4, 2)
+    if not np.all(np.isfinite(c1)) or np.abs(c1 - c0).max() > max_shift_px:
+        return c0
+    return c1
