@@ -72,7 +72,7 @@ def test_manifest_and_rows(clean_run):
 
 def test_different_config_in_out_dir_is_refused(tmp_path, clean_run):
     cfg = tmp_path / "other.toml"
-    cfg.write_text(DEFAULT_CONFIG.read_text().replace("seed = 0", "seed = 0\n[sequence]\nsteps = 3\n", 1))
+    cfg.write_text(f'extends = "{DEFAULT_CONFIG}"\n[sequence]\nsteps = 3\n')
     r = run_cli("gen", "--config", cfg, "--out", clean_run, "--sequences", "5", "--seed", "7", *TINY)
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1
@@ -88,7 +88,7 @@ def test_different_config_in_out_dir_is_refused(tmp_path, clean_run):
 ])
 def test_gen_bad_input(tmp_path, toml, field):
     cfg = tmp_path / "bad.toml"
-    cfg.write_text(DEFAULT_CONFIG.read_text() + "\n" + toml)
+    cfg.write_text(f'extends = "{DEFAULT_CONFIG}"\n' + toml)
     r = run_cli("gen", "--config", cfg, "--out", tmp_path / "o")
     assert r.returncode == 2 and field in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert not (tmp_path / "o").exists()
