@@ -1,0 +1,78 @@
+"""Training throughput on this machine: model images/s and the data pipeline's frames/s.
+
+For each backbone and input size, side by side in one run:
+- model: forward + backward + AdamW step on random tensors (batch 8), images/s;
+- loader: the on-the-fly pipeline (composite + camera pipeline + ROI/resize + augment)
+  through a DataLoader with the given workers, frames/s.
+The ratio loader/model must be >= 2 (the pipeline feeds twice what the model eats).
+Usage: .venv/bin/python benchmarks/train.py --data DATASET [--workers 2] [--seconds 20]
+"""
+from __future__ import annotations
+
+import os
+import sys
+
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
+
+import argparse
+import time
+
+import torch
+from torch.utils.data import DataLoader
+
+from train.data import InputTransform, OnTheFlyDataset
+from train.model import OffsetRegressor
+
+
+def model_rate(backbone, size, seconds, batch=8):
+    m = OffsetRegressor(backbone, 2)
+    opt = torch.optim.AdamW(m.parameters(), 1e-3)
+    x, y = torch.rand(batch, 3, size, size), torch.rand(batch, 2)
+    n, t0 = 0, None
+    while True:
+        loss = torch.nn.functional.smooth_l1_loss(m(x), y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if t0 is None:
+            t0 = time.perf_counter()  # first step is warm-up
+            continue
+        n += batch
+        if time.perf_counter() - t0 > seconds:
+            return n / (time.perf_counter() - t0)
+
+
+def loader_rate(data, mode, size, workers, seconds, batch=8):
+    tf = InputTransform(mode, full_size=size, roi_size=size, corners="label", jitter_px=0.5)
+    ds = OnTheFlyDataset(data, "train", 100000, 0, tf, 1000.0, True)
+    dl = DataLoader(ds, batch_size=batch, num_workers=workers)
+    n, t0 = 0, None
+    for x, _ in dl:
+        if t0 is None:
+            t0 = time.perf_counter()
+            continue
+        n += len(x)
+        if time.perf_counter() - t0 > seconds:
+            break
+    return n / (time.perf_counter() - t0)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--seconds", type=float, default=20)
+    ap.add_argument("--cases", default="resnet18:roi:128,resnet18:roi:224,resnet50:roi:128,resnet50:full:448")
+    args = ap.parse_args()
+    print(f"CPU, torch threads {torch.get_num_threads()}, loader workers {args.workers}, batch 8")
+    print(f"{'backbone':>9} {'input':>5} {'size':>5} {'model img/s':>12} {'loader fr/s':>12} {'loader/model':>13}")
+    for case in args.cases.split(","):
+        bb, mode, size = case.split(":")
+        size = int(size)
+        mr = model_rate(bb, size, args.seconds)
+        lr = loader_rate(args.data, mode, size, args.workers, args.seconds)
+        print(f"{bb:>9} {mode:>5} {size:>5} {mr:>12.1f} {lr:>12.1f} {lr / mr:>13.2f}")
+
+
+if __name__ == "__main__":
+    main()
