@@ -151,3 +151,27 @@ def test_model_dof_must_match_the_data(tiny_ds, tmp_path):
     with pytest.raises(ProcamError) as e:
         train(small_cfg(ds2, tmp_path / "run", max_steps=2), resume=True, progress=False)
     assert e.value.field == "--data" and "dof" in str(e.value)
+
+
+def test_torchrun_two_cpu_processes_with_gloo(tiny_ds, tmp_path):
+    """torchrun --nproc-per-node 2 -m train: DDP over gloo for a few steps; the loss is
+    finite and falling is not asked of 4 steps, but rank 0 alone writes: one metrics row
+    per epoch, one last.pt, no temp files."""
+    import shutil as sh
+
+    torchrun = sh.which("torchrun", path=str(ROOT / ".venv" / "bin")) or sh.which("torchrun")
+    assert torchrun
+    run = tmp_path / "ddp"
+    r = subprocess.run([torchrun, "--standalone", "--nproc-per-node", "2", "-m", "train", "--data", str(tiny_ds),
+                        "--out", str(run), "--backbone", "resnet18", "--weights", "none", "--input", "roi",
+                        "--roi-size", "64", "--source", "onthefly", "--frames-per-epoch", "32", "--epochs", "2",
+                        "--batch-size", "4", "--workers", "0", "--threads", "1", "--device", "cpu"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["world_size"] == 2 and out["step"] == 8  # 32 frames / (4 x 2 processes) x 2 epochs
+    assert np.isfinite(out["train_loss"])
+    assert len((run / "metrics.csv").read_text().splitlines()) == 3
+    assert sorted(p.name for p in run.iterdir() if p.suffix == ".pt") == ["best.pt", "last.pt"]
+    assert [p for p in run.rglob(".*") if p.is_file()] == []
+    assert load_checkpoint(run / "last.pt")["epoch"] == 1

@@ -85,6 +85,10 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
     from tqdm import tqdm
 
     device = resolve_device(cfg.device)
+    if world > 1 and device.type == "cuda":
+        import os
+
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
     out = Path(cfg.out)
     meta = make_meta(cfg)
     start_epoch, step, best = 0, 0, math.inf
