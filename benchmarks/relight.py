@@ -7,6 +7,12 @@ amortised ratio for a 30-step closed loop, and PSNR of transport against full re
 """
 from __future__ import annotations
 
+import os
+import sys
+
+# benchmarks/gen.py is named like the `gen` package: keep this folder off the import path
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
+
 import argparse
 import dataclasses
 import time

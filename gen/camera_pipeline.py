@@ -6,6 +6,7 @@ The same function serves Cycles frames and composited frames.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -66,18 +67,40 @@ def to_u8(srgb: np.ndarray) -> np.ndarray:
     return np.clip(np.round(srgb * 255.0), 0, 255).astype(np.uint8)
 
 
-def apply(linear_rgb: np.ndarray, cam: CameraPipeline, rng: np.random.Generator | None) -> np.ndarray:
+_LUT_N = 1 << 16
+#: linear (quantised to 16 bits) -> 8-bit sRGB; at the dark end a step is 0.05 of an output level
+_SRGB_LUT = to_u8(linear_to_srgb((np.arange(_LUT_N, dtype=np.float64) / (_LUT_N - 1)).astype(np.float32)))
+
+
+def linear_to_srgb_u8(x: np.ndarray) -> np.ndarray:
+    """Linear float -> 8-bit sRGB through a 16-bit lookup table (about 10x faster)."""
+    idx = np.empty(x.shape, np.uint16)
+    np.multiply(np.clip(x, 0.0, 1.0), _LUT_N - 1, out=idx, casting="unsafe")
+    return _SRGB_LUT[idx]
+
+
+@functools.lru_cache(maxsize=16)
+def _vignette_r2(h: int, w: int, x0: int, y0: int, fw: int, fh: int) -> np.ndarray:
+    yy, xx = np.mgrid[y0:y0 + h, x0:x0 + w].astype(np.float32)
+    return ((xx - (fw - 1) / 2) ** 2 + (yy - (fh - 1) / 2) ** 2) / (((fw - 1) / 2) ** 2 + ((fh - 1) / 2) ** 2)
+
+
+def apply(linear_rgb: np.ndarray, cam: CameraPipeline, rng: np.random.Generator | None,
+          origin: tuple[int, int] = (0, 0), frame_size: tuple[int, int] | None = None) -> np.ndarray:
     """Linear (H, W, 3) float -> sRGB (H, W, 3) uint8 through ``cam``.
 
     ``rng`` draws the sensor noise; it may be None only when the pipeline has no noise.
+    The input may be a region of a larger frame: ``origin`` (x0, y0) is its top-left pixel
+    and ``frame_size`` (W, H) the frame's size (vignetting is centred on the frame; JPEG
+    blocks line up with the frame's when x0, y0 are multiples of 8).
     """
     x = np.asarray(linear_rgb, np.float32)[..., :3]
     gain = (2.0 ** cam.exposure_ev) * np.asarray(cam.white_balance, np.float32)
     x = x * gain
     h, w = x.shape[:2]
+    fw, fh = frame_size or (w, h)
     if cam.vignetting > 0:
-        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-        r2 = ((xx - (w - 1) / 2) ** 2 + (yy - (h - 1) / 2) ** 2) / (((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2)
+        r2 = _vignette_r2(h, w, int(origin[0]), int(origin[1]), int(fw), int(fh))
         x = x * (1.0 - cam.vignetting * r2)[..., None]
     if cam.blur_px > 0:
         x = cv2.GaussianBlur(x, (0, 0), cam.blur_px, borderType=cv2.BORDER_REFLECT)
@@ -86,7 +109,7 @@ def apply(linear_rgb: np.ndarray, cam: CameraPipeline, rng: np.random.Generator 
             raise ValueError("camera pipeline: sensor noise needs an explicit np.random.Generator")
         std = np.sqrt(cam.shot_noise * np.clip(x, 0, None) + cam.read_noise ** 2)
         x = x + std * rng.standard_normal(x.shape, dtype=np.float32)
-    out = to_u8(linear_to_srgb(x))
+    out = linear_to_srgb_u8(x)
     if cam.jpeg_quality:
         ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(cam.jpeg_quality)])
         out = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()

@@ -55,7 +55,9 @@ def cmd_gen(args) -> int:
         from .errors import ProcamError
 
         raise ProcamError("--sequences", "must be >= 0", args.sequences)
-    man = generate(cfg, args.out, seed=seed, sequences=args.sequences, renderer=args.renderer, resume=args.resume)
+    man = generate(cfg, args.out, seed=seed, sequences=args.sequences, renderer=args.renderer, resume=args.resume,
+                   executor=args.executor, address=args.address, workers=args.workers,
+                   recycle_every=args.recycle_every, render_device=args.render_device)
     c = man["counts"]
     print(f"wrote {c['frames']} frames of {c['sequences']} sequences ({c['train_frames']} train, "
           f"{c['test_frames']} test) to {args.out}")
@@ -211,6 +213,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="run seed (default: the config's seed)")
     p.add_argument("--renderer", choices=["transport", "cycles"], help="default: dataset.renderer (transport)")
     p.add_argument("--resume", action="store_true", help="finish an interrupted run (the same command also resumes)")
+    p.add_argument("--executor", default="local", choices=["local", "ray"], help="local (in-process, default) or ray")
+    p.add_argument("--address", help="Ray cluster: auto or HOST:PORT (default: start a local Ray on loopback)")
+    p.add_argument("--workers", type=int, default=2, help="Ray workers for a local Ray (CPUs it may use)")
+    p.add_argument("--recycle-every", type=int, default=20, help="restart a Ray worker process after this many scenes")
+    p.add_argument("--render-device", choices=["cpu", "cuda", "optix"], help="Cycles device (default: render.device)")
     _add_size_overrides(p)
     p.set_defaults(func=cmd_gen)
 

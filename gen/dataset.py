@@ -67,64 +67,104 @@ def check_out_dir(out: Path, cfg, seed: int, resume: bool) -> dict | None:
     return man
 
 
-def generate(cfg, out, seed: int, sequences: int | None = None, renderer: str | None = None,
-             resume: bool = False, progress: bool = True) -> dict:
-    """Generate (or finish) a dataset; returns its manifest."""
-    from tqdm import tqdm
-
-    from .camera_pipeline import apply
+def prepare(cfg, out, seed: int, sequences: int | None = None, renderer: str | None = None,
+            render_device: str | None = None):
+    """Validate the run and write its in-progress manifest; returns (cfg, manifest)."""
     from .config import config_from_dict
-    from .labels import frame_labels
-    from .randomize import sample_config
-    from .render import FrameRenderer
     from .versions import versions
 
+    d = {}
     if sequences is not None:
-        cfg = dataclasses.replace(cfg, dataset=dataclasses.replace(cfg.dataset, sequences=sequences))
+        d["sequences"] = sequences
     if renderer is not None:
-        cfg = dataclasses.replace(cfg, dataset=dataclasses.replace(cfg.dataset, renderer=renderer))
+        d["renderer"] = renderer
+    if d:
+        cfg = dataclasses.replace(cfg, dataset=dataclasses.replace(cfg.dataset, **d))
+    if render_device is not None:
+        cfg = dataclasses.replace(cfg, render=dataclasses.replace(cfg.render, device=render_device))
     cfg = config_from_dict(to_dict(cfg))  # validate overrides like a file
     if seed < 0:
         raise ProcamError("--seed", "must be >= 0", seed)
     out = Path(out)
-    check_out_dir(out, cfg, seed, resume)
-    n = cfg.dataset.sequences
-    base_manifest = {
+    check_out_dir(out, cfg, seed, resume=True)
+    manifest = {
         "format": FORMAT, "config_hash": config_hash(cfg), "seed": seed, "config": to_dict(cfg),
         "versions": versions(), "renderer": cfg.dataset.renderer, "complete": False,
     }
-    write_json(out / MANIFEST, base_manifest)
-    seq = cfg.sequence
-    bar = tqdm(range(n), desc="scenes", unit="scene", disable=not progress)
-    for i in bar:
-        sid = scene_id(i)
-        sdir = out / "scenes" / sid
-        if (sdir / "labels.jsonl").exists():
-            continue  # done in an earlier run
-        rng = scene_rng(seed, i)
-        spec, pipe, factors = sample_config(cfg, rng)
-        o0 = _draw_initial(rng, seq)
-        frame_rng = np.random.default_rng(rng.integers(0, 2**63 - 1))
-        write_text(sdir / "spec.json", spec.to_json() + "\n")
-        fr = FrameRenderer(spec, cfg.render, cfg.dataset.renderer)
-        if cfg.dataset.renderer == "transport":
-            fr.compositor.bases.save(sdir / "bases.exr")
-        rows = []
-        for k, off in enumerate(seq.offsets(o0)):
-            T_b = geo.apply_offset(spec.projector.T, off)
-            linear = fr.frame(T_b)
-            name = f"frames/{sid}_{k:02d}.png"
-            write_png(out / name, apply(linear, pipe, frame_rng))
-            if cfg.dataset.write_exr:
-                write_exr(out / name.replace(".png", ".exr"), {"": linear})
-            row = {"scene_id": sid, "step": k, "split": _split(i, n, cfg.dataset.test_fraction), "frame": name}
-            row.update(frame_labels(spec, T_b, dof=seq.dof))
-            row["camera_pipeline"] = to_dict(pipe)
-            row["factors"] = factors
-            rows.append(row)
-        write_text(sdir / "labels.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
-    bar.close()
-    return _finish(out, base_manifest, n, cfg)
+    write_json(out / MANIFEST, manifest)
+    return cfg, manifest
+
+
+def scene_done(out, i: int) -> bool:
+    return (Path(out) / "scenes" / scene_id(i) / "labels.jsonl").exists()
+
+
+def generate_scene(cfg, out, seed: int, i: int) -> str:
+    """Render and write scene ``i`` of a run (idempotent: a finished scene is skipped).
+
+    Everything is drawn from :func:`scene_rng` (seed, i), so the result does not depend on
+    which process or machine makes it.
+    """
+    from .camera_pipeline import apply
+    from .labels import frame_labels
+    from .randomize import sample_config
+    from .render import FrameRenderer
+
+    out = Path(out)
+    sid = scene_id(i)
+    sdir = out / "scenes" / sid
+    if scene_done(out, i):
+        return sid
+    n, seq = cfg.dataset.sequences, cfg.sequence
+    rng = scene_rng(seed, i)
+    spec, pipe, factors = sample_config(cfg, rng)
+    o0 = _draw_initial(rng, seq)
+    frame_rng = np.random.default_rng(rng.integers(0, 2**63 - 1))
+    write_text(sdir / "spec.json", spec.to_json() + "\n")
+    fr = FrameRenderer(spec, cfg.render, cfg.dataset.renderer)
+    if cfg.dataset.renderer == "transport":
+        fr.compositor.bases.save(sdir / "bases.exr")
+    rows = []
+    for k, off in enumerate(seq.offsets(o0)):
+        T_b = geo.apply_offset(spec.projector.T, off)
+        linear = fr.frame(T_b)
+        name = f"frames/{sid}_{k:02d}.png"
+        write_png(out / name, apply(linear, pipe, frame_rng))
+        if cfg.dataset.write_exr:
+            write_exr(out / name.replace(".png", ".exr"), {"": linear})
+        row = {"scene_id": sid, "step": k, "split": _split(i, n, cfg.dataset.test_fraction), "frame": name}
+        row.update(frame_labels(spec, T_b, dof=seq.dof))
+        row["camera_pipeline"] = to_dict(pipe)
+        row["factors"] = factors
+        rows.append(row)
+    write_text(sdir / "labels.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
+    return sid
+
+
+def generate(cfg, out, seed: int, sequences: int | None = None, renderer: str | None = None,
+             resume: bool = False, progress: bool = True, executor: str = "local", address: str | None = None,
+             workers: int = 2, recycle_every: int = 20, render_device: str | None = None) -> dict:
+    """Generate (or finish) a dataset; returns its manifest.
+
+    ``executor="local"`` renders in this process; ``"ray"`` shards scenes over Ray tasks
+    (gen.distributed). Both write the same files for the same seed.
+    """
+    from tqdm import tqdm
+
+    cfg, manifest = prepare(cfg, out, seed, sequences, renderer, render_device)
+    n = cfg.dataset.sequences
+    todo = [i for i in range(n) if not scene_done(out, i)]
+    if executor == "ray":
+        from .distributed import run_ray
+
+        run_ray(cfg, out, seed, todo, address=address, workers=workers, recycle_every=recycle_every,
+                progress=progress)
+    elif executor == "local":
+        for i in tqdm(todo, desc="scenes", unit="scene", disable=not progress, initial=n - len(todo), total=n):
+            generate_scene(cfg, out, seed, i)
+    else:
+        raise ProcamError("--executor", "must be local or ray", executor)
+    return _finish(Path(out), manifest, n, cfg)
 
 
 def _draw_initial(rng, seq) -> np.ndarray:

@@ -89,23 +89,35 @@ class Compositor:
         # fixed-point maps: about twice as fast to remap, 1/32 px interpolation steps
         self._m1, self._m2 = cv2.convertMaps(self.map_u, self.map_v, cv2.CV_16SC2)
 
-    def sample(self, emission: np.ndarray) -> np.ndarray:
-        """emission(π_proj(X)): the projector image sampled per camera pixel (H, W, C)."""
+    def sample(self, emission: np.ndarray, region=None) -> np.ndarray:
+        """emission(π_proj(X)): the projector image sampled per camera pixel (H, W, C).
+
+        ``region`` (x0, y0, x1, y1) restricts it to that window of the camera image.
+        """
         e = np.ascontiguousarray(emission, dtype=np.float32)
-        s = cv2.remap(e, self._m1, self._m2, self._interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        m1, m2 = self._m1, self._m2
+        if region is not None:
+            x0, y0, x1, y1 = region
+            m1, m2 = np.ascontiguousarray(m1[y0:y1, x0:x1]), np.ascontiguousarray(m2[y0:y1, x0:x1])
+        s = cv2.remap(e, m1, m2, self._interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         return s if s.ndim == 3 else s[..., None]
 
-    def composite(self, emission: np.ndarray) -> np.ndarray:
+    def composite(self, emission: np.ndarray, region=None) -> np.ndarray:
         """Linear frame (H, W, 3) float32 for a projector emission (H_p, W_p, 3|1).
 
-        ``emission`` is what :func:`gen.pattern.projector_emission` returns.
+        ``emission`` is what :func:`gen.pattern.projector_emission` returns; ``region``
+        (x0, y0, x1, y1) composites only that window of the frame.
         """
-        s = self.sample(emission)
+        proj, amb = self.bases.projector, self.bases.ambient
+        if region is not None:
+            x0, y0, x1, y1 = region
+            proj, amb = proj[y0:y1, x0:x1], amb[y0:y1, x0:x1]
+        s = self.sample(emission, region)
         if s.shape[2] == 1:
-            s = s * self.bases.projector
+            s = s * proj
         else:
-            s *= self.bases.projector
-        s += self.bases.ambient
+            s *= proj
+        s += amb
         return s
 
 
@@ -125,11 +137,14 @@ def draw_offset(rng: np.random.Generator, dof: str, offset_range_m: float, rot_r
 
 
 def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m: float, dof: str = "xy",
-               rot_range_rad: float = 0.0, pipeline=None, T_cam_from_tag: np.ndarray | None = None):
+               rot_range_rad: float = 0.0, pipeline=None, T_cam_from_tag: np.ndarray | None = None,
+               region=None):
     """An on-the-fly training frame: a new offset, composited (milliseconds).
 
     Returns (sRGB (H, W, 3) uint8, labels dict as :func:`gen.labels.frame_labels`).
     ``pipeline`` is a :class:`gen.camera_pipeline.CameraPipeline` (default: identity).
+    ``region`` (x0, y0, x1, y1) renders only that window (pixel coordinates in the labels
+    stay those of the full frame).
     """
     from .camera_pipeline import CameraPipeline, apply
     from .labels import frame_labels
@@ -139,5 +154,7 @@ def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m:
     offset = draw_offset(rng, dof, offset_range_m, rot_range_rad)
     T_b = geo.apply_offset(spec.projector.T, offset)
     emission = projector_emission(spec.projector, highlight_pattern(spec, T_b, T_cam_from_tag))
-    img = apply(compositor.composite(emission), pipeline or CameraPipeline(), rng)
+    origin = (0, 0) if region is None else region[:2]
+    img = apply(compositor.composite(emission, region), pipeline or CameraPipeline(), rng, origin=origin,
+                frame_size=(spec.camera.width, spec.camera.height))
     return img, frame_labels(spec, T_b, T_cam_from_tag, dof=dof)

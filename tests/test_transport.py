@@ -131,3 +131,17 @@ def test_on_the_fly_frame_is_fast_and_labelled(small_spec, renderers):
     assert np.allclose(geo.apply_correction(T_b, label["label"]), small_spec.projector.T, atol=1e-12)
     img2, label2 = draw_frame(comp, np.random.default_rng(5), offset_range_m=0.02, dof="xy")
     assert label2 == label and np.array_equal(img, img2)
+
+
+def test_region_composite_is_the_full_composite_cut_out(small_spec, renderers):
+    from gen.camera_pipeline import CameraPipeline, apply as apply_pipe
+
+    comp = renderers[0].compositor
+    em = renderers[0].emission(geo.apply_offset(small_spec.projector.T, [0.004, -0.003]))
+    full = comp.composite(em)
+    reg = (64, 40, 250, 231)
+    part = comp.composite(em, reg)
+    assert np.array_equal(part, full[40:231, 64:250])
+    cam = CameraPipeline(vignetting=0.3, exposure_ev=0.4)  # position-dependent, noise-free
+    assert np.array_equal(apply_pipe(part, cam, None, origin=reg[:2], frame_size=(small_spec.camera.width, small_spec.camera.height)),
+                          apply_pipe(full, cam, None)[40:231, 64:250])

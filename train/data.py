@@ -140,8 +140,22 @@ class OnTheFlyDataset(Dataset):
             self._cache[sid] = load_compositor(self.root / "scenes" / sid)
         return self._cache[sid]
 
+    def _region(self, comp):
+        """For ROI input: the 8-aligned window of the frame that the crop can reach."""
+        from gen.pattern import tag_corners_px
+
+        if self.transform.mode != "roi":
+            return None
+        spec = comp.spec
+        c = tag_corners_px(spec)
+        edge = float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+        half = 0.5 * self.transform.roi_side_m * edge / spec.tag.size_m * 1.15 + 16  # margin: jitter, blur
+        (cx, cy), W, H = c.mean(axis=0), spec.camera.width, spec.camera.height
+        x0, y0 = max(int(cx - half) // 8 * 8, 0), max(int(cy - half) // 8 * 8, 0)
+        return x0, y0, min(int(np.ceil(cx + half)), W), min(int(np.ceil(cy + half)), H)
+
     def draw(self, i):
-        """(sRGB frame, labels row) of item ``i`` in the current epoch."""
+        """(sRGB frame or its ROI window, labels row in that window's pixels, rng) of item ``i``."""
         from gen.camera_pipeline import CameraPipeline
         from gen.transport import draw_frame
 
@@ -149,8 +163,13 @@ class OnTheFlyDataset(Dataset):
         sid = self.scene_ids[int(rng.integers(len(self.scene_ids)))]
         shrink = 1.0 if rng.random() < 0.5 else 0.2
         pipe = CameraPipeline(**{k: tuple(v) if isinstance(v, list) else v for k, v in self.pipelines[sid].items()})
-        img, row = draw_frame(self._compositor(sid), rng, self.range_m * shrink, self.dof,
-                              self.rot_rad * shrink, pipeline=pipe)
+        comp = self._compositor(sid)
+        region = self._region(comp)
+        img, row = draw_frame(comp, rng, self.range_m * shrink, self.dof, self.rot_rad * shrink,
+                              pipeline=pipe, region=region)
+        if region is not None:
+            for k in ("tag_corners_px", "highlight_corners_px"):
+                row[k] = (np.asarray(row[k]) - region[:2]).tolist()
         return img, row, rng
 
     def __getitem__(self, i):

@@ -1,0 +1,69 @@
+"""Ray executor for ``procam gen --executor ray``.
+
+Each scene is one Ray task; a task is a process with its own bpy. ``max_calls`` recycles a
+worker process after ``recycle_every`` scenes (Blender's memory cannot grow without
+bound), and ``max_retries`` reruns a scene whose worker died. Scenes are written by
+``gen.dataset.generate_scene`` from the run seed and the scene index alone, atomically, so
+the dataset is the local executor's, byte for byte in its labels, and a killed run resumes.
+With no ``--address`` a local Ray is started on loopback.
+"""
+from __future__ import annotations
+
+from gen.errors import ProcamError
+
+
+def _scene_task(cfg_dict: dict, out: str, seed: int, i: int) -> str:
+    from gen.config import config_from_dict
+    from gen.dataset import generate_scene
+
+    return generate_scene(config_from_dict(cfg_dict), out, seed, i)
+
+
+def run_ray(cfg, out, seed: int, todo: list[int], address: str | None, workers: int, recycle_every: int,
+            progress: bool = True) -> None:
+    try:
+        import ray
+    except ImportError:
+        raise ProcamError("--executor", "ray is not installed", "ray", hint="pip install 'ray==2.61.0'") from None
+    from tqdm import tqdm
+
+    from gen.serde import to_dict
+
+    if workers < 1:
+        raise ProcamError("--workers", "must be >= 1", workers)
+    if recycle_every < 1:
+        raise ProcamError("--recycle-every", "must be >= 1", recycle_every)
+    started = False
+    if not ray.is_initialized():
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=workers, num_gpus=_local_gpus(cfg), include_dashboard=False, log_to_driver=False,
+                     _node_ip_address="127.0.0.1")
+        started = True
+    try:
+        gpu = cfg.render.device != "cpu"
+        task = ray.remote(_scene_task).options(num_cpus=1, num_gpus=1 if gpu else 0, max_calls=recycle_every,
+                                               max_retries=3, retry_exceptions=False)
+        cfg_dict = to_dict(cfg)
+        pending = [task.remote(cfg_dict, str(out), seed, i) for i in todo]
+        n = cfg.dataset.sequences
+        with tqdm(total=n, initial=n - len(todo), desc="scenes", unit="scene", disable=not progress) as bar:
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                ray.get(done)
+                bar.update(len(done))
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _local_gpus(cfg) -> int:
+    if cfg.render.device == "cpu":
+        return 0
+    try:
+        import torch
+
+        return torch.cuda.device_count()
+    except Exception:
+        return 0
