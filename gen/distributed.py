@@ -43,8 +43,8 @@ def run_ray(cfg, out, seed: int, todo: list[int], address: str | None, workers: 
         started = True
     try:
         gpu = cfg.render.device != "cpu"
-        task = ray.remote(_scene_task).options(num_cpus=1, num_gpus=1 if gpu else 0, max_calls=recycle_every,
-                                               max_retries=3, retry_exceptions=False)
+        task = ray.remote(num_cpus=1, num_gpus=1 if gpu else 0, max_calls=recycle_every,
+                          max_retries=3, retry_exceptions=False)(_scene_task)
         cfg_dict = to_dict(cfg)
         pending = [task.remote(cfg_dict, str(out), seed, i) for i in todo]
         n = cfg.dataset.sequences
