@@ -322,16 +322,29 @@ def build_scene(spec: SceneSpec, emission: np.ndarray, settings: RenderSettings)
     return scene
 
 
+class RenderDeviceError(RuntimeError):
+    """The requested Cycles device is not present."""
+
+
+def check_device(device: str) -> None:
+    """Raise RenderDeviceError unless Cycles can render on ``device`` (cpu|cuda|optix)."""
+    if device != "cpu":
+        _device(bpy.context.scene, RenderSettings(device=device))
+
+
 def _device(scene, settings: RenderSettings):
     if settings.device == "cpu":
         scene.cycles.device = "CPU"
         return
     prefs = bpy.context.preferences.addons["cycles"].preferences
-    prefs.compute_device_type = settings.device.upper()
-    prefs.refresh_devices()
+    try:
+        prefs.compute_device_type = settings.device.upper()
+        prefs.refresh_devices()
+    except TypeError:  # this build of Cycles was compiled without that backend
+        raise RenderDeviceError(f"this Cycles build has no {settings.device.upper()} support") from None
     devices = [d for d in prefs.devices if d.type == settings.device.upper()]
     if not devices:
-        raise RuntimeError(f"render device {settings.device!r} requested but Cycles finds none")
+        raise RenderDeviceError(f"Cycles finds no {settings.device.upper()} device on this machine")
     for d in prefs.devices:
         d.use = d.type == settings.device.upper()
     scene.cycles.device = "GPU"

@@ -57,7 +57,7 @@ def cmd_gen(args) -> int:
         raise ProcamError("--sequences", "must be >= 0", args.sequences)
     man = generate(cfg, args.out, seed=seed, sequences=args.sequences, renderer=args.renderer, resume=args.resume,
                    executor=args.executor, address=args.address, workers=args.workers,
-                   recycle_every=args.recycle_every, render_device=args.render_device)
+                   recycle_every=args.recycle_every, render_device=args.render_device, threads=args.threads)
     c = man["counts"]
     print(f"wrote {c['frames']} frames of {c['sequences']} sequences ({c['train_frames']} train, "
           f"{c['test_frames']} test) to {args.out}")
@@ -137,6 +137,11 @@ def cmd_eval(args) -> int:
     from eval.report import write_report
 
     cfg = override(load_config(args.config), width=args.width, height=args.height, samples=args.samples)
+    if args.render_device:
+        from .render import check_render_device
+
+        check_render_device(args.render_device)
+        cfg = dataclasses.replace(cfg, render=dataclasses.replace(cfg.render, device=args.render_device))
     d = {"trials": args.trials, "step": args.step, "eps_m": args.eps, "max_iters": args.max_iters,
          "seed": args.seed, "renderer": args.renderer, "policies": args.policy, "success_m": args.success,
          "tag_pose": args.tag_pose}
@@ -218,6 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2, help="Ray workers for a local Ray (CPUs it may use)")
     p.add_argument("--recycle-every", type=int, default=20, help="restart a Ray worker process after this many scenes")
     p.add_argument("--render-device", choices=["cpu", "cuda", "optix"], help="Cycles device (default: render.device)")
+    p.add_argument("--threads", type=int, help="Cycles threads per process (Ray: CPUs per task); 0 = all")
     _add_size_overrides(p)
     p.set_defaults(func=cmd_gen)
 
@@ -262,7 +268,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--success", type=float, help="success threshold on the final error (m, default 1e-3)")
     p.add_argument("--tag-pose", choices=["detector", "truth"], help="tag pose for the pattern (default detector)")
     p.add_argument("--seed", type=int)
-    p.add_argument("--device", default="cpu", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--device", default="cpu", choices=["auto", "cpu", "cuda"], help="torch device of the model")
+    p.add_argument("--render-device", choices=["cpu", "cuda", "optix"], help="Cycles device (default: render.device)")
     _add_size_overrides(p)
     p.set_defaults(func=cmd_eval)
 

@@ -68,7 +68,7 @@ def check_out_dir(out: Path, cfg, seed: int, resume: bool) -> dict | None:
 
 
 def prepare(cfg, out, seed: int, sequences: int | None = None, renderer: str | None = None,
-            render_device: str | None = None):
+            render_device: str | None = None, threads: int | None = None):
     """Validate the run and write its in-progress manifest; returns (cfg, manifest)."""
     from .config import config_from_dict
     from .versions import versions
@@ -82,11 +82,16 @@ def prepare(cfg, out, seed: int, sequences: int | None = None, renderer: str | N
         cfg = dataclasses.replace(cfg, dataset=dataclasses.replace(cfg.dataset, **d))
     if render_device is not None:
         cfg = dataclasses.replace(cfg, render=dataclasses.replace(cfg.render, device=render_device))
+    if threads is not None:
+        cfg = dataclasses.replace(cfg, render=dataclasses.replace(cfg.render, threads=threads))
     cfg = config_from_dict(to_dict(cfg))  # validate overrides like a file
     if seed < 0:
         raise ProcamError("--seed", "must be >= 0", seed)
     out = Path(out)
     check_out_dir(out, cfg, seed, resume=True)
+    from .render import check_render_device
+
+    check_render_device(cfg.render.device)
     manifest = {
         "format": FORMAT, "config_hash": config_hash(cfg), "seed": seed, "config": to_dict(cfg),
         "versions": versions(), "renderer": cfg.dataset.renderer, "complete": False,
@@ -143,7 +148,8 @@ def generate_scene(cfg, out, seed: int, i: int) -> str:
 
 def generate(cfg, out, seed: int, sequences: int | None = None, renderer: str | None = None,
              resume: bool = False, progress: bool = True, executor: str = "local", address: str | None = None,
-             workers: int = 2, recycle_every: int = 20, render_device: str | None = None) -> dict:
+             workers: int = 2, recycle_every: int = 20, render_device: str | None = None,
+             threads: int | None = None) -> dict:
     """Generate (or finish) a dataset; returns its manifest.
 
     ``executor="local"`` renders in this process; ``"ray"`` shards scenes over Ray tasks
@@ -151,20 +157,22 @@ def generate(cfg, out, seed: int, sequences: int | None = None, renderer: str | 
     """
     from tqdm import tqdm
 
-    cfg, manifest = prepare(cfg, out, seed, sequences, renderer, render_device)
+    cfg, manifest = prepare(cfg, out, seed, sequences, renderer, render_device, threads)
     n = cfg.dataset.sequences
     todo = [i for i in range(n) if not scene_done(out, i)]
+    rss = None
     if executor == "ray":
         from .distributed import run_ray
 
-        run_ray(cfg, out, seed, todo, address=address, workers=workers, recycle_every=recycle_every,
-                progress=progress)
+        rss = run_ray(cfg, out, seed, todo, address=address, workers=workers, recycle_every=recycle_every,
+                      progress=progress)
     elif executor == "local":
         for i in tqdm(todo, desc="scenes", unit="scene", disable=not progress, initial=n - len(todo), total=n):
             generate_scene(cfg, out, seed, i)
     else:
         raise ProcamError("--executor", "must be local or ray", executor)
-    return _finish(Path(out), manifest, n, cfg)
+    man = _finish(Path(out), manifest, n, cfg)
+    return man if rss is None else dict(man, ray_worker_peak_rss_mb=rss)  # returned, not written
 
 
 def _draw_initial(rng, seq) -> np.ndarray:

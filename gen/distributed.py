@@ -12,15 +12,24 @@ from __future__ import annotations
 from gen.errors import ProcamError
 
 
-def _scene_task(cfg_dict: dict, out: str, seed: int, i: int) -> str:
+def _scene_task(cfg_dict: dict, out: str, seed: int, i: int) -> tuple[str, int, float]:
+    """Scene ``i``; returns (scene id, worker pid, worker peak RSS in MB)."""
+    import os
+    import resource
+
     from gen.config import config_from_dict
     from gen.dataset import generate_scene
 
-    return generate_scene(config_from_dict(cfg_dict), out, seed, i)
+    sid = generate_scene(config_from_dict(cfg_dict), out, seed, i)
+    return sid, os.getpid(), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def run_ray(cfg, out, seed: int, todo: list[int], address: str | None, workers: int, recycle_every: int,
-            progress: bool = True) -> None:
+            progress: bool = True) -> dict:
+    """Render scenes ``todo`` as Ray tasks; returns {pid: peak RSS MB} of the workers used.
+
+    Each task reserves ``max(1, render.threads)`` CPUs, and Cycles in it uses that many
+    threads (``render.threads = 0`` gives one CPU and Blender's automatic thread count)."""
     try:
         import ray
     except ImportError:
@@ -43,16 +52,19 @@ def run_ray(cfg, out, seed: int, todo: list[int], address: str | None, workers: 
         started = True
     try:
         gpu = cfg.render.device != "cpu"
-        task = ray.remote(num_cpus=1, num_gpus=1 if gpu else 0, max_calls=recycle_every,
+        task = ray.remote(num_cpus=max(1, cfg.render.threads), num_gpus=1 if gpu else 0, max_calls=recycle_every,
                           max_retries=3, retry_exceptions=False)(_scene_task)
         cfg_dict = to_dict(cfg)
         pending = [task.remote(cfg_dict, str(out), seed, i) for i in todo]
         n = cfg.dataset.sequences
+        rss = {}
         with tqdm(total=n, initial=n - len(todo), desc="scenes", unit="scene", disable=not progress) as bar:
             while pending:
                 done, pending = ray.wait(pending, num_returns=1)
-                ray.get(done)
+                for _, pid, mb in ray.get(done):
+                    rss[pid] = max(mb, rss.get(pid, 0.0))
                 bar.update(len(done))
+        return rss
     finally:
         if started:
             ray.shutdown()

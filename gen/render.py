@@ -23,8 +23,27 @@ def render_exr(spec: SceneSpec, emission: np.ndarray, settings: RenderSettings, 
     """Render with Cycles and return the EXR's layers (see blender_scenes.render)."""
     import blender_scenes  # the only bpy importer, loaded on first use
 
-    blender_scenes.render(spec, emission, settings, exr_path, data_passes=data_passes)
+    try:
+        blender_scenes.render(spec, emission, settings, exr_path, data_passes=data_passes)
+    except blender_scenes.RenderDeviceError as e:
+        from .errors import ProcamError
+
+        raise ProcamError("--render-device", str(e), settings.device, hint="use --render-device cpu") from None
     return read_exr(exr_path)
+
+
+def check_render_device(device: str) -> None:
+    """ProcamError('--render-device') unless Cycles has that device here (cpu always works)."""
+    if device == "cpu":
+        return
+    import blender_scenes
+
+    try:
+        blender_scenes.check_device(device)
+    except blender_scenes.RenderDeviceError as e:
+        from .errors import ProcamError
+
+        raise ProcamError("--render-device", str(e), device, hint="use --render-device cpu") from None
 
 
 def render_linear(spec: SceneSpec, emission: np.ndarray, settings: RenderSettings,

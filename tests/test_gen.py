@@ -159,3 +159,15 @@ def test_torch_dataset_splits(clean_run):
     x, y = tr[3]
     assert tuple(x.shape) == (3, 96, 96) and 0.0 <= float(x.min()) and float(x.max()) <= 1.0
     assert np.allclose(y.numpy(), tr.rows[3]["label"], atol=1e-7)
+
+
+def test_missing_render_device_is_a_clear_error(tmp_path):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("a GPU is present")
+    r = run_cli("gen", "--config", DEFAULT_CONFIG, "--out", tmp_path / "o", "--sequences", "1", "--render-device", "cuda",
+                *TINY)
+    assert r.returncode == 2, r.stderr
+    assert "--render-device" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not (tmp_path / "o").exists()
