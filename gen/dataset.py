@@ -48,7 +48,7 @@ def _split(index: int, n: int, test_fraction: float) -> str:
     return "train" if index < n_train else "test"
 
 
-def check_out_dir(out: Path, cfg, seed: int, resume: bool) -> dict | None:
+def check_out_dir(out: Path, cfg, seed: int) -> dict | None:
     """Refuse an --out that holds another dataset; return its manifest when resuming."""
     m = out / MANIFEST
     if not out.exists():
@@ -88,7 +88,7 @@ def prepare(cfg, out, seed: int, sequences: int | None = None, renderer: str | N
     if seed < 0:
         raise ProcamError("--seed", "must be >= 0", seed)
     out = Path(out)
-    check_out_dir(out, cfg, seed, resume=True)
+    check_out_dir(out, cfg, seed)
     from .render import check_render_device
 
     check_render_device(cfg.render.device)
@@ -152,7 +152,8 @@ def generate(cfg, out, seed: int, sequences: int | None = None, renderer: str | 
              threads: int | None = None) -> dict:
     """Generate (or finish) a dataset; returns its manifest.
 
-    ``executor="local"`` renders in this process; ``"ray"`` shards scenes over Ray tasks
+    A folder holding the same config and seed always carries on (``resume`` is accepted
+    for the CLI's --resume and changes nothing). ``executor="local"`` renders in this process; ``"ray"`` shards scenes over Ray tasks
     (gen.distributed). Both write the same files for the same seed.
     """
     from tqdm import tqdm

@@ -29,6 +29,11 @@ class Detection:
 APRILTAG_PIXEL_ORIGIN = 0.5
 
 
+def linear_luma(image_rgb_u8: np.ndarray) -> np.ndarray:
+    """Linear-light Rec. 709 luminance (H, W) float32 of an sRGB uint8 image."""
+    return srgb_to_linear(image_rgb_u8) @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+
+
 def linear_gray(image_rgb_u8: np.ndarray) -> np.ndarray:
     """sRGB uint8 -> linear-light grey uint8, stretched so the 99.5th percentile is 255.
 
@@ -36,7 +41,7 @@ def linear_gray(image_rgb_u8: np.ndarray) -> np.ndarray:
     which shrinks a black square: about 0.1 px here, a +3 mm depth bias at 1 m. In linear
     light a symmetric blur keeps the edge where it is.
     """
-    lin = srgb_to_linear(image_rgb_u8) @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+    lin = linear_luma(image_rgb_u8)
     hi = max(float(np.percentile(lin, 99.5)), 1e-4)
     return np.clip(lin * (255.0 / hi), 0, 255).astype(np.uint8)
 
@@ -210,7 +215,7 @@ def refine_corners_ecc(image_rgb_u8: np.ndarray, det: Detection, family: str = "
     a, b = m - 0.5, m + cells * ppc - 0.5  # the black square's edges in template pixels
     sq = np.array([[a, a], [b, a], [b, b], [a, b]], np.float32)
     H0 = cv2.getPerspectiveTransform(sq, c0.astype(np.float32))
-    lin = srgb_to_linear(image_rgb_u8) @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+    lin = linear_luma(image_rgb_u8)
     # ECC on a crop around the tag keeps it fast
     x0, y0 = np.floor(c0.min(axis=0) - 3 * edge / cells).astype(int).clip(0)
     x1, y1 = np.ceil(c0.max(axis=0) + 3 * edge / cells).astype(int)

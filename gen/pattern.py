@@ -116,6 +116,13 @@ def highlight_pattern(spec: SceneSpec, T_proj_from_cam_believed: np.ndarray,
     return cv2.merge([cov * np.float32(c) for c in spec.highlight.color])
 
 
+def highlight_emission(spec: SceneSpec, T_proj_from_cam_believed: np.ndarray,
+                       T_cam_from_tag: np.ndarray | None = None) -> np.ndarray:
+    """What the projector emits for the highlight: :func:`highlight_pattern` through
+    :func:`projector_emission` (H_p, W_p, 3) float32."""
+    return projector_emission(spec.projector, highlight_pattern(spec, T_proj_from_cam_believed, T_cam_from_tag))
+
+
 def projector_emission(proj: ProjectorSpec, pattern: np.ndarray) -> np.ndarray:
     """Pattern values -> emitted linear fraction (H_p, W_p, 3) float32.
 

@@ -5,7 +5,7 @@
 """
 from __future__ import annotations
 
-import os
+import contextlib
 import tempfile
 from pathlib import Path
 
@@ -23,13 +23,22 @@ def render_exr(spec: SceneSpec, emission: np.ndarray, settings: RenderSettings, 
     """Render with Cycles and return the EXR's layers (see blender_scenes.render)."""
     import blender_scenes  # the only bpy importer, loaded on first use
 
-    try:
+    with _device_errors(settings.device):
         blender_scenes.render(spec, emission, settings, exr_path, data_passes=data_passes)
+    return read_exr(exr_path)
+
+
+@contextlib.contextmanager
+def _device_errors(device: str):
+    """blender_scenes.RenderDeviceError -> a one-line ProcamError naming --render-device."""
+    import blender_scenes
+
+    try:
+        yield
     except blender_scenes.RenderDeviceError as e:
         from .errors import ProcamError
 
-        raise ProcamError("--render-device", str(e), settings.device, hint="use --render-device cpu") from None
-    return read_exr(exr_path)
+        raise ProcamError("--render-device", str(e), device, hint="use --render-device cpu") from None
 
 
 def check_render_device(device: str) -> None:
@@ -38,12 +47,8 @@ def check_render_device(device: str) -> None:
         return
     import blender_scenes
 
-    try:
+    with _device_errors(device):
         blender_scenes.check_device(device)
-    except blender_scenes.RenderDeviceError as e:
-        from .errors import ProcamError
-
-        raise ProcamError("--render-device", str(e), device, hint="use --render-device cpu") from None
 
 
 def render_linear(spec: SceneSpec, emission: np.ndarray, settings: RenderSettings,
@@ -59,8 +64,7 @@ def render_cycles_frame(spec: SceneSpec, settings: RenderSettings, T_proj_from_c
 
     Returns the linear Combined pass (H, W, 3) float32.
     """
-    pattern = pat.highlight_pattern(spec, T_proj_from_cam_believed, T_cam_from_tag)
-    layers = render_linear(spec, pat.projector_emission(spec.projector, pattern), settings)
+    layers = render_linear(spec, pat.highlight_emission(spec, T_proj_from_cam_believed, T_cam_from_tag), settings)
     return layers["Combined"][..., :3]
 
 
@@ -100,8 +104,7 @@ class FrameRenderer:
         return self._compositor
 
     def emission(self, T_proj_from_cam_believed, T_cam_from_tag=None) -> np.ndarray:
-        return pat.projector_emission(self.spec.projector,
-                                      pat.highlight_pattern(self.spec, T_proj_from_cam_believed, T_cam_from_tag))
+        return pat.highlight_emission(self.spec, T_proj_from_cam_believed, T_cam_from_tag)
 
     def frame_emission(self, emission: np.ndarray) -> np.ndarray:
         """Linear frame for any projector emission (H_p, W_p, 3)."""

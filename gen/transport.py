@@ -148,12 +148,12 @@ def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m:
     """
     from .camera_pipeline import CameraPipeline, apply
     from .labels import frame_labels
-    from .pattern import highlight_pattern, projector_emission
+    from .pattern import highlight_emission
 
     spec = compositor.spec
     offset = draw_offset(rng, dof, offset_range_m, rot_range_rad)
     T_b = geo.apply_offset(spec.projector.T, offset)
-    emission = projector_emission(spec.projector, highlight_pattern(spec, T_b, T_cam_from_tag))
+    emission = highlight_emission(spec, T_b, T_cam_from_tag)
     origin = (0, 0) if region is None else region[:2]
     img = apply(compositor.composite(emission, region), pipeline or CameraPipeline(), rng, origin=origin,
                 frame_size=(spec.camera.width, spec.camera.height))

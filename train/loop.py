@@ -22,10 +22,14 @@ from .model import OffsetRegressor, load_backbone_weights, load_checkpoint, save
 METRICS = "metrics.csv"
 
 
-def input_transform(meta: dict, train: bool) -> InputTransform:
-    """The input pipeline a checkpoint's meta describes (training adds corner jitter)."""
+def input_transform(meta: dict, train: bool, corners: str | None = None) -> InputTransform:
+    """The input pipeline a checkpoint's meta describes.
+
+    Training takes the label's corners with 0.5 px jitter; inference detects them, or
+    (``corners="label"``) takes corners handed in, without jitter."""
+    corners = corners or ("label" if train else "detect")
     return InputTransform(meta["input"], meta["full_size"], meta["roi_size"], meta["roi_side_m"],
-                          corners="label" if train else "detect", jitter_px=0.5 if train else 0.0)
+                          corners=corners, jitter_px=0.5 if train else 0.0)
 
 
 def make_meta(cfg: TrainConfig) -> dict:

@@ -25,8 +25,7 @@ class Predictor:
         self.device = resolve_device(device)
         self.model = model_from_checkpoint(ck).to(self.device)
         self.transform = input_transform(self.meta, train=False)
-        self.transform_given = input_transform(self.meta, train=True)
-        self.transform_given.jitter_px = 0.0  # corners handed in (e.g. from an ambient frame)
+        self.transform_given = input_transform(self.meta, train=False, corners="label")  # e.g. from an ambient frame
         self.axes = self.meta["axes"]
 
     @property
