@@ -115,6 +115,11 @@ def _table(spec: SceneSpec):
             tex = nt.nodes.new("ShaderNodeTexNoise")
             tex.inputs["Detail"].default_value = 6.0
             out = tex.outputs["Fac"]
+        elif t.texture == "checker":
+            tex = nt.nodes.new("ShaderNodeTexChecker")
+            tex.inputs["Color1"].default_value = (1.0, 1.0, 1.0, 1.0)
+            tex.inputs["Color2"].default_value = (0.0, 0.0, 0.0, 1.0)
+            out = tex.outputs["Fac"]
         else:
             tex = nt.nodes.new("ShaderNodeTexVoronoi")
             out = tex.outputs["Distance"]

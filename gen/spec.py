@@ -165,8 +165,9 @@ class TableSpec:
     """Principled roughness, [0, 1]."""
     specular: float = 0.5
     """Principled IOR level (specular), [0, 1]."""
-    texture: Literal["plain", "wood", "noise", "voronoi"] = "plain"
-    """Procedural pattern modulating the base colour."""
+    texture: Literal["plain", "wood", "noise", "voronoi", "checker"] = "plain"
+    """Procedural pattern modulating the base colour (checker: held out of the training
+    configs, used by the pseudo-real proxy domain)."""
     texture_scale: float = 10.0
     """Texture frequency (1/m) of the procedural pattern."""
     texture_contrast: float = 0.3

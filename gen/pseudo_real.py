@@ -1,0 +1,198 @@
+"""A pseudo-real capture: a PROXY for a real one, rendered from a held-out domain.
+
+No real captures ship with procam, so tests and demos of the sim-to-real tools need a
+stand-in. This writes a capture in the *real* format (gen.capture, docs/capture_format.md)
+from a domain that the training configs never draw: the materials, lighting, projector
+response and camera noise of ``configs/pseudo_real.toml`` (a table pattern training does
+not use, glossy paper and table, warm low-temperature lamps, a gamma/black-level/blurred
+projector, strong sensor noise, heavy JPEG), plus lens distortion, which the renderer
+itself never has. Everything it writes says PROXY; it is never real data.
+
+It records the way a rig does (the paper's protocol): per sequence, one image with the
+projector black (the ``ambient`` column), the tag pose from OpenCV's detector on that
+image (corners undistorted with the rig's K and distortion), then one image per injected
+offset with the highlight placed using the believed extrinsic and that tag pose. The
+ground truth a real rig lacks goes to ``truth.jsonl`` (pinhole pixel coordinates), for
+tests only.
+
+Scene streams: ``SeedSequence(seed, spawn_key=(2, i))`` (datasets use ``(i,)``, eval
+trials ``(1, i)``), so no pseudo-real scene is a training or eval scene.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import geometry as geo
+from .capture import PROXY_NOTE, SRC_FORMAT, Capture, distort
+from .errors import ProcamError
+
+#: OpenCV (k1, k2, p1, p2, k3) of the proxy camera: a typical wide webcam lens (barrel).
+DEFAULT_DIST = (-0.18, 0.08, 0.0008, -0.0006, 0.0)
+
+
+@dataclass(frozen=True)
+class PseudoRealSettings:
+    sequences: int = 6
+    """Number of sequences (one scene each)."""
+    seed: int = 0
+    """Root seed of the proxy's scenes (stream (2, i))."""
+    dist: tuple[float, ...] = DEFAULT_DIST
+    """Camera lens distortion, OpenCV coefficients k1, k2, p1, p2, k3."""
+
+    def check(self):
+        out = [] if self.sequences >= 1 else [("--sequences", "must be >= 1", self.sequences)]
+        if self.seed < 0:
+            out.append(("--seed", "must be >= 0", self.seed))
+        return out
+
+
+def proxy_rng(seed: int, i: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(2, i)))
+
+
+def rig_tag_pose(amb_u8: np.ndarray, spec, K: np.ndarray, dist: np.ndarray):
+    """What the rig's software does: detect the tag in its (distorted) image, undistort the
+    corners, solve the pose. Returns (T_cam_from_tag, corners_px pinhole) or (None, None)."""
+    import cv2
+
+    from .detect import detect_tags, refine_corners_ecc, tag_pose_from_corners
+
+    dets = [d for d in detect_tags(amb_u8, spec.tag.family) if d.tag_id == spec.tag.tag_id]
+    if not dets:
+        return None, None
+    c = refine_corners_ecc(amb_u8, dets[0], spec.tag.family)
+    c_pin = cv2.undistortPoints(c.reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
+    return tag_pose_from_corners(c_pin, K, spec.tag.size_m), c_pin
+
+
+def _sequence(cfg, settings: PseudoRealSettings, i: int) -> tuple[list[dict], list[dict], dict]:
+    """Render sequence ``i``: (frame rows, truth rows, {image name: sRGB uint8})."""
+    from .camera_pipeline import apply
+    from .config import check_visibility, scene_from_config
+    from .pattern import highlight_corners_px, projector_emission, tag_corners_px
+    from .randomize import sample_config
+    from .render import FrameRenderer
+    from .transport import draw_offset
+
+    rng = proxy_rng(settings.seed, i)
+    seq = cfg.sequence
+    dist = np.asarray(settings.dist, float)
+    rig = scene_from_config(cfg)  # one rig: camera and projector fixed, as in the paper's captures
+    for _ in range(20):
+        spec, pipe, factors = sample_config(cfg, rng)
+        spec = dataclasses.replace(spec, camera=rig.camera,
+                                   projector=dataclasses.replace(rig.projector, power_w=spec.projector.power_w))
+        try:
+            check_visibility(spec)
+            break
+        except ProcamError:
+            continue
+    else:
+        raise ProcamError("pseudo-real", f"sequence {i}: no scene where the fixed rig sees the tag in 20 draws")
+    o0 = draw_offset(rng, seq.dof, seq.offset_range_m, seq.rot_range_rad)
+    noise_rng = np.random.default_rng(rng.integers(0, 2**63 - 1))
+    fr = FrameRenderer(spec, cfg.render, "transport")
+    K = spec.camera.K
+    black = projector_emission(spec.projector, np.zeros((spec.projector.height, spec.projector.width, 3), np.float32))
+    amb = apply(distort(fr.frame_emission(black), K, dist), pipe, noise_rng)
+    T_cam_from_tag, _ = rig_tag_pose(amb, spec, K, dist)
+    if T_cam_from_tag is None:
+        raise ProcamError("pseudo-real", f"sequence {i}: the rig's detector found no tag in the ambient image")
+    name = f"s{i:03d}"
+    images = {f"images/{name}_ambient.png": amb}
+    rows, truth = [], []
+    for k, off in enumerate(seq.offsets(o0)):
+        T_b = geo.apply_offset(spec.projector.T, off)
+        img = apply(distort(fr.frame(T_b, T_cam_from_tag), K, dist), pipe, noise_rng)
+        rel = f"images/{name}_{k:02d}.png"
+        images[rel] = img
+        n = len(geo.DOF_AXES[seq.dof])
+        rows.append({"image": rel, "sequence": name, "step": k, "offset": [float(v) for v in np.asarray(off)[:n]],
+                     "ambient": f"images/{name}_ambient.png"})
+        truth.append({"image": rel, "sequence": name, "step": k, "proxy": True,
+                      "highlight_corners_px": highlight_corners_px(spec, T_b, T_cam_from_tag).tolist(),
+                      "tag_corners_px": tag_corners_px(spec).tolist(),
+                      "T_cam_from_tag_true": spec.T_cam_from_tag.tolist(),
+                      "T_cam_from_tag_rig": T_cam_from_tag.tolist(),
+                      "pixel_coordinates": "pinhole (undistorted) camera px", "factors": factors,
+                      "spec": spec.to_dict()})
+    return rows, truth, images
+
+
+def make_pseudo_real(cfg, out, settings: PseudoRealSettings, progress: bool = True) -> Path:
+    """Write a pseudo-real capture (real format, marked PROXY) to ``out``; resumable.
+
+    Each finished sequence is kept under ``out/.sequences/`` so a rerun after a kill goes
+    on from there; capture.json and frames.csv are written last.
+    """
+    from tqdm import tqdm
+
+    from .io import write_json, write_png, write_text
+    from .versions import versions
+
+    for field, msg, value in settings.check():
+        raise ProcamError(field, msg, value)
+    r = cfg.randomize
+    for name in ("tag_id", "tag_size_m", "highlight_size_scale"):
+        v = getattr(r, name)
+        if r.enabled and v[0] != v[1]:
+            raise ProcamError(f"randomize.{name}", "a capture has one tag and one highlight: give a fixed range [v, v]",
+                              list(v))
+    out = Path(out)
+    if (out / "capture.json").exists():
+        raise ProcamError("--out", "already holds a capture; choose a new folder", str(out))
+    if out.exists() and any(p for p in out.iterdir() if p.name != ".sequences"):
+        raise ProcamError("--out", "exists and is not an unfinished pseudo-real capture", str(out))
+    sp = out / ".sequences"
+    first = None
+    for i in tqdm(range(settings.sequences), desc="pseudo-real sequences", unit="seq", disable=not progress):
+        marker = sp / f"s{i:03d}.json"
+        if marker.exists():
+            continue
+        rows, truth, images = _sequence(cfg, settings, i)
+        for rel, img in images.items():
+            write_png(out / rel, img)
+        write_json(marker, {"rows": rows, "truth": truth})  # written last: the sequence is done
+    rows, truth = [], []
+    for i in range(settings.sequences):
+        d = json.loads((sp / f"s{i:03d}.json").read_text())
+        rows += d["rows"]
+        truth += d["truth"]
+    from .spec import SceneSpec
+
+    s0 = SceneSpec.from_dict(truth[0]["spec"])
+    cap = Capture((s0.camera.width, s0.camera.height), s0.camera.K, np.asarray(settings.dist, float),
+                  (s0.projector.width, s0.projector.height), s0.projector.K, s0.projector.T, s0.tag.family,
+                  s0.tag.tag_id, s0.tag.size_m, s0.highlight.size_m, s0.highlight.color, cfg.sequence.dof, True)
+    d = cap.to_json_dict(SRC_FORMAT, note=PROXY_NOTE,
+                         generator={"seed": settings.seed, "sequences": settings.sequences, "config": cfg_to_dict(cfg),
+                                    "versions": versions()})
+    axes = geo.DOF_AXES[cfg.sequence.dof]
+    from .capture import OFFSET_COLUMNS
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["image", "sequence", "step", *[OFFSET_COLUMNS[a] for a in axes], "ambient"])
+    for r in rows:
+        w.writerow([r["image"], r["sequence"], r["step"], *[repr(v) for v in r["offset"]], r["ambient"]])
+    write_text(out / "truth.jsonl", "".join(json.dumps({k: v for k, v in t.items() if k != "spec"}) + "\n" for t in truth))
+    write_text(out / "PROXY.md", f"# {PROXY_NOTE}\n\nA stand-in for a real capture, made by `procam pseudo-real` "
+                                 "from a held-out synthetic domain (configs/pseudo_real.toml). Do not report "
+                                 "figures on it as real-world results. truth.jsonl holds the ground truth a "
+                                 "real rig does not have.\n")
+    write_text(out / "frames.csv", buf.getvalue())
+    write_json(out / "capture.json", d)  # last: its presence marks the capture complete
+    return out
+
+
+def cfg_to_dict(cfg) -> dict:
+    from .serde import to_dict
+
+    return to_dict(cfg)
