@@ -199,6 +199,88 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_pseudo_real(args) -> int:
+    """A PROXY capture in the real format, from the held-out domain of configs/pseudo_real.toml."""
+    import dataclasses
+
+    from .config import load_config, override
+    from .pseudo_real import DEFAULT_DIST, PseudoRealSettings, make_pseudo_real
+
+    cfg = override(load_config(args.config), width=args.width, height=args.height, samples=args.samples)
+    dist = tuple(args.dist) if args.dist else DEFAULT_DIST
+    if len(dist) not in (4, 5):
+        from .errors import ProcamError
+
+        raise ProcamError("--dist", "expects 4 or 5 OpenCV coefficients (k1 k2 p1 p2 [k3])", list(dist))
+    st = PseudoRealSettings(sequences=args.sequences, seed=cfg.seed if args.seed is None else args.seed, dist=dist)
+    out = make_pseudo_real(dataclasses.replace(cfg), args.out, st)
+    print(f"wrote a PROXY capture (not real data): {out}")
+    return 0
+
+
+def cmd_import_real(args) -> int:
+    from .capture import import_real
+
+    man = import_real(args.src, args.out)
+    print(f"imported {man['counts']['frames']} frames in {man['counts']['sequences']} sequences -> {args.out}"
+          + (" (PROXY capture)" if man["proxy"] else ""))
+    return 0
+
+
+def cmd_twin(args) -> int:
+    import dataclasses
+    import time
+
+    from .config import load_config
+    from .twin import make_twin
+
+    settings = load_config(args.config).render if args.config else None
+    from .spec import RenderSettings
+
+    settings = settings or RenderSettings()
+    if args.samples is not None:
+        if args.samples <= 0:
+            from .errors import ProcamError
+
+            raise ProcamError("--samples", "must be positive", args.samples)
+        settings = dataclasses.replace(settings, samples=args.samples)
+    if args.render_device:
+        from .render import check_render_device
+
+        check_render_device(args.render_device)
+        settings = dataclasses.replace(settings, device=args.render_device)
+    t0 = time.perf_counter()
+    man = make_twin(args.real, args.out, settings)
+    n = man["counts"]["frames"]
+    print(f"{n} twin frames in {time.perf_counter() - t0:.1f} s -> {args.out}")
+    return 0
+
+
+def cmd_gap(args) -> int:
+    from .serde import from_dict
+    from eval.gap import GapConfig, gap_report
+
+    d = {"max_sim": args.max_sim, "seed": args.seed, "worst": args.worst, "imagenet_weights": args.imagenet_weights}
+    cfg = from_dict(GapConfig, {k: v for k, v in d.items() if v is not None})
+    res = gap_report(args.model, args.real, args.out, sim_root=args.sim, twin_root=args.twin, cfg=cfg,
+                     device=args.device)
+    for name, v in res["open_loop"].items():
+        print(f"{name:>5}: open-loop L2 median {v['l2_mm']['median']:.2f} mm over {v['frames']} frames")
+    for kind, block in res["features"].items():
+        for name, b in block.items():
+            if b:
+                acc = b["classifier"]["accuracy"] if b["classifier"] else float("nan")
+                print(f"{kind} features {name}: KID {b['kid']:.4g}, FID {b['fid']:.4g}, classifier {acc:.2f}")
+    if "twin_pairs" in res:
+        t = res["twin_pairs"]
+        print(f"twin pairs: PSNR {t['psnr_db']['median']:.1f} dB, SSIM {t['ssim']['median']:.3f}, "
+              f"highlight corners {t['highlight_corner_disagreement_px']['median']:.2f} px (medians)")
+    if res["proxy"]:
+        print("note: the 'real' capture is a PROXY (pseudo-real), not real data")
+    print(f"{args.out}/gap.html")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="procam", description="Physically based camera-projector calibration data, training and closed-loop evaluation.")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
@@ -288,6 +370,41 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output PNG")
     p.add_argument("--n", type=int, default=16, help="number of frames")
     p.set_defaults(func=cmd_preview)
+
+    p = sub.add_parser("pseudo-real", help="render a PROXY capture in the real format from a held-out domain")
+    p.add_argument("--config", default="configs/pseudo_real.toml", help="held-out domain config")
+    p.add_argument("--out", required=True, help="capture folder (SRC for import-real)")
+    p.add_argument("--sequences", type=int, default=6, help="sequences (one scene each; steps from [sequence])")
+    p.add_argument("--seed", type=int, help="root seed (default: the config's seed)")
+    p.add_argument("--dist", nargs="+", type=float, help="lens distortion k1 k2 p1 p2 [k3] (default a barrel webcam)")
+    _add_size_overrides(p)
+    p.set_defaults(func=cmd_pseudo_real)
+
+    p = sub.add_parser("import-real", help="validate a real capture folder and write its normalized copy")
+    p.add_argument("src", metavar="SRC", help="capture folder: capture.json, frames.csv, images (docs/capture_format.md)")
+    p.add_argument("--out", required=True, help="normalized capture folder (REAL), must be new")
+    p.set_defaults(func=cmd_import_real)
+
+    p = sub.add_parser("twin", help="render the digital twin of every frame of an imported capture")
+    p.add_argument("--real", required=True, help="imported capture (procam import-real output)")
+    p.add_argument("--out", required=True, help="twin folder (TWIN), must be new; an interrupted run resumes")
+    p.add_argument("--config", help="TOML whose [render] section sets Cycles (default: 32 samples, CPU)")
+    p.add_argument("--samples", type=int, help="Cycles samples per pixel of the one bases render per sequence")
+    p.add_argument("--render-device", choices=["cpu", "cuda", "optix"], help="Cycles device")
+    p.set_defaults(func=cmd_twin)
+
+    p = sub.add_parser("gap", help="sim-to-real gap report: open-loop errors, KID/FID, domain classifier, twin pairs")
+    p.add_argument("--model", required=True, help="checkpoint (RUN/best.pt)")
+    p.add_argument("--real", required=True, help="imported capture (procam import-real)")
+    p.add_argument("--sim", help="synthetic dataset (procam gen); its test split is used")
+    p.add_argument("--twin", help="the capture's twin (procam twin)")
+    p.add_argument("--out", required=True, help="report folder: gap.json, gap.html, worst/")
+    p.add_argument("--max-sim", type=int, help="at most this many synthetic frames (default 300)")
+    p.add_argument("--worst", type=int, help="worst twin pairs shown (default 4)")
+    p.add_argument("--imagenet-weights", help="imagenet (default, if cached) | none | PATH: ImageNet ResNet-50 features")
+    p.add_argument("--seed", type=int, help="seed of the subsets and folds (default 0)")
+    p.add_argument("--device", default="cpu", choices=["auto", "cpu", "cuda"], help="torch device")
+    p.set_defaults(func=cmd_gap)
     return ap
 
 

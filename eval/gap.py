@@ -1,0 +1,383 @@
+"""The sim-to-real gap of a trained model: open-loop errors, feature distances, twin pairs.
+
+Inputs: a checkpoint, an imported real capture (gen.capture), optionally a synthetic
+dataset (``--sim``) and the capture's digital twin (``--twin``, gen.twin). Outputs in
+``GAPREPORT``: ``gap.json`` and a self-contained ``gap.html`` with the worst pairs.
+
+- Open loop: the model's prediction on every frame against its label (``-offset``), per
+  axis in mm (MAE, RMSE, bias, median |e|), on real, synthetic and twin frames.
+- Features: the model's pooled backbone features of its own input (the tag-centred
+  crop or the full frame); KID and FID between domains, with the same statistics between
+  two random halves of the synthetic set as the no-gap reference; the same on ImageNet
+  features when those weights are available (``imagenet_weights``).
+- A domain classifier (logistic regression, k-fold) on the model's features: 0.5 = the
+  domains cannot be told apart.
+- Twin pairs: PSNR and SSIM on the tag region, and the highlight-corner disagreement
+  (px) between the corners detected in the real frame and in its twin.
+"""
+from __future__ import annotations
+
+import dataclasses
+import html
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gen.errors import ProcamError
+
+
+@dataclass(frozen=True)
+class GapConfig:
+    max_sim: int = 300
+    """At most this many synthetic frames (drawn from the dataset's test split, else all)."""
+    seed: int = 0
+    """Seed of every draw here: the synthetic subset, the halves, KID subsets, classifier folds."""
+    batch_size: int = 16
+    """Frames per forward pass."""
+    kid_subsets: int = 100
+    """KID: number of random subset pairs."""
+    kid_subset_size: int = 1000
+    """KID: rows per subset (capped by the smaller set)."""
+    folds: int = 5
+    """Domain classifier: cross-validation folds (capped by the smaller set)."""
+    tag_margin: float = 0.35
+    """Tag region for PSNR/SSIM: the tag corners' box grown by this fraction on each side."""
+    worst: int = 4
+    """Number of worst twin pairs shown side by side."""
+    imagenet_weights: str = "imagenet"
+    """ImageNet ResNet-50 features: imagenet (torchvision's, if cached), none, or a state-dict PATH."""
+
+    def check(self):
+        out = []
+        for n in ("max_sim", "batch_size", "kid_subsets", "worst"):
+            if getattr(self, n) < 1:
+                out.append((f"--{n.replace('_', '-')}", "must be >= 1", getattr(self, n)))
+        if self.folds < 2:
+            out.append(("--folds", "must be >= 2", self.folds))
+        if self.tag_margin < 0:
+            out.append(("--tag-margin", "must be >= 0", self.tag_margin))
+        return out
+
+
+@dataclass
+class Domain:
+    name: str
+    images: list
+    rows: list
+    corners: list
+    preds_m: np.ndarray | None = None
+    feats: np.ndarray | None = None
+    feats_imagenet: np.ndarray | None = None
+
+
+def _real_domain(root, name: str) -> Domain:
+    from gen.capture import load_real
+    from gen.io import read_image_rgb
+
+    _, rows = load_real(root, "--real" if name == "real" else "--twin")
+    imgs = [read_image_rgb(Path(root) / r["frame"]) for r in rows]
+    return Domain(name, imgs, rows, [np.asarray(r["tag_corners_px"], float) for r in rows])
+
+
+def _sim_domain(root, n: int, rng: np.random.Generator) -> Domain:
+    from gen.dataset import load_manifest, read_labels
+    from gen.detect import detect_tags
+    from gen.io import read_image_rgb
+
+    load_manifest(root)
+    rows = read_labels(root, "test") or read_labels(root)
+    if len(rows) > n:
+        rows = [rows[i] for i in sorted(rng.choice(len(rows), n, replace=False))]
+    imgs, corners = [], []
+    for r in rows:
+        img = read_image_rgb(Path(root) / r["frame"])
+        # the same corner source as real frames: the detector, the label only when it misses
+        d = [d for d in detect_tags(img, r["tag_family"]) if d.tag_id == r["tag_id"]]
+        imgs.append(img)
+        corners.append(d[0].corners_px if d else np.asarray(r["tag_corners_px"], float))
+    return Domain("sim", imgs, rows, corners)
+
+
+def _inputs(predictor, dom: Domain):
+    from train.data import to_tensor
+
+    tf = predictor.transform_given
+    return [to_tensor(tf(img, {"tag_size_m": r["tag_size_m"], "tag_corners_px": c.tolist()}))
+            for img, r, c in zip(dom.images, dom.rows, dom.corners)]
+
+
+def _run(net_fn, xs: list, batch: int, resize: int | None = None) -> np.ndarray:
+    import torch
+    import torch.nn.functional as F
+
+    outs = []
+    with torch.no_grad():
+        for k in range(0, len(xs), batch):
+            x = torch.stack(xs[k:k + batch])
+            if resize and x.shape[-1] != resize:
+                x = F.interpolate(x, size=(resize, resize), mode="bilinear", align_corners=False)
+            outs.append(net_fn(x).float().cpu().numpy())
+    return np.concatenate(outs).astype(np.float64)
+
+
+def axis_errors(preds_m: np.ndarray, labels_m: np.ndarray, axes) -> dict:
+    """Per-axis open-loop error in mm (rad for rotations): MAE, RMSE, bias, median |e|."""
+    e = np.asarray(preds_m) - np.asarray(labels_m)
+    out = {}
+    for j, a in enumerate(axes):
+        s = 1e3 if a in ("x", "y", "z") else 1.0
+        ej = e[:, j] * s
+        out[a] = {"mae": float(np.mean(np.abs(ej))), "rmse": float(np.sqrt(np.mean(ej ** 2))),
+                  "bias": float(np.mean(ej)), "median_abs": float(np.median(np.abs(ej))),
+                  "units": "mm" if s == 1e3 else "rad"}
+    t = [j for j, a in enumerate(axes) if a in ("x", "y", "z")]
+    l2 = np.linalg.norm(e[:, t], axis=1) * 1e3
+    out["l2_mm"] = {"mean": float(l2.mean()), "median": float(np.median(l2)), "p95": float(np.percentile(l2, 95))}
+    out["frames"] = int(len(e))
+    return out
+
+
+def feature_gap(fa: np.ndarray, fb: np.ndarray, cfg: GapConfig, rng: np.random.Generator) -> dict:
+    """KID (mean, std), FID and domain-classifier accuracy between two feature sets."""
+    from .gap_metrics import domain_classifier_accuracy, fid, kid
+
+    k, ks = kid(fa, fb, rng, cfg.kid_subsets, cfg.kid_subset_size)
+    folds = min(cfg.folds, len(fa), len(fb))
+    clf = domain_classifier_accuracy(fa, fb, rng, folds=folds) if folds >= 2 else None
+    return {"kid": k, "kid_std": ks, "fid": fid(fa, fb), "classifier": clf, "n": [len(fa), len(fb)]}
+
+
+def halves(feats: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    p = rng.permutation(len(feats))
+    h = len(feats) // 2
+    return feats[p[:h]], feats[p[h:2 * h]]
+
+
+def _imagenet_net(spec: str):
+    """(net_fn, status) for ImageNet ResNet-50 features, or (None, reason)."""
+    if spec == "none":
+        return None, "skipped (--imagenet-weights none)"
+    from train.model import OffsetRegressor, load_backbone_weights
+
+    m = OffsetRegressor("resnet50", 1).eval()
+    try:
+        load_backbone_weights(m, "resnet50", spec)
+    except ProcamError as e:
+        if spec == "imagenet":
+            return None, f"unavailable: {e}"
+        raise
+    return m.features, f"resnet50 from {spec}"
+
+
+def twin_pairs(real: Domain, twin: Domain, real_root, twin_root, cfg: GapConfig) -> list[dict]:
+    """Per pair: PSNR, SSIM (tag region), detected highlight corners in both and their distance."""
+    from gen.detect import highlight_corners
+    from gen.io import read_image_rgb
+
+    from .gap_metrics import psnr, region_box, ssim
+
+    by_frame = {r["frame"]: (img, r) for img, r in zip(twin.images, twin.rows)}
+    amb_cache = {}
+
+    def ambient(root, rel):
+        if not rel:
+            return None
+        key = (str(root), rel)
+        if key not in amb_cache:
+            amb_cache[key] = read_image_rgb(Path(root) / rel)
+        return amb_cache[key]
+
+    out = []
+    for img, r, c in zip(real.images, real.rows, real.corners):
+        if r["frame"] not in by_frame:
+            raise ProcamError("--twin", f"has no twin of {r['frame']} (make it with procam twin --real ...)")
+        timg, tr = by_frame[r["frame"]]
+        y0, y1, x0, x1 = region_box(c, cfg.tag_margin, img.shape)
+        ref = np.asarray(tr["twin"]["highlight_corners_px"], float)
+        color = tuple(r["highlight_color"])
+        hr = highlight_corners(img, ref, color, ambient_rgb_u8=ambient(real_root, r.get("ambient")))
+        ht = highlight_corners(timg, ref, color, ambient_rgb_u8=ambient(twin_root, tr.get("ambient")))
+        dis = float(np.mean(np.linalg.norm(hr - ht, axis=1))) if hr is not None and ht is not None else float("nan")
+        out.append({"frame": r["frame"], "sequence": r["sequence"], "step": r["step"],
+                    "psnr_db": psnr(img[y0:y1, x0:x1], timg[y0:y1, x0:x1]),
+                    "ssim": ssim(img[y0:y1, x0:x1], timg[y0:y1, x0:x1]),
+                    "highlight_corner_disagreement_px": dis,
+                    "highlight_found": {"real": hr is not None, "twin": ht is not None},
+                    "box": [y0, y1, x0, x1]})
+    return out
+
+
+def _stats(v) -> dict:
+    v = np.asarray([x for x in v if np.isfinite(x)], float)
+    if not len(v):
+        return {"median": float("nan"), "mean": float("nan"), "max": float("nan"), "n": 0}
+    return {"median": float(np.median(v)), "mean": float(v.mean()), "max": float(v.max()), "n": int(len(v))}
+
+
+def side_by_side(real_img, twin_img, box, tile: int = 256):
+    """real | twin | 4x |difference| of the tag region, each ``tile`` px, uint8 RGB."""
+    import cv2
+
+    y0, y1, x0, x1 = box
+    a, b = real_img[y0:y1, x0:x1], twin_img[y0:y1, x0:x1]
+    d = np.clip(4 * np.abs(a.astype(np.int16) - b.astype(np.int16)), 0, 255).astype(np.uint8)
+    return np.hstack([cv2.resize(x, (tile, tile), interpolation=cv2.INTER_NEAREST) for x in (a, b, d)])
+
+
+def gap_report(model_path, real_root, out, sim_root=None, twin_root=None, cfg: GapConfig = GapConfig(),
+               device: str = "cpu", progress: bool = True) -> dict:
+    """Compute every metric and write gap.json, gap.html and the worst pairs; returns gap.json's dict."""
+    from tqdm import tqdm
+
+    from gen.io import write_json, write_png
+    from gen.versions import versions
+    from train.predict import Predictor
+
+    for field, msg, value in cfg.check():
+        raise ProcamError(field, msg, value)
+    if sim_root is None and twin_root is None:
+        raise ProcamError("--sim", "pass --sim DATASET and/or --twin TWIN for the synthetic side")
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ProcamError("--out", "exists and is not a folder", str(out))
+    rng = np.random.default_rng(cfg.seed)
+    pred = Predictor(model_path, device)
+    real = _real_domain(real_root, "real")
+    if real.rows[0]["dof"] != pred.dof:
+        raise ProcamError("--model", f"was trained for dof {pred.dof!r}, the capture has {real.rows[0]['dof']!r}",
+                          str(model_path))
+    doms = [real]
+    if sim_root is not None:
+        doms.append(_sim_domain(sim_root, cfg.max_sim, rng))
+    if twin_root is not None:
+        doms.append(_real_domain(twin_root, "twin"))
+    inet, inet_status = _imagenet_net(cfg.imagenet_weights)
+    scale = pred.meta["label_scale"]
+    for d in tqdm(doms, desc="domains", unit="set", disable=not progress):
+        xs = _inputs(pred, d)
+        d.preds_m = _run(pred.model, xs, cfg.batch_size) / scale
+        d.feats = _run(pred.model.features, xs, cfg.batch_size)
+        if inet is not None:
+            d.feats_imagenet = _run(inet, xs, cfg.batch_size, resize=224)
+    by = {d.name: d for d in doms}
+    res = {"format": "procam-gap/1", "proxy": bool(real.rows and _is_proxy(real_root)),
+           "model": str(model_path), "real": str(real_root), "sim": None if sim_root is None else str(sim_root),
+           "twin": None if twin_root is None else str(twin_root), "config": dataclasses.asdict(cfg),
+           "versions": versions(), "axes": pred.axes, "open_loop": {}, "features": {}, "imagenet": inet_status}
+    for d in doms:
+        res["open_loop"][d.name] = axis_errors(d.preds_m, np.array([r["label"] for r in d.rows]), pred.axes)
+    pairs_feats = []
+    if "sim" in by:
+        pairs_feats += [("sim_vs_real", by["sim"], real), ("sim_half_vs_half", None, by["sim"])]
+    if "twin" in by:
+        pairs_feats += [("twin_vs_real", by["twin"], real)]
+    for kind, attr in (("model", "feats"), ("imagenet", "feats_imagenet")):
+        if kind == "imagenet" and inet is None:
+            continue
+        block = {}
+        for name, a, b in pairs_feats:
+            fb = getattr(b, attr)
+            if a is None:  # the no-gap reference: two halves of one synthetic set
+                h1, h2 = halves(fb, rng)
+                block[name] = feature_gap(h1, h2, cfg, rng) if len(h1) >= 2 else None
+            else:
+                block[name] = feature_gap(getattr(a, attr), fb, cfg, rng)
+        res["features"][kind] = block
+    worst_imgs = []
+    if "twin" in by:
+        pairs = twin_pairs(real, by["twin"], real_root, twin_root, cfg)
+        res["twin_pairs"] = {"pairs": pairs, "psnr_db": _stats([p["psnr_db"] for p in pairs]),
+                             "ssim": _stats([p["ssim"] for p in pairs]),
+                             "highlight_corner_disagreement_px": _stats([p["highlight_corner_disagreement_px"] for p in pairs]),
+                             "highlight_missed": {"real": sum(not p["highlight_found"]["real"] for p in pairs),
+                                                  "twin": sum(not p["highlight_found"]["twin"] for p in pairs)}}
+        tw = {r["frame"]: img for img, r in zip(by["twin"].images, by["twin"].rows)}
+        rimg = {r["frame"]: img for img, r in zip(real.images, real.rows)}
+        order = sorted(pairs, key=lambda p: p["ssim"])[:cfg.worst]
+        for k, p in enumerate(order):
+            rel = f"worst/{k:02d}_{Path(p['frame']).stem}.png"
+            write_png(out / rel, side_by_side(rimg[p["frame"]], tw[p["frame"]], p["box"]))
+            worst_imgs.append((rel, p))
+        res["worst_pairs"] = [rel for rel, _ in worst_imgs]
+    write_json(out / "gap.json", _finite(res))
+    write_html(res, out, worst_imgs)
+    return res
+
+
+def _is_proxy(root) -> bool:
+    try:
+        return bool(json.loads((Path(root) / "capture.json").read_text()).get("proxy"))
+    except (OSError, json.JSONDecodeError):
+        return False
+
+
+def _finite(o):
+    """NaN/inf -> None so gap.json is strict JSON."""
+    if isinstance(o, float):
+        return o if np.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    return o
+
+
+def _f(v, nd=3):
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "–"
+    return f"{v:.{nd}g}" if isinstance(v, float) else html.escape(str(v))
+
+
+def write_html(res: dict, out: Path, worst_imgs) -> Path:
+    from gen.io import write_text
+
+    from .report import _b64
+
+    axes = res["axes"]
+    ol = res["open_loop"]
+    head = "".join(f"<th>{a} MAE</th><th>{a} bias</th>" for a in axes)
+    rows = "".join(
+        f"<tr><td>{html.escape(n)}</td><td>{v['frames']}</td>"
+        + "".join(f"<td>{_f(v[a]['mae'])}</td><td>{_f(v[a]['bias'])}</td>" for a in axes)
+        + f"<td>{_f(v['l2_mm']['median'])}</td><td>{_f(v['l2_mm']['p95'])}</td></tr>" for n, v in ol.items())
+    feat = ""
+    for kind, block in res["features"].items():
+        fr = "".join(
+            f"<tr><td>{html.escape(n)}</td><td>{_f(b['kid'])} ± {_f(b['kid_std'])}</td><td>{_f(b['fid'])}</td>"
+            f"<td>{_f(b['classifier']['accuracy']) if b['classifier'] else '–'}</td><td>{b['n'][0]} / {b['n'][1]}</td></tr>"
+            for n, b in block.items() if b)
+        feat += (f"<h3>{html.escape(kind)} features</h3><table><tr><th>pair</th><th>KID</th><th>FID</th>"
+                 f"<th>domain classifier accuracy (chance 0.5)</th><th>n</th></tr>{fr}</table>")
+    twin = ""
+    if "twin_pairs" in res:
+        t = res["twin_pairs"]
+        twin = ("<h2>Twin vs real, pair by pair (tag region)</h2><table><tr><th></th><th>median</th><th>mean</th>"
+                "<th>max</th><th>n</th></tr>"
+                + "".join(f"<tr><td>{k}</td><td>{_f(t[k]['median'])}</td><td>{_f(t[k]['mean'])}</td>"
+                          f"<td>{_f(t[k]['max'])}</td><td>{t[k]['n']}</td></tr>"
+                          for k in ("psnr_db", "ssim", "highlight_corner_disagreement_px"))
+                + f"</table><p>highlight not found: real {t['highlight_missed']['real']}, "
+                  f"twin {t['highlight_missed']['twin']}</p><h3>Worst pairs (lowest SSIM): real | twin | 4×|difference|</h3>"
+                + "".join(f"<figure><img alt='{html.escape(p['frame'])}' src='{_b64(out / rel, 'image/png')}'>"
+                          f"<figcaption>{html.escape(p['frame'])}: SSIM {_f(p['ssim'])}, PSNR {_f(p['psnr_db'])} dB, "
+                          f"corners {_f(p['highlight_corner_disagreement_px'])} px</figcaption></figure>"
+                          for rel, p in worst_imgs))
+    proxy = ("<p class='proxy'>PROXY: the 'real' capture here is a pseudo-real set rendered by procam, "
+             "not real data.</p>") if res["proxy"] else ""
+    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>procam sim-to-real gap</title>
+<style>body{{font-family:sans-serif;margin:24px;color:#222}} table{{border-collapse:collapse;margin:8px 0 18px}}
+td,th{{border:1px solid #bbb;padding:4px 8px;font-size:13px;text-align:right}} th{{background:#eee}}
+.proxy{{background:#fff3cd;padding:8px;border:1px solid #e0c060}} figure{{display:block;margin:8px 0}}</style>
+</head><body><h1>Sim-to-real gap</h1>{proxy}
+<p>model <code>{html.escape(res['model'])}</code>; real <code>{html.escape(res['real'])}</code>;
+sim <code>{html.escape(str(res['sim']))}</code>; twin <code>{html.escape(str(res['twin']))}</code>.
+ImageNet features: {html.escape(res['imagenet'])}.</p>
+<h2>Open-loop prediction error (mm; per axis, and the translation L2)</h2>
+<table><tr><th>frames</th><th>n</th>{head}<th>L2 median</th><th>L2 p95</th></tr>{rows}</table>
+<h2>Feature distributions</h2><p>sim_half_vs_half is the no-gap reference: two random halves of the synthetic set.</p>
+{feat}{twin}</body></html>"""
+    p = out / "gap.html"
+    write_text(p, page)
+    return p
