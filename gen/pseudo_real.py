@@ -148,10 +148,16 @@ def make_pseudo_real(cfg, out, settings: PseudoRealSettings, progress: bool = Tr
     out = Path(out)
     if (out / "capture.json").exists():
         raise ProcamError("--out", "already holds a capture; choose a new folder", str(out))
-    if out.exists() and any(p for p in out.iterdir() if p.name != ".sequences"):
-        raise ProcamError("--out", "exists and is not an unfinished pseudo-real capture", str(out))
+    if out.exists() and any(out.iterdir()) and not (out / ".sequences" / "settings.json").exists():
+        raise ProcamError("--out", "exists and is not an unfinished pseudo-real capture; choose a new folder", str(out))
     sp = out / ".sequences"
-    first = None
+    key = {"seed": settings.seed, "dist": list(settings.dist), "config": cfg_to_dict(cfg)}
+    if (sp / "settings.json").exists():
+        if json.loads((sp / "settings.json").read_text()) != json.loads(json.dumps(key)):
+            raise ProcamError("--out", "holds an unfinished pseudo-real capture made with other settings; "
+                                       "choose a new folder", str(out))
+    else:
+        write_json(sp / "settings.json", key)
     for i in tqdm(range(settings.sequences), desc="pseudo-real sequences", unit="seq", disable=not progress):
         marker = sp / f"s{i:03d}.json"
         if marker.exists():

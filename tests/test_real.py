@@ -262,3 +262,31 @@ def test_gap_bad_input(world, tmp_path):
     r = run_cli("gap", "--model", world["model"], "--real", world["src"], "--sim", world["ds"], "--out", tmp_path / "g")
     assert r.returncode == 2 and "--real" in r.stderr and "import-real" in r.stderr
     assert not (tmp_path / "g").exists()
+
+
+def test_killed_twin_resumes_to_the_same_twin(world, tmp_path):
+    """SIGKILL after the first sequence is done, rerun: the same frames, byte for byte, as
+    the uninterrupted twin, and no work folder left behind."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "twin"
+    cmd = [sys.executable, "-m", "gen.cli", "twin", "--real", str(world["real"]), "--out", str(out), "--samples", "64"]
+    p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    marker = tmp_path / ".twin.partial" / "sequences" / "000.jsonl"
+    deadline = time.time() + 300
+    while not marker.exists():
+        assert p.poll() is None and time.time() < deadline, "twin ended before it could be killed"
+        time.sleep(0.05)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    assert not out.exists()
+    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    a = json.loads((out / "manifest.json").read_text())["checksums"]
+    b = json.loads((world["twin"] / "manifest.json").read_text())["checksums"]
+    imgs = {k for k in b if k.endswith(".png")}
+    assert len(imgs) == 24 and all(a[k] == b[k] for k in imgs)
+    assert not (tmp_path / ".twin.partial").exists()
