@@ -124,20 +124,37 @@ def highlight_emission(spec: SceneSpec, T_proj_from_cam_believed: np.ndarray,
 
 
 def projector_emission(proj: ProjectorSpec, pattern: np.ndarray) -> np.ndarray:
-    """Pattern values -> emitted linear fraction (H_p, W_p, 3) float32.
+    """Pattern values -> emitted linear fraction (H_p, W_p[, C]) float32.
 
-    black level and response: ``black + (1 - black) * v**gamma``, then Gaussian lens blur
-    of ``blur_px``. Both the Cycles renderer and the compositor go through this one
-    function.
+    Order: the blur first (Gaussian of ``blur_px`` projector px on the pattern values),
+    then the black level and response: ``black + (1 - black) * v**gamma``. Both the Cycles
+    renderer and the compositor go through this one function.
+
+    Why blur before the response: ``blur_px`` stands for what gives a stripe's edge
+    intermediate *values* before the response acts (the projector's scaler and keystone
+    resampling, filtering of its input, a pattern that is not pixel-aligned), not for an
+    optical spread of the emitted light. For binary patterns (0/1) the response alone
+    changes nothing (0**g = 0, 1**g = 1), and a blur applied after it would give the same
+    edges for every gamma, so gamma could not disturb Gray-code decoding at all, which is
+    a known failure of real rigs. With this order an edge carries intermediate values v,
+    which the response maps to v**gamma: a decoder that thresholds each pattern at the
+    mid-grey (white + black) / 2 moves every edge towards the bright side (by 0.61 sigma
+    at gamma 2.2: where Phi(x / sigma)**2.2 = 1/2), while a decoder that compares each
+    pattern with its inverse stays exact (v**g and (1 - v)**g cross at v = 0.5 for every g).
+    The order only matters when both ``blur_px > 0`` and ``gamma != 1``; the defaults are
+    0 and 1.
     """
     v = np.asarray(pattern, np.float32)
     if v.min() < 0.0 or v.max() > 1.0:
         v = np.clip(v, 0.0, 1.0)
     if proj.black_level == 0.0 and proj.gamma == 1.0 and proj.blur_px == 0.0:
         return v  # an ideal projector: emitted = value
+    if proj.blur_px > 0:
+        v = cv2.GaussianBlur(v, (0, 0), proj.blur_px, borderType=cv2.BORDER_CONSTANT)
+        if v.ndim < np.ndim(pattern):  # OpenCV drops a single channel axis
+            v = v[..., None]
+        v = np.clip(v, 0.0, 1.0)
     if proj.gamma != 1.0:
         v = v ** np.float32(proj.gamma)
     e = proj.black_level + (1.0 - proj.black_level) * v
-    if proj.blur_px > 0:
-        e = cv2.GaussianBlur(e, (0, 0), proj.blur_px, borderType=cv2.BORDER_CONSTANT)
     return e.astype(np.float32)

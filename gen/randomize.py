@@ -104,6 +104,16 @@ class RandomizeConfig:
     """Vignetting strength."""
     jpeg_quality: IntRange = (75, 100)
     """JPEG quality (100 still encodes JPEG); set [0, 0] for lossless."""
+    projector_black_level: Range | None = None
+    """Projector black level: emitted fraction at pattern value 0, in [0, 1).
+    Unset (default): keep [projector] black_level."""
+    projector_gamma: Range | None = None
+    """Projector response exponent (emitted = black + (1 - black) * v**gamma), > 0; real
+    projectors are about 1.8-2.4 unless linearised. Unset (default): keep [projector] gamma."""
+    projector_blur_px: Range | None = None
+    """Projector blur, Gaussian sigma (projector px) on the pattern values before the
+    response (gen.pattern.projector_emission), >= 0. Unset (default): keep [projector] blur_px. The three are drawn after every other value, so leaving them
+    unset keeps older seeds' scenes, offsets and noise exactly."""
 
     def check(self):
         out = []
@@ -113,6 +123,15 @@ class RandomizeConfig:
                 out.append((f.name, "min > max", list(v)))
             elif f.type in ("Range", "IntRange") and f.name.startswith("n_") and v[0] < 0:
                 out.append((f.name, "counts must be >= 0", list(v)))
+        response_limits = {"projector_black_level": (lambda r: 0.0 <= r[0] and r[1] < 1.0, "must lie in [0, 1)"),
+                           "projector_gamma": (lambda r: r[0] > 0, "must be positive"),
+                           "projector_blur_px": (lambda r: r[0] >= 0, "must be >= 0")}
+        for name, (ok, message) in response_limits.items():
+            v = getattr(self, name)
+            if v is not None and v[0] > v[1]:
+                out.append((name, "min > max", list(v)))
+            elif v is not None and not ok(v):
+                out.append((name, message, list(v)))
         if not self.table_textures:
             out.append(("table_textures", "needs at least one", []))
         return out
@@ -163,6 +182,17 @@ def sample_config(base, rng: np.random.Generator, max_tries: int = 50):
             shot_noise=_u(rng, r.shot_noise), read_noise=_u(rng, r.read_noise),
             jpeg_quality=_i(rng, r.jpeg_quality),
         )
+        # drawn last, and only when set: unset ranges draw nothing, so older seeds keep
+        # their scenes, offsets and noise
+        response = {}
+        for k in ("black_level", "gamma", "blur_px"):
+            rng_k = getattr(r, f"projector_{k}")
+            if rng_k is not None:
+                response[k] = _u(rng, rng_k)
+        if response:
+            spec = dataclasses.replace(spec, projector=dataclasses.replace(spec.projector, **response))
+        p = spec.projector
+        factors = dict(factors, projector_black_level=p.black_level, projector_gamma=p.gamma, projector_blur_px=p.blur_px)
         return spec, pipe, factors
     raise ProcamError("randomize", f"no visible scene in {max_tries} draws: {last}")
 
