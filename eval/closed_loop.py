@@ -9,6 +9,7 @@ the same frames' noise and the same tag pose.
 """
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass, field
 from typing import Literal
@@ -236,7 +237,8 @@ def summarize(results: list[TrialResult], ecfg: EvalConfig) -> list[dict]:
     return rows
 
 
-FACTORS = ("light_level", "table_texture", "tag_roughness", "tag_size_m", "camera_distance_m", "projector_baseline_m")
+FACTORS = ("light_level", "table_texture", "tag_roughness", "tag_size_m", "camera_distance_m", "projector_baseline_m",
+           "projector_gamma", "projector_black_level", "projector_blur_px")
 
 
 def breakdown(results: list[TrialResult]) -> dict:
@@ -245,8 +247,8 @@ def breakdown(results: list[TrialResult]) -> dict:
     trials = sorted({r.trial for r in results})
     for f in FACTORS:
         vals = {r.trial: r.factors.get(f) for r in results if f in r.factors}
-        if not vals:
-            continue
+        if not vals or len({json.dumps(v) for v in vals.values()}) < 2:
+            continue  # absent or constant over the trials: nothing to break down
         if all(isinstance(v, str) for v in vals.values()):
             bins = {t: str(v) for t, v in vals.items()}
         else:

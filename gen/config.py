@@ -70,9 +70,9 @@ class ProjectorConfig:
     black_level: float = 0.0
     """Emitted fraction at pattern value 0, [0, 1)."""
     gamma: float = 1.0
-    """Response exponent (emitted = black + (1 - black) * v**gamma)."""
+    """Response exponent (emitted = black + (1 - black) * v**gamma, v the blurred value)."""
     blur_px: float = 0.0
-    """Lens blur sigma (projector px)."""
+    """Blur sigma of the pattern values before the response (projector px)."""
     interpolation: Literal["Linear", "Closest"] = "Linear"
     """Pattern texture filtering."""
 

@@ -30,8 +30,13 @@ FORMAT = "procam-dataset/1"
 
 
 def config_hash(cfg) -> str:
-    """Hash of the whole validated config (the count too: it sets the split)."""
-    return hashlib.sha256(json.dumps(to_dict(cfg), sort_keys=True).encode()).hexdigest()[:16]
+    """Hash of the whole validated config (the count too: it sets the split).
+
+    Optional randomize ranges left unset (None) are left out, so adding such a field to
+    RandomizeConfig keeps the hash of every existing dataset (and its --resume)."""
+    d = to_dict(cfg)
+    d["randomize"] = {k: v for k, v in d["randomize"].items() if v is not None}
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def scene_rng(seed: int, index: int) -> np.random.Generator:

@@ -89,9 +89,10 @@ class ProjectorSpec:
     black_level: float = 0.0
     """Emitted fraction at pattern value 0 (a real projector's black is not zero), [0, 1)."""
     gamma: float = 1.0
-    """Response exponent: emitted = black + (1 - black) * value**gamma."""
+    """Response exponent: emitted = black + (1 - black) * v**gamma, v the (blurred) pattern value."""
     blur_px: float = 0.0
-    """Lens blur of the pattern, Gaussian sigma (projector px); 0 = none."""
+    """Blur of the pattern values before the response, Gaussian sigma (projector px); 0 =
+    none (see gen.pattern.projector_emission for why it comes first)."""
     interpolation: Literal["Linear", "Closest"] = "Linear"
     """Texture filtering of the pattern, as Blender's Image Texture node names it."""
 
