@@ -140,10 +140,22 @@ def axis_errors(preds_m: np.ndarray, labels_m: np.ndarray, axes) -> dict:
 
 
 def feature_gap(fa: np.ndarray, fb: np.ndarray, cfg: GapConfig, rng: np.random.Generator) -> dict:
-    """KID (mean, std), FID and domain-classifier accuracy between two feature sets."""
+    """KID (mean, std), FID and domain-classifier accuracy between two feature sets.
+
+    Sets no larger than ``kid_subset_size``: KID is the unbiased estimate on all rows and
+    ``kid_std`` the spread of the estimate over half-size subsets (more than the full-set
+    estimate's own spread, which falls with the subset size); larger sets: the usual mean
+    and std over subsets."""
     from .gap_metrics import domain_classifier_accuracy, fid, kid
 
-    k, ks = kid(fa, fb, rng, cfg.kid_subsets, cfg.kid_subset_size)
+    n = min(len(fa), len(fb))
+    if n <= cfg.kid_subset_size:  # small sets: the estimate on all rows, its spread from half-size subsets
+        from .gap_metrics import mmd2_unbiased
+
+        k = mmd2_unbiased(fa, fb)
+        ks = kid(fa, fb, rng, cfg.kid_subsets, max(2, n // 2))[1]
+    else:
+        k, ks = kid(fa, fb, rng, cfg.kid_subsets, cfg.kid_subset_size)
     folds = min(cfg.folds, len(fa), len(fb))
     clf = domain_classifier_accuracy(fa, fb, rng, folds=folds) if folds >= 2 else None
     return {"kid": k, "kid_std": ks, "fid": fid(fa, fb), "classifier": clf, "n": [len(fa), len(fb)]}
