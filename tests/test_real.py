@@ -2,8 +2,8 @@
 
 One module fixture builds, at 320x320 (f = 640 px, as conftest's small scenes):
 a pseudo-real capture (4 sequences x 5 frames, PROXY), its import, its twin, a small
-synthetic dataset (6 sequences x 8 frames of the training domain) and a ResNet-18 ROI
-checkpoint trained for a few steps on it.
+synthetic dataset (8 sequences x 8 frames of the training domain, 6 in the test split) and
+a ResNet-18 ROI checkpoint trained for a few steps on it.
 """
 from __future__ import annotations
 
@@ -40,8 +40,9 @@ def world(tmp_path_factory):
     assert r.returncode == 0, r.stderr
     r = run_cli("twin", "--real", real, "--out", twin, "--samples", "64")  # as test_render
     assert r.returncode == 0, r.stderr
-    sim_cfg = _small(ROOT / "configs" / "default.toml", tmp, "[sequence]\nsteps = 8\n")
-    r = run_cli("gen", "--config", sim_cfg, "--out", ds, "--sequences", "6", "--seed", "11")
+    # 8 sequences x 8 frames, 6 of them in the test split that procam gap compares (48 frames)
+    sim_cfg = _small(ROOT / "configs" / "default.toml", tmp, "[sequence]\nsteps = 8\n[dataset]\ntest_fraction = 0.75\n")
+    r = run_cli("gen", "--config", sim_cfg, "--out", ds, "--sequences", "8", "--seed", "11")
     assert r.returncode == 0, r.stderr
     from train.config import TrainConfig
     from train.loop import train
@@ -231,11 +232,13 @@ def gap(world):
 def test_gap_metrics_behave(gap):
     """KID between two halves of the synthetic set is near zero; between sim and the
     pseudo-real set clearly larger; the domain classifier is at chance on the halves.
-    Bands: the halves' classifier with n = 24 per domain has binomial std 0.5/sqrt(48) =
-    0.072, ~0.09 with correlated folds (eval.gap_metrics' measurement): 0.5 +- 0.27."""
+    Bands: the halves (the 48 test-split frames, 24 per half) give the classifier a
+    binomial std of 0.5/sqrt(48) = 0.072, ~0.09 with correlated folds (measured in
+    tests/test_gap_metrics.py): 0.5 +- 3 sigma = 0.27."""
     res, out = gap
     f = res["features"]["model"]
     same, cross = f["sim_half_vs_half"], f["sim_vs_real"]
+    assert same["n"] == [24, 24] and cross["n"] == [48, 20]
     print({k: (v["kid"], v["fid"], v["classifier"]["accuracy"]) for k, v in f.items()})
     assert abs(same["kid"]) < 0.2 * cross["kid"], (same["kid"], cross["kid"])
     assert abs(same["classifier"]["accuracy"] - 0.5) < 0.27, same["classifier"]
