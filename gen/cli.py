@@ -185,15 +185,16 @@ def cmd_demo(args) -> int:
                        source="onthefly", epochs=args.epochs, frames_per_epoch=args.frames_per_epoch,
                        batch_size=32, lr=1e-3, workers=2, device="cpu", seed=cfg.seed)
     train(tcfg, resume=(run / "last.pt").exists())
-    print(f"[3/3] closed loop, {args.trials} trials x 3 policies -> {out / 'report'}", flush=True)
-    ecfg = from_dict(EvalConfig, {"trials": args.trials, "seed": cfg.seed})
+    policies = ["model", "geometric", "structured-light", "oracle"]
+    print(f"[3/3] closed loop, {args.trials} trials x {len(policies)} policies -> {out / 'report'}", flush=True)
+    ecfg = from_dict(EvalConfig, {"trials": args.trials, "seed": cfg.seed, "policies": policies})
     results, summary = evaluate(cfg, ecfg, run / "best.pt")
     path = write_report(results, summary, out / "report",
                         {"config": to_dict(cfg), "eval": to_dict(ecfg), "model": str(run / "best.pt"),
                          "train": to_dict(tcfg), "versions": versions()})
     for row in summary:
-        print(f"{row['policy']:>10}: median final error {row['median_final_error_m'] * 1e3:.3f} mm, "
-              f"success {row['success_rate']:.0%}")
+        print(f"{row['policy']:>16}: median final error {row['median_final_error_m'] * 1e3:.3f} mm, "
+              f"success {row['success_rate']:.0%}, {row['median_images']:.0f} images, {row['median_wall_s']:.2f} s")
     print(f"done in {(time.perf_counter() - t0) / 60:.1f} min")
     print(path.resolve())
     return 0
@@ -201,8 +202,6 @@ def cmd_demo(args) -> int:
 
 def cmd_pseudo_real(args) -> int:
     """A PROXY capture in the real format, from the held-out domain of configs/pseudo_real.toml."""
-    import dataclasses
-
     from .config import load_config, override
     from .pseudo_real import DEFAULT_DIST, PseudoRealSettings, make_pseudo_real
 
@@ -213,7 +212,7 @@ def cmd_pseudo_real(args) -> int:
 
         raise ProcamError("--dist", "expects 4 or 5 OpenCV coefficients (k1 k2 p1 p2 [k3])", list(dist))
     st = PseudoRealSettings(sequences=args.sequences, seed=cfg.seed if args.seed is None else args.seed, dist=dist)
-    out = make_pseudo_real(dataclasses.replace(cfg), args.out, st)
+    out = make_pseudo_real(cfg, args.out, st)
     print(f"wrote a PROXY capture (not real data): {out}")
     return 0
 
