@@ -146,6 +146,9 @@ def highlight_corners(image_rgb_u8: np.ndarray, reference_corners: np.ndarray,
     if hi <= 0.2:
         return None
     mask = (s > 0.5 * hi).astype(np.uint8)
+    # one highlight can fall apart into pieces (over ink, paper and table its strength is
+    # noisier where the ambient is dark): join pieces a few px apart before choosing one
+    mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((7, 7), np.uint8))
     n, lab, stats, _ = cv2.connectedComponentsWithStats(mask)
     if n < 2:
         return None
