@@ -66,6 +66,8 @@ Every random draw comes from the generator passed in.
 """
 from __future__ import annotations
 
+import functools
+
 import time
 from dataclasses import dataclass, field
 from typing import Literal
@@ -82,16 +84,24 @@ DecodeMode = Literal["inverse", "threshold"]
 DECODE_MODES = ("inverse", "threshold")
 
 
+def _generator(width: int, height: int):
+    """OpenCV's Gray-code object for a projector of ``width`` x ``height`` px (decoding needs
+    only this; generating the 40 patterns costs ~0.2 s at 1024 x 768)."""
+    return cv2.structured_light.GrayCodePattern.create(int(width), int(height))
+
+
+@functools.lru_cache(maxsize=4)
 def gray_code(width: int, height: int):
     """OpenCV's Gray-code generator for a projector of ``width`` x ``height`` px, and its
-    patterns: (generator, list of (H, W) uint8 patterns in pattern/inverse pairs, white, black)."""
-    g = cv2.structured_light.GrayCodePattern.create(int(width), int(height))
+    patterns: (generator, tuple of (H, W) uint8 patterns in pattern/inverse pairs, white,
+    black). Cached per resolution (every trial uses the same sequence); treat as read-only."""
+    g = _generator(width, height)
     ok, patterns = g.generate()
     if not ok:
         raise RuntimeError("GrayCodePattern.generate failed")
     z = np.zeros((height, width), np.uint8)
     black, white = g.getImagesForShadowMasks(z.copy(), z.copy())
-    return g, list(patterns), white, black
+    return g, tuple(patterns), white, black
 
 
 @dataclass
@@ -168,7 +178,7 @@ def decode(cap: Capture, spec, mask: np.ndarray, gamma: float | None = None,
     projector gamma by thresholding at 0.5**gamma instead of 0.5.
     """
     p = spec.projector
-    g, *_ = gray_code(p.width, p.height)
+    g = _generator(p.width, p.height)
     g.setWhiteThreshold(int(white_threshold))
     contrast = cap.white - cap.black
     if not mask.any():
