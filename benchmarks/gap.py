@@ -17,7 +17,6 @@ import sys
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
 
 import argparse
-import dataclasses
 import json
 import shutil
 import tempfile

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import html
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -67,6 +66,7 @@ class Domain:
     images: list
     rows: list
     corners: list
+    proxy: bool = False
     preds_m: np.ndarray | None = None
     feats: np.ndarray | None = None
     feats_imagenet: np.ndarray | None = None
@@ -76,9 +76,9 @@ def _real_domain(root, name: str) -> Domain:
     from gen.capture import load_real
     from gen.io import read_image_rgb
 
-    _, rows = load_real(root, "--real" if name == "real" else "--twin")
+    cap, rows = load_real(root, "--real" if name == "real" else "--twin")
     imgs = [read_image_rgb(Path(root) / r["frame"]) for r in rows]
-    return Domain(name, imgs, rows, [np.asarray(r["tag_corners_px"], float) for r in rows])
+    return Domain(name, imgs, rows, [np.asarray(r["tag_corners_px"], float) for r in rows], cap.proxy)
 
 
 def _sim_domain(root, n: int, rng: np.random.Generator) -> Domain:
@@ -244,11 +244,11 @@ def gap_report(model_path, real_root, out, sim_root=None, twin_root=None, cfg: G
     from tqdm import tqdm
 
     from gen.io import write_json, write_png
+    from gen.serde import raise_on_check
     from gen.versions import versions
     from train.predict import Predictor
 
-    for field, msg, value in cfg.check():
-        raise ProcamError(field, msg, value)
+    raise_on_check(cfg)
     if sim_root is None and twin_root is None:
         raise ProcamError("--sim", "pass --sim DATASET and/or --twin TWIN for the synthetic side")
     out = Path(out)
@@ -274,7 +274,7 @@ def gap_report(model_path, real_root, out, sim_root=None, twin_root=None, cfg: G
         if inet is not None:
             d.feats_imagenet = _run(inet, xs, cfg.batch_size, resize=224)
     by = {d.name: d for d in doms}
-    res = {"format": "procam-gap/1", "proxy": bool(real.rows and _is_proxy(real_root)),
+    res = {"format": "procam-gap/1", "proxy": real.proxy,
            "model": str(model_path), "real": str(real_root), "sim": None if sim_root is None else str(sim_root),
            "twin": None if twin_root is None else str(twin_root), "config": dataclasses.asdict(cfg),
            "versions": versions(), "axes": pred.axes, "open_loop": {}, "features": {}, "imagenet": inet_status}
@@ -316,13 +316,6 @@ def gap_report(model_path, real_root, out, sim_root=None, twin_root=None, cfg: G
     write_json(out / "gap.json", _finite(res))
     write_html(res, out, worst_imgs)
     return res
-
-
-def _is_proxy(root) -> bool:
-    try:
-        return bool(json.loads((Path(root) / "capture.json").read_text()).get("proxy"))
-    except (OSError, json.JSONDecodeError):
-        return False
 
 
 def _finite(o):

@@ -275,9 +275,14 @@ def frame_row(cap: Capture, frame: str, sequence: str, step: int, offset, tag_co
     }
 
 
-def _fresh_out(out: Path, field: str = "--out") -> Path:
+def require_new_out(out: Path, field: str = "--out") -> None:
+    """ProcamError unless ``out`` is absent or an empty folder."""
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ProcamError(field, "already exists; choose a new folder (nothing was written)", str(out))
+
+
+def _fresh_out(out: Path, field: str = "--out") -> Path:
+    require_new_out(out, field)
     tmp = out.parent / f".{out.name}.partial"
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -292,12 +297,10 @@ def _publish(tmp: Path, out: Path) -> None:
 
 
 def write_manifest(root: Path, fmt: str, extra: dict) -> dict:
-    from .io import sha256_file, write_json
+    from .io import checksums, write_json
     from .versions import versions
 
-    files = sorted(p for p in root.rglob("*") if p.is_file() and p.name != "manifest.json")
-    man = {"format": fmt, "complete": True, **extra, "versions": versions(),
-           "checksums": {str(p.relative_to(root)): sha256_file(p) for p in files}}
+    man = {"format": fmt, "complete": True, **extra, "versions": versions(), "checksums": checksums(root)}
     write_json(root / "manifest.json", man)
     return man
 

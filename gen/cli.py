@@ -160,8 +160,6 @@ def cmd_eval(args) -> int:
 
 def cmd_demo(args) -> int:
     """The end-to-end job on the default config: gen -> train (CPU, ResNet-18, ROI) -> eval."""
-    import dataclasses
-    import json
     import time
     from pathlib import Path
 

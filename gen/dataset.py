@@ -22,7 +22,7 @@ import numpy as np
 
 from . import geometry as geo
 from .errors import ProcamError
-from .io import read_image_rgb, sha256_file, write_exr, write_json, write_png, write_text
+from .io import checksums, read_image_rgb, sha256_file, write_exr, write_json, write_png, write_text
 from .serde import to_dict
 
 MANIFEST = "manifest.json"
@@ -193,7 +193,6 @@ def _finish(out: Path, manifest: dict, n: int, cfg) -> dict:
         lines.append((out / "scenes" / scene_id(i) / "labels.jsonl").read_text())
     write_text(out / "labels.jsonl", "".join(lines))
     rows = [json.loads(l) for l in "".join(lines).splitlines()]
-    files = sorted(p for p in out.rglob("*") if p.is_file() and p.name != MANIFEST and not p.name.startswith("."))
     manifest = dict(manifest)
     manifest.update(
         complete=True,
@@ -202,7 +201,7 @@ def _finish(out: Path, manifest: dict, n: int, cfg) -> dict:
                 "test_frames": sum(r["split"] == "test" for r in rows)},
         split={"train": sorted({r["scene_id"] for r in rows if r["split"] == "train"}),
                "test": sorted({r["scene_id"] for r in rows if r["split"] == "test"})},
-        checksums={str(p.relative_to(out)): sha256_file(p) for p in files},
+        checksums=checksums(out, MANIFEST),
     )
     write_json(out / MANIFEST, manifest)
     return manifest

@@ -103,6 +103,13 @@ def read_exr(path) -> dict[str, np.ndarray]:
     return out
 
 
+def checksums(root, manifest: str = "manifest.json") -> dict[str, str]:
+    """sha256 of every file under ``root`` (relative path -> hex), but the manifest and dotfiles."""
+    root = Path(root)
+    files = sorted(p for p in root.rglob("*") if p.is_file() and p.name != manifest and not p.name.startswith("."))
+    return {str(p.relative_to(root)): sha256_file(p) for p in files}
+
+
 def sha256_file(path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from . import geometry as geo
-from .capture import PROXY_NOTE, SRC_FORMAT, Capture, distort
+from .capture import OFFSET_COLUMNS, PROXY_NOTE, SRC_FORMAT, Capture, distort
 from .errors import ProcamError
 
 #: OpenCV (k1, k2, p1, p2, k3) of the proxy camera: a typical wide webcam lens (barrel).
@@ -135,10 +135,10 @@ def make_pseudo_real(cfg, out, settings: PseudoRealSettings, progress: bool = Tr
     from tqdm import tqdm
 
     from .io import write_json, write_png, write_text
+    from .serde import raise_on_check
     from .versions import versions
 
-    for field, msg, value in settings.check():
-        raise ProcamError(field, msg, value)
+    raise_on_check(settings)
     r = cfg.randomize
     for name in ("tag_id", "tag_size_m", "highlight_size_scale"):
         v = getattr(r, name)
@@ -181,8 +181,6 @@ def make_pseudo_real(cfg, out, settings: PseudoRealSettings, progress: bool = Tr
                          generator={"seed": settings.seed, "sequences": settings.sequences, "config": cfg_to_dict(cfg),
                                     "versions": versions()})
     axes = geo.DOF_AXES[cfg.sequence.dof]
-    from .capture import OFFSET_COLUMNS
-
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["image", "sequence", "step", *[OFFSET_COLUMNS[a] for a in axes], "ambient"])

@@ -104,12 +104,17 @@ def from_dict(cls, data: dict, path: str = ""):
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ProcamError(full, "missing required key")
     obj = cls(**kwargs)
+    raise_on_check(obj, path)
+    return obj
+
+
+def raise_on_check(obj, path: str = "") -> None:
+    """Raise ProcamError for the first problem ``obj.check()`` reports (if it has one)."""
     check = getattr(obj, "check", None)
     if check is not None:
         for name, message, value in check():
             full = f"{path}.{name}" if path else name
             raise ProcamError(full, message, value)
-    return obj
 
 
 def from_json(cls, text: str):

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from . import geometry as geo
-from .capture import REAL_FORMAT, Capture, load_real, write_manifest
+from .capture import REAL_FORMAT, Capture, load_real, require_new_out, write_manifest
 from .errors import ProcamError
 
 PAPER_ALBEDO = 0.85
@@ -68,7 +68,7 @@ def fit_table_color(reference_u8: np.ndarray, T_cam_from_tag: np.ndarray, K: np.
 def twin_spec(cap: Capture, T_cam_from_tag: np.ndarray, table_color, seed: int = 0, base=None):
     """SceneSpec of the twin: world = the tag's frame on the table (z up)."""
     from .config import PAPER_HEIGHT_M, scene_from_config
-    from .spec import CameraSpec, ProjectorSpec, TableSpec, TagSpec, mat4
+    from .spec import CameraSpec, HighlightSpec, TableSpec, TagSpec, mat4
 
     base = base if base is not None else _base_config()
     ref = scene_from_config(base)
@@ -84,8 +84,6 @@ def twin_spec(cap: Capture, T_cam_from_tag: np.ndarray, table_color, seed: int =
                   PAPER_ALBEDO)
     table = TableSpec(size_m=(4.0, 4.0), color=tuple(table_color), roughness=0.5, specular=0.5, texture="plain")
     # the lamps of the default scene are placed relative to its tag at the origin: keep them
-    from .spec import HighlightSpec
-
     return dataclasses.replace(ref, camera=cam, projector=proj, tag=tag, table=table, distractors=(),
                                highlight=HighlightSpec(cap.highlight_size_m, tuple(cap.highlight_color)), seed=seed)
 
@@ -96,21 +94,27 @@ def _base_config():
     return load_config(Path(__file__).resolve().parents[1] / "configs" / "default.toml")
 
 
-def fit_gains(compositor, emissions: list[np.ndarray], reals_u8: list[np.ndarray], max_px: int = 20000,
-              rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Per-channel (a, b) minimizing sum |real - (a ambient + b projector pattern)|^2, linear light.
+def projector_light(compositor, emission: np.ndarray) -> np.ndarray:
+    """The projector's part of a frame, projector basis ⊙ pattern (H, W, 3) linear, before gains."""
+    return compositor.sample(emission) * compositor.bases.projector
 
-    Pixels clipped in the real image (sRGB >= 250) or black are left out; up to ``max_px``
-    pixels per frame on a regular grid (deterministic)."""
+
+def fit_gains(ambient: np.ndarray, projector_lights: list[np.ndarray], reals_u8: list[np.ndarray],
+              max_px: int = 20000) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel (a, b) minimizing sum |real - (a ambient + b projector light)|^2, linear light.
+
+    ``ambient`` (H, W, 3) is the ambient basis, ``projector_lights`` the frames'
+    :func:`projector_light`. Pixels clipped in the real image (sRGB >= 250) or black are
+    left out; up to ``max_px`` pixels per frame on a regular grid (deterministic)."""
     from .camera_pipeline import srgb_to_linear
 
-    amb, proj = compositor.bases.ambient, compositor.bases.projector
+    amb = ambient
     h, w = amb.shape[:2]
     step = max(1, int(np.sqrt(h * w / max_px)))
     A_all, P_all, R_all = [], [], []
-    for e, real in zip(emissions, reals_u8):
+    for P_full, real in zip(projector_lights, reals_u8):
         sl = (slice(0, h, step), slice(0, w, step))
-        P = (compositor.sample(e) * proj)[sl]
+        P = P_full[sl]
         R = srgb_to_linear(real)[sl]
         ok = np.all((real[sl] < 250) & (real[sl] > 2), axis=-1)
         A_all.append(amb[sl][ok])
@@ -125,12 +129,11 @@ def fit_gains(compositor, emissions: list[np.ndarray], reals_u8: list[np.ndarray
     return a, b
 
 
-def twin_frame(compositor, emission: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """sRGB uint8 twin frame: a ⊙ ambient + b ⊙ projector ⊙ pattern, noise-free."""
+def twin_frame(ambient: np.ndarray, projector_light_: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """sRGB uint8 twin frame: a ⊙ ambient + b ⊙ projector light, noise-free."""
     from .camera_pipeline import linear_to_srgb_u8
 
-    s = compositor.sample(emission) * compositor.bases.projector
-    return linear_to_srgb_u8(compositor.bases.ambient * a.astype(np.float32) + s * b.astype(np.float32))
+    return linear_to_srgb_u8(ambient * a.astype(np.float32) + projector_light_ * b.astype(np.float32))
 
 
 def make_twin(real, out, settings, progress: bool = True, seed: int = 0) -> dict:
@@ -143,13 +146,12 @@ def make_twin(real, out, settings, progress: bool = True, seed: int = 0) -> dict
 
     from .detect import tag_pose_from_corners
     from .io import read_image_rgb, write_json, write_png, write_text
-    from .pattern import highlight_corners_px, highlight_emission
+    from .pattern import highlight_corners_px, highlight_emission, projector_emission
     from .render import FrameRenderer
 
     real, out = Path(real), Path(out)
     cap, rows = load_real(real)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise ProcamError("--out", "already exists; choose a new folder (nothing was written)", str(out))
+    require_new_out(out)
     work = out.parent / f".{out.name}.partial"
     work.mkdir(parents=True, exist_ok=True)  # kept across a kill: finished sequences are skipped
     seqs = list(dict.fromkeys(r["sequence"] for r in rows))
@@ -167,21 +169,21 @@ def make_twin(real, out, settings, progress: bool = True, seed: int = 0) -> dict
         fr = FrameRenderer(spec, settings, "transport")
         comp = fr.compositor  # the one Cycles render of this sequence
         Ts = [np.asarray(r["T_proj_from_cam_believed"], float) for r in rs]
-        ems = [highlight_emission(spec, T_b, T_cam_from_tag) for T_b in Ts]
-        a, b = fit_gains(comp, ems, reals)
+        lights = [projector_light(comp, highlight_emission(spec, T_b, T_cam_from_tag)) for T_b in Ts]
+        amb = comp.bases.ambient
+        a, b = fit_gains(amb, lights, reals)
         out_rows = []
-        for r, T_b, e in zip(rs, Ts, ems):
+        for r, T_b, light in zip(rs, Ts, lights):
             rel = r["frame"]
-            write_png(work / rel, twin_frame(comp, e, a, b))
+            write_png(work / rel, twin_frame(amb, light, a, b))
             row = dict(r, twin={"highlight_corners_px": highlight_corners_px(spec, T_b, T_cam_from_tag).tolist(),
                                 "T_cam_from_tag": T_cam_from_tag.tolist(), "table_color": list(table_color),
                                 "ambient_gain": a.tolist(), "projector_gain": b.tolist()})
             out_rows.append(row)
         if rs[0].get("ambient"):
             black = np.zeros((spec.projector.height, spec.projector.width, 3), np.float32)
-            from .pattern import projector_emission
-
-            write_png(work / rs[0]["ambient"], twin_frame(comp, projector_emission(spec.projector, black), a, b))
+            write_png(work / rs[0]["ambient"],
+                      twin_frame(amb, projector_light(comp, projector_emission(spec.projector, black)), a, b))
         write_text(work / "scenes" / f"{si:03d}.json", spec.to_json() + "\n")
         write_text(done, "".join(json.dumps(x) + "\n" for x in out_rows))  # last: marks the sequence done
     all_rows = []
