@@ -31,6 +31,7 @@ import numpy as np
 
 from . import geometry as geo
 from .errors import ProcamError
+from .io import read_jsonl, safe_join, verify_checksums
 
 SRC_FORMAT = "procam-capture/1"
 REAL_FORMAT = "procam-real/1"
@@ -192,6 +193,9 @@ def read_frames_csv(path: Path, dof: str) -> list[dict]:
                 raise ProcamError(f"{path}: line {n}", "offsets must be finite", off)
             if not r["image"] or not r["sequence"]:
                 raise ProcamError(f"{path}: line {n}", "image and sequence must not be empty")
+            for k in ("image", "ambient"):
+                if r.get(k):
+                    safe_join(path.parent, r[k], f"{path}: line {n}: {k}")
             rows.append({"image": r["image"], "sequence": r["sequence"], "step": step, "offset": off,
                          "ambient": (r.get("ambient") or None)})
     if not rows:
@@ -363,7 +367,10 @@ def import_real(src, out, progress: bool = True) -> dict:
 
 
 def load_real(root, field: str = "--real") -> tuple[Capture, list[dict]]:
-    """A normalized capture (``procam import-real`` output): (Capture, frame rows)."""
+    """A normalized capture (``procam import-real`` or ``twin`` output): (Capture, frame rows).
+
+    Refused unless its files match the manifest's checksums and every row's frame and
+    ambient stay inside ``root`` (docs/design.md#loading-shared-files-safely)."""
     root = Path(root)
     m = root / "manifest.json"
     if not m.is_file():
@@ -374,6 +381,6 @@ def load_real(root, field: str = "--real") -> tuple[Capture, list[dict]]:
         raise ProcamError(field, f"corrupt manifest.json: {e}", str(root)) from None
     if man.get("format") != REAL_FORMAT or not man.get("complete"):
         raise ProcamError(field, f"not a {REAL_FORMAT} folder (run procam import-real first)", str(root))
+    verify_checksums(root, man.get("checksums"), field, required=("capture.json", "frames.jsonl"))
     cap = read_capture_json(root / "capture.json")
-    rows = [json.loads(l) for l in (root / "frames.jsonl").read_text().splitlines() if l.strip()]
-    return cap, rows
+    return cap, read_jsonl(root / "frames.jsonl", root, ("frame", "ambient"))

@@ -22,7 +22,8 @@ import numpy as np
 
 from . import geometry as geo
 from .errors import ProcamError
-from .io import checksums, read_image_rgb, sha256_file, write_exr, write_json, write_png, write_text
+from .io import (checksums, mismatched, read_image_rgb, read_jsonl, verify_checksums, write_exr, write_json,
+                 write_png, write_text)
 from .serde import to_dict
 
 MANIFEST = "manifest.json"
@@ -218,18 +219,20 @@ def load_manifest(root) -> dict:
         raise ProcamError("--data", f"corrupt manifest.json: {e}", str(root)) from None
     if man.get("format") != FORMAT or not man.get("complete"):
         raise ProcamError("--data", "dataset is incomplete or of another format; rerun procam gen", str(root))
+    verify_checksums(root, man.get("checksums"), "--data", required=("labels.jsonl",))  # docs/design.md#loading-shared-files-safely
     return man
 
 
 def read_labels(root, split: str | None = None) -> list[dict]:
-    rows = [json.loads(l) for l in (Path(root) / "labels.jsonl").read_text().splitlines() if l.strip()]
+    """Label rows of ``split`` (None/all: every row); frame and scene_id must stay inside ``root``."""
+    rows = read_jsonl(Path(root) / "labels.jsonl", root, ("frame", "scene_id"))
     return [r for r in rows if split in (None, "all") or r["split"] == split]
 
 
 def verify(root) -> list[str]:
     """Files whose checksum does not match the manifest (empty when all verify)."""
-    man = load_manifest(root)
-    return [f for f, h in man["checksums"].items() if not (Path(root) / f).is_file() or sha256_file(Path(root) / f) != h]
+    man = json.loads((Path(root) / MANIFEST).read_text())
+    return mismatched(root, man["checksums"])
 
 
 def contact_sheet(root, out, n: int = 16, cols: int = 4, tile: int = 256) -> Path:

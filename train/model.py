@@ -1,4 +1,7 @@
-"""ResNet offset regressor and checkpoints."""
+"""ResNet offset regressor and checkpoints.
+
+Checkpoints and ``--weights`` files are read with ``torch.load(weights_only=True)`` only
+(tensors and plain values; docs/design.md#loading-shared-files-safely)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -11,6 +14,7 @@ from gen.errors import ProcamError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+_KEYS = {"model", "optimizer", "scheduler", "epoch", "step", "meta", "best"}  # what save_checkpoint writes
 _WEIGHTS = {"resnet18": "ResNet18_Weights", "resnet34": "ResNet34_Weights", "resnet50": "ResNet50_Weights"}
 
 
@@ -44,7 +48,9 @@ class OffsetRegressor(nn.Module):
 
 
 def load_backbone_weights(model: OffsetRegressor, backbone: str, weights: str) -> None:
-    """imagenet | none | PATH (a torchvision state dict, or a procam checkpoint); the fc stays new."""
+    """imagenet | none | PATH (a torchvision state dict, or a procam checkpoint); the fc stays new.
+
+    PATH is read by :func:`load_plain` (tensors and plain values only, no code runs)."""
     if weights == "none":
         return
     if weights == "imagenet":
@@ -59,24 +65,45 @@ def load_backbone_weights(model: OffsetRegressor, backbone: str, weights: str) -
             raise ProcamError("--weights", f"ImageNet weights for {backbone} are not available offline ({type(e).__name__})",
                               "imagenet", hint="pass --weights none or --weights PATH to a local state dict") from None
     else:
-        p = Path(weights)
-        if not p.is_file():
+        if not Path(weights).is_file():
             raise ProcamError("--weights", "no such file", weights, hint="use imagenet, none or a path")
-        try:
-            state = torch.load(p, map_location="cpu", weights_only=False)
-        except Exception as e:
-            raise ProcamError("--weights", f"unreadable weights file ({type(e).__name__})", weights) from None
+        state = load_plain(weights, "--weights", "weights file")
         if isinstance(state, dict) and "model" in state and "meta" in state:
-            state = {k[len("net."):]: v for k, v in state["model"].items() if k.startswith("net.")}
+            state = check_checkpoint(state, "--weights", weights)["model"]
+            state = {k[len("net."):]: v for k, v in state.items() if k.startswith("net.")}
+        elif not _is_state_dict(state):
+            raise ProcamError("--weights", "not a state dict (names -> tensors) or a procam checkpoint", weights)
     state = {k: v for k, v in state.items() if not k.startswith("fc.")}
-    missing, unexpected = model.net.load_state_dict(state, strict=False)
+    try:
+        missing, unexpected = model.net.load_state_dict(state, strict=False)
+    except RuntimeError:  # a key of the right name with the wrong shape
+        missing, unexpected = ["(shapes)"], []
     if unexpected or [m for m in missing if not m.startswith("fc.")]:
         raise ProcamError("--weights", f"does not fit {backbone} (missing {len(missing)}, unexpected {len(unexpected)} keys)", weights)
 
 
+def _is_plain(v) -> bool:
+    """JSON-like values only: dict (str keys), list, tuple, str, int, float, bool, None."""
+    if isinstance(v, dict):
+        return all(isinstance(k, str) and _is_plain(x) for k, x in v.items())
+    if isinstance(v, (list, tuple)):
+        return all(_is_plain(x) for x in v)
+    return v is None or isinstance(v, (str, int, float, bool))
+
+
+def _is_state_dict(v) -> bool:
+    return isinstance(v, dict) and all(isinstance(k, str) and isinstance(t, torch.Tensor) for k, t in v.items())
+
+
 def save_checkpoint(path, model, optimizer, scheduler, epoch: int, step: int, meta: dict, best: float) -> None:
+    """Write a checkpoint atomically: tensors, optimizer/scheduler state and a plain-typed ``meta``.
+
+    ``meta`` must hold plain values only (:func:`_is_plain`) so that :func:`load_checkpoint`
+    reads it back with ``weights_only=True``."""
     from gen.io import atomic_path
 
+    if not _is_plain(meta):
+        raise TypeError("checkpoint meta must hold plain values only (dict, list, str, numbers, bool, None)")
     state = {"model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
              "optimizer": optimizer.state_dict() if optimizer else None,
              "scheduler": scheduler.state_dict() if scheduler else None,
@@ -85,19 +112,79 @@ def save_checkpoint(path, model, optimizer, scheduler, epoch: int, step: int, me
         torch.save(state, tmp)
 
 
-def load_checkpoint(path, field: str = "--model") -> dict:
+def load_plain(path, field: str, what: str = "checkpoint"):
+    """``torch.load(weights_only=True)``: tensors and plain containers, no other object is built.
+
+    A file that would build any other object (a pickle ``GLOBAL`` outside torch's allow-list,
+    e.g. ``posix.system``) is refused before anything in it runs; the error names the global.
+    docs/design.md#loading-shared-files-safely."""
+    import pickle
+
     p = Path(path)
     if not p.is_file():
-        raise ProcamError(field, "no such checkpoint", str(path))
+        raise ProcamError(field, f"no such {what}", str(path))
     try:
-        ck = torch.load(p, map_location="cpu", weights_only=False)
-        assert isinstance(ck, dict) and {"model", "meta", "epoch"} <= ck.keys()
+        return torch.load(p, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        try:
+            unsafe = torch.serialization.get_unsafe_globals_in_checkpoint(p)  # reads opcodes, runs nothing
+        except Exception:
+            unsafe = []
+        if unsafe:
+            raise ProcamError(field, f"refused: loading this {what} would call {', '.join(unsafe[:3])} (procam loads "
+                                     "only tensors and plain values; nothing in the file was run)", str(path)) from None
     except Exception:
-        raise ProcamError(field, "corrupt or foreign checkpoint (not a procam .pt)", str(path)) from None
+        pass
+    raise ProcamError(field, f"corrupt or foreign {what} (not a procam .pt)", str(path))
+
+
+def check_checkpoint(ck, field: str, path) -> dict:
+    """``ck`` if it is a procam checkpoint whose meta and tensors fit each other, else ProcamError.
+
+    Meta: backbone, dof, axes, label_scale, input, full_size, roi_size, roi_side_m (plain
+    values); model: the state dict of ``OffsetRegressor(backbone, len(axes))``, key by key
+    and shape by shape (checked on the meta device: nothing is allocated)."""
+    from gen.geometry import DOF_AXES
+
+    def bad(why):
+        return ProcamError(field, f"not a procam checkpoint ({why})", str(path))
+
+    if not isinstance(ck, dict) or not _KEYS <= ck.keys():
+        raise bad(f"expected a dict with {', '.join(sorted(_KEYS))}")
+    meta = ck["meta"]
+    if not isinstance(meta, dict) or not _is_plain(meta):
+        raise bad("meta must be a dict of plain values")
+    num = (int, float)
+    for k, t in (("backbone", str), ("dof", str), ("axes", list), ("label_scale", num), ("input", str),
+                 ("full_size", int), ("roi_size", int), ("roi_side_m", num)):
+        if isinstance(meta.get(k), bool) or not isinstance(meta.get(k), t):
+            raise bad(f"meta.{k} missing or of the wrong type")
+    if meta["backbone"] not in _WEIGHTS or meta["dof"] not in DOF_AXES or list(DOF_AXES[meta["dof"]]) != meta["axes"] \
+            or meta["input"] not in ("full", "roi") or not meta["label_scale"] > 0:
+        raise bad(f"meta names backbone {meta['backbone']!r}, dof {meta['dof']!r}, input {meta['input']!r}")
+    if not (isinstance(ck["epoch"], int) and isinstance(ck["step"], int) and isinstance(ck["best"], (int, float))):
+        raise bad("epoch and step must be integers and best a number")
+    if not _is_state_dict(ck["model"]) or not all(v is None or isinstance(v, dict) for v in (ck["optimizer"], ck["scheduler"])):
+        raise bad("model must be a state dict, optimizer and scheduler dicts")
+    with torch.device("meta"):
+        want = {k: v.shape for k, v in OffsetRegressor(meta["backbone"], len(meta["axes"])).state_dict().items()}
+    got = {k: v.shape for k, v in ck["model"].items()}
+    if got != want:
+        diff = sorted(set(got) ^ set(want)) or [k for k in want if got[k] != want[k]]
+        raise bad(f"its tensors do not fit a {meta['backbone']} with {len(meta['axes'])} outputs, e.g. {diff[0]}")
     return ck
 
 
+def load_checkpoint(path, field: str = "--model") -> dict:
+    """A procam checkpoint, loaded by :func:`load_plain` and checked by :func:`check_checkpoint`."""
+    p = Path(path)
+    if not p.is_file():
+        raise ProcamError(field, "no such checkpoint", str(path))
+    return check_checkpoint(load_plain(p, field), field, path)
+
+
 def model_from_checkpoint(ck: dict) -> OffsetRegressor:
+    """The eval-mode model of a checked checkpoint (``load_checkpoint``)."""
     meta = ck["meta"]
     m = OffsetRegressor(meta["backbone"], len(meta["axes"]))
     m.load_state_dict(ck["model"])
