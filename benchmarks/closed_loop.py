@@ -19,7 +19,7 @@ import argparse
 import dataclasses
 import time
 
-from eval.closed_loop import EvalConfig, evaluate, make_policies, run_trial
+from eval.closed_loop import EvalConfig, evaluate, format_summary, make_policies, run_trial
 from gen.config import load_config
 
 
@@ -48,11 +48,7 @@ def main():
         t = time.perf_counter()
         _, summary = evaluate(cfg, ecfg, args.model)
         print(f"{args.trials} trials in {(time.perf_counter() - t) / 60:.1f} min")
-        print(f"{'policy':>10} {'median m':>10} {'p95 m':>10} {'max m':>10} {'success':>8} {'iters':>6}")
-        for s in summary:
-            print(f"{s['policy']:>10} {s['median_final_error_m']:>10.2e} {s['p95_final_error_m']:>10.2e} "
-                  f"{s['max_final_error_m']:>10.2e} {s['success_rate']:>8.0%} {s['median_iterations']:>6}")
-        print(f"{'paper':>10} {5e-4:>10.2e}")
+        print(format_summary(summary))
 
 
 if __name__ == "__main__":

@@ -80,16 +80,13 @@ def main():
         tp = np.array(tag_plane)
         print(f"structured-light with the tag's plane instead of the refined one (same captures): median "
               f"{np.median(tp):.2e} m, p95 {np.percentile(tp, 95):.2e} m")
-    print(f"\n{'policy':>27} {'images':>7} {'median m':>10} {'p95 m':>10} {'max m':>10} {'success':>8} {'wall s':>8}")
-    for s in summary.values():
-        print(f"{s['policy']:>27} {s['median_images']:>7.0f} {s['median_final_error_m']:>10.2e} "
-              f"{s['p95_final_error_m']:>10.2e} {s['max_final_error_m']:>10.2e} {s['success_rate']:>8.0%} "
-              f"{s['median_wall_s']:>8.2f}")
-    print(f"{'paper':>27} {'':>7} {5e-4:>10.2e}")
+    from eval.closed_loop import format_summary
+
+    print(format_summary(list(summary.values())))
     g, sl = summary["geometric"], summary["structured-light"]
     print(f"\nstructured-light / geometric (same run, medians per trial): images {sl['median_images'] / g['median_images']:.1f}x, "
           f"wall time {sl['median_wall_s'] / g['median_wall_s']:.1f}x, final error "
-          f"{sl['median_final_error_m'] / g['median_final_error_m']:.2f}x")
+          f"{sl['median_final_error_mm'] / g['median_final_error_mm']:.2f}x")
 
 
 if __name__ == "__main__":

@@ -18,12 +18,11 @@ import numpy as np
 
 from gen import geometry as geo
 from gen.camera_pipeline import apply
-from gen.detect import detect_tags, refine_corners_ecc, tag_pose_from_corners
+from gen.detect import find_tag, tag_pose_from_corners
 from gen.errors import ProcamError
-from gen.pattern import projector_emission
 
 #: The reference row of the report.
-PAPER_ROW = {"policy": "paper: ResNet-50, 100 real sequences", "median_final_error_m": 5e-4}
+PAPER_ROW = {"policy": "paper: ResNet-50, 100 real sequences", "median_final_error_mm": 0.5}
 
 
 @dataclass(frozen=True)
@@ -69,17 +68,21 @@ POLICIES = ("model", "geometric", "oracle", "structured-light")
 
 @dataclass
 class Context:
-    spec: object
+    """What a policy is handed each iteration: no ground truth (eval.rig.RigView)."""
+
+    rig: object
+    """eval.rig.RigView: intrinsics, tag, highlight, dof."""
     image: np.ndarray
-    T_true: np.ndarray
+    """The camera frame with the current pattern (sRGB uint8, (H, W, 3))."""
     T_believed: np.ndarray
+    """The believed T_proj_from_cam (4x4, m) that placed the pattern."""
     ambient: np.ndarray | None = None
     """The trial's frame with the projector showing black (sRGB uint8)."""
     tag_corners_px: np.ndarray | None = None
     """The tag's corners detected in ``ambient`` (4, 2) px."""
-    renderer: object = None
-    pipeline: object = None
-    rng: object = None
+    T_cam_from_tag: np.ndarray | None = None
+    """The tag pose the pattern was placed with (4x4, m): from the detector (or truth with
+    ``tag_pose = "truth"``, which isolates the policy's own error)."""
 
 
 @dataclass
@@ -89,10 +92,15 @@ class TrialResult:
     errors_m: list[float] = field(default_factory=list)
     """Translation error |p_believed - p_true| before each update and after the last (m)."""
     rot_errors_rad: list[float] = field(default_factory=list)
+    """Rotation error |log(R_believed R_trueᵀ)| before each update and after the last (rad)."""
     pred_norms_m: list[float] = field(default_factory=list)
     iterations: int = 0
     converged: bool = False
+    """The policy stopped itself (|prediction| < eps, or a one-shot method returned)."""
     lost: bool = False
+    """The policy reported that it could not measure (no tag, no highlight, failed decode)."""
+    tag_missed: bool = False
+    """The tag was not found in the trial's ambient frame (so every policy is lost)."""
     wall_s: float = 0.0
     images: int = 0
     factors: dict = field(default_factory=dict)
@@ -106,6 +114,10 @@ class TrialResult:
     def diverged(self) -> bool:
         return self.errors_m[-1] > self.errors_m[0]
 
+    def false_stop(self, success_m: float) -> bool:
+        """Stopped by its own criterion while the error still exceeds ``success_m`` (m)."""
+        return self.converged and self.final_error_m >= success_m
+
 
 def trial_rng(seed: int, i: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(1, i)))
@@ -116,11 +128,18 @@ def _err(T_b, T_true):
     return float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
 
 
-def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool = False) -> list[TrialResult]:
-    """Run every policy on trial ``i``; returns one TrialResult per policy."""
+def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool = False,
+              rig_view=None) -> list[TrialResult]:
+    """Run every policy on trial ``i``; returns one TrialResult per policy.
+
+    Policies receive a :class:`Context` built from ``rig_view(spec, dof)`` (default
+    :meth:`eval.rig.RigView.from_spec`); a policy with ``needs_truth = True`` (the oracle)
+    is also handed the true extrinsic through ``set_truth``."""
     from gen.randomize import sample_config
     from gen.render import FrameRenderer
     from gen.transport import draw_offset
+
+    from .rig import RigView, SimRig
 
     rng = trial_rng(ecfg.seed, i)
     spec, pipe, factors = sample_config(cfg, rng)
@@ -129,51 +148,56 @@ def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool =
     noise_seed = int(rng.integers(0, 2**63 - 1))
     fr = FrameRenderer(spec, cfg.render, ecfg.renderer)
     T_true = spec.projector.T
-    black = projector_emission(spec.projector, np.zeros((spec.projector.height, spec.projector.width, 3), np.float32))
-    amb = apply(fr.frame_emission(black), pipe, np.random.default_rng(noise_seed))
+    view = (rig_view or RigView.from_spec)(spec, seq.dof)
+    black = np.zeros((spec.projector.height, spec.projector.width, 3), np.float32)
+    amb = SimRig(spec, fr, pipe, np.random.default_rng(noise_seed)).project_capture(black)
     # the tag is found once per trial, in the ambient frame (the highlight can hide its code)
-    dets = [d for d in detect_tags(amb, spec.tag.family) if d.tag_id == spec.tag.tag_id]
-    # ECC over all of the tag's edges: ~0.05 px corners, ~0.6 mm RMS depth at 1 m (aruco alone ~2.8 mm)
-    tag_px = refine_corners_ecc(amb, dets[0], spec.tag.family) if dets else None
+    tag_px = find_tag(amb, view.tag.family, view.tag.tag_id)
     if ecfg.tag_pose == "truth":  # the policy's own error: tag pose and corners from truth
         from gen.pattern import tag_corners_px
 
         T_cam_from_tag, tag_px = spec.T_cam_from_tag, tag_corners_px(spec)
     else:
-        T_cam_from_tag = tag_pose_from_corners(tag_px, spec.camera.K, spec.tag.size_m) if dets else None
+        T_cam_from_tag = None if tag_px is None else tag_pose_from_corners(tag_px, view.camera.K, view.tag.size_m)
     results = []
     for name, policy in policies.items():
         res = TrialResult(i, name, factors=dict(factors, dof=seq.dof))
         frame_rng = np.random.default_rng(noise_seed + 1)
         T_b = geo.apply_offset(T_true, o0)
+        if getattr(policy, "needs_truth", False):
+            policy.set_truth(T_true)
         t0 = time.perf_counter()
+
+        def record(T):
+            e, r = _err(T, T_true)
+            res.errors_m.append(e)
+            res.rot_errors_rad.append(r)
+
         if T_cam_from_tag is None or tag_px is None:
-            res.lost = True
-            e, r = _err(T_b, T_true)
-            res.errors_m, res.rot_errors_rad = [e], [r]
+            res.lost = res.tag_missed = True
+            record(T_b)
             results.append(res)
             continue
         if hasattr(policy, "calibrate"):  # one-shot methods (structured light)
-            T_b, res.images = policy.calibrate(spec, fr, pipe, frame_rng, T_b, T_cam_from_tag)
-            e, r = _err(geo.apply_offset(T_true, o0), T_true)
-            res.errors_m, res.rot_errors_rad = [e], [r]
-            e, r = _err(T_b, T_true)
-            res.errors_m.append(e)
-            res.rot_errors_rad.append(r)
-            res.converged = True
-            res.iterations = 1
+            record(T_b)
+            T_new, res.images = policy.calibrate(view, SimRig(spec, fr, pipe, frame_rng), T_cam_from_tag)
+            if T_new is None:  # decoding failed: the method says it cannot measure
+                res.lost = True
+            else:
+                T_b = T_new
+                res.converged = True
+                res.iterations = 1
+            record(T_b)
             res.wall_s = time.perf_counter() - t0
             results.append(res)
             continue
         for it in range(ecfg.max_iters + 1):
-            e, r = _err(T_b, T_true)
-            res.errors_m.append(e)
-            res.rot_errors_rad.append(r)
+            record(T_b)
             img = apply(fr.frame(T_b, T_cam_from_tag), pipe, frame_rng)
             res.images += 1
             if keep_frames:
                 res.frames.append(img)
-            pred = policy(Context(spec, img, T_true, T_b, amb, tag_px, fr, pipe, frame_rng))
+            pred = policy(Context(view, img, T_b.copy(), amb, tag_px.copy(), T_cam_from_tag.copy()))
             if pred is None:
                 res.lost = True
                 break
@@ -217,24 +241,54 @@ def make_policies(names, dof: str, model_path=None, device: str = "cpu") -> dict
 
 
 def summarize(results: list[TrialResult], ecfg: EvalConfig) -> list[dict]:
+    """One row per policy. Errors in mm and mrad.
+
+    ``success_rate``: final error below ``success_m`` and not lost. ``false_stops``: the
+    policy stopped itself while the error was still at least ``success_m``. ``lost``: it
+    said it could not measure (or the tag was not found). ``tag_misses``: trials whose tag
+    the detector did not find in the ambient frame."""
     rows = []
     for name in dict.fromkeys(r.policy for r in results):
         rs = [r for r in results if r.policy == name]
         fe = np.array([r.final_error_m for r in rs])
+        fr = np.array([r.rot_errors_rad[-1] for r in rs])
         conv = [r.iterations for r in rs if r.converged]
+        ok = np.array([(r.final_error_m < ecfg.success_m) and not r.lost for r in rs])
         rows.append({
             "policy": name, "trials": len(rs),
-            "median_final_error_m": float(np.median(fe)), "p95_final_error_m": float(np.percentile(fe, 95)),
-            "max_final_error_m": float(fe.max()), "success_rate": float(np.mean(fe < ecfg.success_m)),
+            "median_final_error_mm": float(np.median(fe)) * 1e3, "p95_final_error_mm": float(np.percentile(fe, 95)) * 1e3,
+            "max_final_error_mm": float(fe.max()) * 1e3,
+            "median_final_rot_error_mrad": float(np.median(fr)) * 1e3,
+            "success_rate": float(np.mean(ok)),
+            "false_stops": int(sum(r.false_stop(ecfg.success_m) for r in rs)),
+            "lost": int(sum(r.lost for r in rs)),
+            "tag_misses": int(sum(r.tag_missed for r in rs)),
             "median_iterations": float(np.median(conv)) if conv else float("nan"),
             "diverged": int(sum(r.diverged for r in rs)),
             "hit_max_iters": int(sum((not r.converged) and (not r.lost) for r in rs)),
-            "lost": int(sum(r.lost for r in rs)),
             "median_images": float(np.median([r.images for r in rs])),
             "median_wall_s": float(np.median([r.wall_s for r in rs])),
-            "median_initial_error_m": float(np.median([r.errors_m[0] for r in rs])),
+            "median_initial_error_mm": float(np.median([r.errors_m[0] for r in rs])) * 1e3,
         })
     return rows
+
+
+SUMMARY_COLUMNS = (("policy", "policy", "{}"), ("trials", "trials", "{}"), ("median_images", "images", "{:.0f}"),
+                   ("median_final_error_mm", "median mm", "{:.3f}"), ("p95_final_error_mm", "p95 mm", "{:.3f}"),
+                   ("max_final_error_mm", "max mm", "{:.3f}"), ("median_final_rot_error_mrad", "rot mrad", "{:.3f}"),
+                   ("success_rate", "success", "{:.0%}"), ("false_stops", "false stops", "{}"), ("lost", "lost", "{}"),
+                   ("tag_misses", "tag misses", "{}"), ("median_iterations", "iters", "{:g}"),
+                   ("median_wall_s", "wall s", "{:.2f}"))
+
+
+def format_summary(summary: list[dict], paper: bool = True) -> str:
+    """The summary as a Markdown table (what the CLI prints and the README quotes)."""
+    head = "| " + " | ".join(t for _, t, _ in SUMMARY_COLUMNS) + " |"
+    lines = [head, "|" + "---|" * len(SUMMARY_COLUMNS)]
+    for row in summary + ([PAPER_ROW] if paper else []):
+        cells = [(f.format(row[k]) if k in row else "–") for k, _, f in SUMMARY_COLUMNS]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 FACTORS = ("light_level", "table_texture", "tag_roughness", "tag_size_m", "camera_distance_m", "projector_baseline_m",
@@ -263,7 +317,7 @@ def breakdown(results: list[TrialResult]) -> dict:
             for p in dict.fromkeys(r.policy for r in results):
                 fe = [r.final_error_m for r in results if r.policy == p and bins.get(r.trial) == b]
                 if fe:
-                    table[b][p] = {"median_final_error_m": float(np.median(fe)), "trials": len(fe)}
+                    table[b][p] = {"median_final_error_mm": float(np.median(fe)) * 1e3, "trials": len(fe)}
         out[f] = table
     return out
 

@@ -70,6 +70,8 @@ class Domain:
     preds_m: np.ndarray | None = None
     feats: np.ndarray | None = None
     feats_imagenet: np.ndarray | None = None
+    tag_misses: int = 0
+    """Frames left out because the detector did not find the tag."""
 
 
 def _real_domain(root, name: str) -> Domain:
@@ -83,21 +85,26 @@ def _real_domain(root, name: str) -> Domain:
 
 def _sim_domain(root, n: int, rng: np.random.Generator) -> Domain:
     from gen.dataset import load_manifest, read_labels
-    from gen.detect import detect_tags
+    from gen.detect import find_tag
     from gen.io import read_image_rgb
 
     load_manifest(root)
     rows = read_labels(root, "test") or read_labels(root)
     if len(rows) > n:
         rows = [rows[i] for i in sorted(rng.choice(len(rows), n, replace=False))]
-    imgs, corners = [], []
+    imgs, corners, kept, misses = [], [], [], 0
     for r in rows:
         img = read_image_rgb(Path(root) / r["frame"])
-        # the same corner source as real frames: the detector, the label only when it misses
-        d = [d for d in detect_tags(img, r["tag_family"]) if d.tag_id == r["tag_id"]]
+        # the same corner source as real frames: the detector; a miss is counted, never
+        # replaced by the label's corners
+        c = find_tag(img, r["tag_family"], r["tag_id"])
+        if c is None:
+            misses += 1
+            continue
         imgs.append(img)
-        corners.append(d[0].corners_px if d else np.asarray(r["tag_corners_px"], float))
-    return Domain("sim", imgs, rows, corners)
+        corners.append(c)
+        kept.append(r)
+    return Domain("sim", imgs, kept, corners, tag_misses=misses)
 
 
 def _inputs(predictor, dom: Domain):
@@ -267,6 +274,9 @@ def gap_report(model_path, real_root, out, sim_root=None, twin_root=None, cfg: G
         doms.append(_real_domain(twin_root, "twin"))
     inet, inet_status = _imagenet_net(cfg.imagenet_weights)
     scale = pred.meta["label_scale"]
+    for d in doms:
+        if not d.rows:
+            raise ProcamError(f"--{d.name}", f"the detector found the tag in none of its {d.tag_misses} frames")
     for d in tqdm(doms, desc="domains", unit="set", disable=not progress):
         xs = _inputs(pred, d)
         d.preds_m = _run(pred.model, xs, cfg.batch_size) / scale
@@ -279,7 +289,8 @@ def gap_report(model_path, real_root, out, sim_root=None, twin_root=None, cfg: G
            "twin": None if twin_root is None else str(twin_root), "config": dataclasses.asdict(cfg),
            "versions": versions(), "axes": pred.axes, "open_loop": {}, "features": {}, "imagenet": inet_status}
     for d in doms:
-        res["open_loop"][d.name] = axis_errors(d.preds_m, np.array([r["label"] for r in d.rows]), pred.axes)
+        res["open_loop"][d.name] = dict(axis_errors(d.preds_m, np.array([r["label"] for r in d.rows]), pred.axes),
+                                        tag_misses=d.tag_misses)
     pairs_feats = []
     if "sim" in by:
         pairs_feats += [("sim_vs_real", by["sim"], real), ("sim_half_vs_half", None, by["sim"])]
@@ -344,7 +355,7 @@ def write_html(res: dict, out: Path, worst_imgs) -> Path:
     ol = res["open_loop"]
     head = "".join(f"<th>{a} MAE</th><th>{a} bias</th>" for a in axes)
     rows = "".join(
-        f"<tr><td>{html.escape(n)}</td><td>{v['frames']}</td>"
+        f"<tr><td>{html.escape(n)}</td><td>{v['frames']}</td><td>{v.get('tag_misses', 0)}</td>"
         + "".join(f"<td>{_f(v[a]['mae'])}</td><td>{_f(v[a]['bias'])}</td>" for a in axes)
         + f"<td>{_f(v['l2_mm']['median'])}</td><td>{_f(v['l2_mm']['p95'])}</td></tr>" for n, v in ol.items())
     feat = ""
@@ -380,7 +391,7 @@ td,th{{border:1px solid #bbb;padding:4px 8px;font-size:13px;text-align:right}} t
 sim <code>{html.escape(str(res['sim']))}</code>; twin <code>{html.escape(str(res['twin']))}</code>.
 ImageNet features: {html.escape(res['imagenet'])}.</p>
 <h2>Open-loop prediction error (mm; per axis, and the translation L2)</h2>
-<table><tr><th>frames</th><th>n</th>{head}<th>L2 median</th><th>L2 p95</th></tr>{rows}</table>
+<table><tr><th>frames</th><th>n</th><th>tag misses</th>{head}<th>L2 median</th><th>L2 p95</th></tr>{rows}</table>
 <h2>Feature distributions</h2><p>sim_half_vs_half is the no-gap reference: two random halves of the synthetic set.</p>
 {feat}{twin}</body></html>"""
     p = out / "gap.html"

@@ -14,12 +14,18 @@ class OraclePolicy:
     """The ground-truth correction: checks the loop itself."""
 
     name = "oracle"
+    needs_truth = True
+    """The only policy the loop hands the true extrinsic (``set_truth``, once per trial)."""
 
     def __init__(self, dof: str):
         self.n = len(geo.DOF_AXES[dof])
+        self.T_true = None
+
+    def set_truth(self, T_true: np.ndarray) -> None:
+        self.T_true = np.array(T_true, float)
 
     def __call__(self, ctx) -> np.ndarray:
-        return geo.extrinsic_error(ctx.T_true, ctx.T_believed)[: self.n]
+        return geo.extrinsic_error(self.T_true, ctx.T_believed)[: self.n]
 
 
 class GeometricPolicy:
@@ -43,16 +49,18 @@ class GeometricPolicy:
     def __call__(self, ctx) -> np.ndarray | None:
         import cv2
 
-        spec = ctx.spec
+        rig = ctx.rig
         tag_px = ctx.tag_corners_px
-        hl = highlight_corners(ctx.image, tag_px, spec.highlight.color, ambient_rgb_u8=ctx.ambient)
+        hl = highlight_corners(ctx.image, tag_px, rig.highlight.color, ambient_rgb_u8=ctx.ambient)
         if hl is None:
             return None
-        obj = geo.square_corners(spec.tag.size_m)[:, :2]
+        obj = geo.square_corners(rig.tag.size_m)[:, :2]
         H = cv2.getPerspectiveTransform(tag_px.astype(np.float32), obj.astype(np.float32))
         hl_tag = cv2.perspectiveTransform(hl.reshape(-1, 1, 2).astype(np.float64), H).reshape(-1, 2)
         d_tag = hl_tag.mean(axis=0)  # highlight centre in the tag plane; the target is (0, 0)
-        T_cam_from_tag = tag_pose_from_corners(tag_px, spec.camera.K, spec.tag.size_m)
+        T_cam_from_tag = ctx.T_cam_from_tag
+        if T_cam_from_tag is None:
+            T_cam_from_tag = tag_pose_from_corners(tag_px, rig.camera.K, rig.tag.size_m)
         R = T_cam_from_tag[:3, :3]
         delta = R @ np.array([d_tag[0], d_tag[1], 0.0])
         n = R[:, 2]
@@ -76,9 +84,9 @@ class ModelPolicy:
         self.predictor = predictor
 
     def __call__(self, ctx) -> np.ndarray | None:
-        spec = ctx.spec
+        tag = ctx.rig.tag
         try:
-            return self.predictor(ctx.image, spec.tag.size_m, tag_id=spec.tag.tag_id, tag_corners_px=ctx.tag_corners_px)
+            return self.predictor(ctx.image, tag.size_m, tag_id=tag.tag_id, tag_corners_px=ctx.tag_corners_px)
         except Exception as e:  # no tag found for the ROI
             from gen.errors import ProcamError
 

@@ -76,9 +76,7 @@ import cv2
 import numpy as np
 
 from gen import geometry as geo
-from gen.camera_pipeline import apply
 from gen.detect import linear_luma
-from gen.pattern import projector_emission
 
 DecodeMode = Literal["inverse", "threshold"]
 DECODE_MODES = ("inverse", "threshold")
@@ -122,35 +120,32 @@ class Capture:
         return len(self.patterns) + 2
 
 
-def capture(spec, fr, pipe, rng: np.random.Generator, mode: DecodeMode = "inverse") -> Capture:
-    """Render the Gray-code sequence through ``fr`` (a gen.render.FrameRenderer) and the
-    camera pipeline ``pipe``, noise from ``rng``. Projector response from ``spec.projector``."""
+def capture(view, rig, mode: DecodeMode = "inverse") -> Capture:
+    """Project the Gray-code sequence through ``rig`` (eval.rig.SimRig or a real rig with
+    ``project_capture(pattern_u8) -> sRGB frame``) for the projector of ``view`` (an
+    eval.rig.RigView: its resolution only)."""
     if mode not in DECODE_MODES:
         raise ValueError(f"mode: expected one of {DECODE_MODES}, got {mode!r}")
     t0 = time.perf_counter()
-    p = spec.projector
+    p = view.projector
     _, patterns, white, black = gray_code(p.width, p.height)
     if mode == "threshold":
         patterns = patterns[0::2]
 
     def shot(pattern_u8):
-        e = projector_emission(p, pattern_u8.astype(np.float32) * np.float32(1 / 255))
-        e = e[..., None] if e.ndim == 2 else e
-        if fr.renderer != "transport":  # Cycles takes RGB images; the compositor takes one grey channel
-            e = np.repeat(e, 3, axis=2)
-        return linear_luma(apply(fr.frame_emission(e), pipe, rng))
+        return linear_luma(rig.project_capture(pattern_u8))
 
     imgs = [shot(pt) for pt in patterns]
     w, b = shot(white), shot(black)
     return Capture(mode, imgs, w, b, time.perf_counter() - t0)
 
 
-def region_mask(spec, T_cam_from_tag: np.ndarray, radius_m: float, shape) -> np.ndarray:
+def region_mask(view, T_cam_from_tag: np.ndarray, radius_m: float, shape) -> np.ndarray:
     """Camera pixels (H, W) bool whose ray meets the tag plane within ``radius_m`` of the tag's centre."""
     h, w = shape
     yy, xx = np.mgrid[0:h, 0:w]
     uv = np.stack([xx.ravel(), yy.ravel()], axis=1).astype(float)
-    X = geo.intersect_plane(np.zeros(3), geo.backproject_rays(spec.camera.K, uv), T_cam_from_tag)
+    X = geo.intersect_plane(np.zeros(3), geo.backproject_rays(view.camera.K, uv), T_cam_from_tag)
     d = np.linalg.norm(X - T_cam_from_tag[:3, 3], axis=1)
     return (d <= radius_m).reshape(h, w)  # NaN (no hit) compares False
 
@@ -167,7 +162,7 @@ class Decoded:
     """Pixels in the region that were lit (before getProjPixel's own checks)."""
 
 
-def decode(cap: Capture, spec, mask: np.ndarray, gamma: float | None = None,
+def decode(cap: Capture, view, mask: np.ndarray, gamma: float | None = None,
            shadow_threshold: float = 0.03, white_threshold: int = 4) -> Decoded:
     """Decode the camera -> projector correspondences of the pixels in ``mask``.
 
@@ -177,7 +172,7 @@ def decode(cap: Capture, spec, mask: np.ndarray, gamma: float | None = None,
     normalised 8-bit images (of 255). ``gamma`` (threshold mode only): compensate a known
     projector gamma by thresholding at 0.5**gamma instead of 0.5.
     """
-    p = spec.projector
+    p = view.projector
     g = _generator(p.width, p.height)
     g.setWhiteThreshold(int(white_threshold))
     contrast = cap.white - cap.black
@@ -369,7 +364,7 @@ class Calibration:
         return self.T_proj_from_cam is not None
 
 
-def calibrate(spec, fr, pipe, rng: np.random.Generator, T_cam_from_tag: np.ndarray,
+def calibrate(view, rig, T_cam_from_tag: np.ndarray,
               mode: DecodeMode = "inverse", gamma: float | None = None,
               plane: Literal["refine", "tag"] = "refine", region_m: float = 0.4, samples: int = 1500,
               half: int | None = None, min_points: int = 30) -> Calibration:
@@ -386,10 +381,10 @@ def calibrate(spec, fr, pipe, rng: np.random.Generator, T_cam_from_tag: np.ndarr
     """
     if plane not in ("refine", "tag"):
         raise ValueError(f"plane: expected 'refine' or 'tag', got {plane!r}")
-    cap = capture(spec, fr, pipe, rng, mode)
+    cap = capture(view, rig, mode)
     t0 = time.perf_counter()
-    mask = region_mask(spec, T_cam_from_tag, region_m, cap.white.shape)
-    dec = decode(cap, spec, mask, gamma=gamma)
+    mask = region_mask(view, T_cam_from_tag, region_m, cap.white.shape)
+    dec = decode(cap, view, mask, gamma=gamma)
     n_dec = len(dec.cam_px)
     res = Calibration(None, float("nan"), cap.n_images, n_dec, render_s=cap.render_s)
     if n_dec >= min_points:
@@ -397,11 +392,11 @@ def calibrate(spec, fr, pipe, rng: np.random.Generator, T_cam_from_tag: np.ndarr
         cam, proj = local_homographies(dec, stride, half if half is not None else max(4, stride))
         res.n_points = len(cam)
         if len(cam) >= min_points:
-            X = geo.intersect_plane(np.zeros(3), geo.backproject_rays(spec.camera.K, cam), T_cam_from_tag)
-            T, inl, rms = solve_extrinsic(X, proj, spec.projector.K)
+            X = geo.intersect_plane(np.zeros(3), geo.backproject_rays(view.camera.K, cam), T_cam_from_tag)
+            T, inl, rms = solve_extrinsic(X, proj, view.projector.K)
             if T is not None and plane == "refine":
                 res.extra["T_tag_plane"], res.extra["rms_tag_plane_px"] = T, rms
-                T, n, inl, r = refine_with_plane(cam, proj, spec.camera.K, spec.projector.K, T_cam_from_tag, T, inl)
+                T, n, inl, r = refine_with_plane(cam, proj, view.camera.K, view.projector.K, T_cam_from_tag, T, inl)
                 rms = float(np.sqrt(np.mean(r[inl] ** 2)))
                 res.extra["plane_tilt_rad"] = float(np.arccos(np.clip(n @ T_cam_from_tag[:3, 2], -1, 1)))
             if T is not None:
@@ -415,7 +410,7 @@ class StructuredLightPolicy:
 
     It returns the full 6-DoF extrinsic it measures, whatever the dof being evaluated (a
     classical calibration does not know which axes were disturbed). When decoding fails
-    (too few points) the believed extrinsic is returned unchanged; the images still count.
+    (too few points) it returns None: the trial is lost (the images still count).
     ``history`` keeps each call's :class:`Calibration` (timings, reprojection error).
     """
 
@@ -425,7 +420,8 @@ class StructuredLightPolicy:
         self.dof, self.mode, self.gamma, self.kw = dof, mode, gamma, kw
         self.history: list[Calibration] = []
 
-    def calibrate(self, spec, fr, pipe, rng, T_believed, T_cam_from_tag):
-        c = calibrate(spec, fr, pipe, rng, T_cam_from_tag, self.mode, self.gamma, **self.kw)
+    def calibrate(self, view, rig, T_cam_from_tag):
+        """-> (T_proj_from_cam or None when decoding failed, images used)."""
+        c = calibrate(view, rig, T_cam_from_tag, self.mode, self.gamma, **self.kw)
         self.history.append(c)
-        return (c.T_proj_from_cam if c.ok else T_believed), c.images
+        return (c.T_proj_from_cam if c.ok else None), c.images

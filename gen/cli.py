@@ -151,9 +151,9 @@ def cmd_eval(args) -> int:
     results, summary = evaluate(cfg, ecfg, args.model, device=args.device)
     meta = {"config": to_dict(cfg), "eval": to_dict(ecfg), "model": args.model, "versions": versions()}
     path = write_report(results, summary, args.out, meta)
-    for row in summary:
-        print(f"{row['policy']:>16}: median {row['median_final_error_m'] * 1e3:.3f} mm, p95 {row['p95_final_error_m'] * 1e3:.3f} mm, "
-              f"success {row['success_rate']:.0%}, median iterations {row['median_iterations']}")
+    from eval.closed_loop import format_summary
+
+    print(format_summary(summary))
     print(path)
     return 0
 
@@ -190,9 +190,9 @@ def cmd_demo(args) -> int:
     path = write_report(results, summary, out / "report",
                         {"config": to_dict(cfg), "eval": to_dict(ecfg), "model": str(run / "best.pt"),
                          "train": to_dict(tcfg), "versions": versions()})
-    for row in summary:
-        print(f"{row['policy']:>16}: median final error {row['median_final_error_m'] * 1e3:.3f} mm, "
-              f"success {row['success_rate']:.0%}, {row['median_images']:.0f} images, {row['median_wall_s']:.2f} s")
+    from eval.closed_loop import format_summary
+
+    print(format_summary(summary))
     print(f"done in {(time.perf_counter() - t0) / 60:.1f} min")
     print(path.resolve())
     return 0
@@ -405,6 +405,18 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _check_finite(args) -> None:
+    """ProcamError naming the flag when any number on the command line is NaN or infinite."""
+    import math
+
+    from .errors import ProcamError
+
+    for name, v in vars(args).items():
+        vals = v if isinstance(v, (list, tuple)) else [v]
+        if any(isinstance(x, float) and not math.isfinite(x) for x in vals):
+            raise ProcamError("--" + name.replace("_", "-"), "must be finite numbers", v)
+
+
 def main(argv=None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
@@ -414,6 +426,7 @@ def main(argv=None) -> int:
     from .errors import ProcamError
 
     try:
+        _check_finite(args)
         return int(args.func(args) or 0)
     except ProcamError as e:
         print(f"procam {args.command}: error: {e}", file=sys.stderr)

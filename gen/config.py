@@ -302,10 +302,22 @@ def check_visibility(spec: SceneSpec, margin_px: float = 2.0) -> None:
     """
     half = max(spec.tag.paper_size_m, spec.highlight.size_m) / 2
     corners_world = geo.transform_points(spec.tag.T, geo.square_corners(2 * half))
+    T_tag = np.asarray(spec.tag.T, float)
+    n_tag, c_tag = T_tag[:3, 2], T_tag[:3, 3]
     for name, T_dev_from_world, K, w, h in (
         ("camera", geo.invert_T(spec.camera.T), spec.camera.K, spec.camera.width, spec.camera.height),
         ("projector", geo.invert_T(spec.T_world_from_proj), spec.projector.K, spec.projector.width, spec.projector.height),
     ):
+        p_dev = geo.invert_T(T_dev_from_world)[:3, 3]
+        # the tag's face (and the table top it lies on) must face the device: from below the
+        # table or behind the tag's plane the device sees the table's underside
+        if (p_dev - c_tag) @ n_tag <= MIN_ELEVATION_SIN * np.linalg.norm(p_dev - c_tag):
+            raise ProcamError(f"{name}.position", "does not see the tag: it lies below the table or behind the tag's plane",
+                              [round(float(v), 4) for v in p_dev])
+        for k, d in enumerate(spec.distractors):
+            if _segments_hit_box(p_dev, np.vstack([corners_world, c_tag]), d):
+                raise ProcamError(f"{name}", f"does not see the tag: distractors[{k}] ({d.shape}) stands in between",
+                                  [round(float(v), 4) for v in d.position])
         X = geo.transform_points(T_dev_from_world, corners_world)
         if np.any(X[:, 2] <= 0):
             raise ProcamError(name, "does not see the tag: it lies behind the device")
@@ -314,3 +326,36 @@ def check_visibility(spec: SceneSpec, margin_px: float = 2.0) -> None:
         if np.any(bad):
             raise ProcamError(name, f"does not see the tag: its corners fall outside the {w}x{h} image",
                               [[round(float(a), 1), round(float(b), 1)] for a, b in uv])
+
+
+#: A device must look down on the tag plane by at least asin(0.05) ≈ 2.9° (grazing views
+#: see nothing of the tag's code).
+MIN_ELEVATION_SIN = 0.05
+
+
+def _segments_hit_box(p0: np.ndarray, targets: np.ndarray, d) -> bool:
+    """Whether any segment p0 -> targets[k] (world, m) crosses distractor ``d``'s bounding box.
+
+    The box is the distractor's footprint (``size_m`` square, turned by ``yaw``) times its
+    height, which contains each primitive shape: conservative for cylinders and spheres."""
+    R = geo.Rz(-d.yaw)
+    base = np.asarray(d.position, float)
+    a = (R @ (np.asarray(p0, float) - base))
+    lo = np.array([-d.size_m / 2, -d.size_m / 2, 0.0])
+    hi = np.array([d.size_m / 2, d.size_m / 2, d.height_m])
+    for t in targets:
+        b = R @ (np.asarray(t, float) - base)
+        v = b - a
+        t0, t1 = 0.0, 1.0
+        for k in range(3):
+            if abs(v[k]) < 1e-12:
+                if a[k] < lo[k] or a[k] > hi[k]:
+                    break
+                continue
+            u0, u1 = sorted(((lo[k] - a[k]) / v[k], (hi[k] - a[k]) / v[k]))
+            t0, t1 = max(t0, u0), min(t1, u1)
+            if t0 > t1:
+                break
+        else:
+            return True
+    return False

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import types
 import typing
 from typing import Any
@@ -68,6 +69,8 @@ def _convert(tp, value, path: str):
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ProcamError(path, "expected a number", value)
+        if not math.isfinite(value):
+            raise ProcamError(path, "must be a finite number", value)
         return float(value)
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from eval import structured_light as sl
+from eval.rig import RigView, SimRig
 from gen import geometry as geo
 from gen.camera_pipeline import CameraPipeline
 from gen.render import FrameRenderer
@@ -29,6 +30,11 @@ def with_projector(spec, **kw):
     return dataclasses.replace(spec, projector=dataclasses.replace(spec.projector, **kw))
 
 
+def rig_of(spec, fr, seed):
+    """What a policy is handed: the rig's view (no truth) and the simulated rig to drive."""
+    return RigView.from_spec(spec, "xy"), SimRig(spec, fr, CLEAN, np.random.default_rng(seed))
+
+
 def test_gray_code_sequence_is_pattern_inverse_pairs():
     """OpenCV's sequence for 1024 x 768: 10 + 10 bits, each as a pattern and its inverse,
     in that order (40 images); with white and black, 42 per calibration."""
@@ -42,11 +48,10 @@ def test_gray_code_sequence_is_pattern_inverse_pairs():
 def test_clean_scene_recovers_the_true_extrinsic(small_spec, fr):
     """Clean scene, true tag pose, low noise: within 0.5 mm and 0.05 degrees of the true
     extrinsic, projector reprojection error under 0.5 px (the issue's bounds; measured
-    0.07 mm, 0.006 degrees, 0.04 px). The believed extrinsic handed in is 3-4 cm off
-    and comes back replaced: the method does not start from it."""
+    0.07 mm, 0.006 degrees, 0.04 px). The method is never handed a believed extrinsic:
+    it measures from the captures alone."""
     pol = sl.StructuredLightPolicy("xy")
-    T_b = geo.apply_offset(small_spec.projector.T, [0.03, -0.02, 0.01])
-    T, images = pol.calibrate(small_spec, fr, CLEAN, np.random.default_rng(0), T_b, small_spec.T_cam_from_tag)
+    T, images = pol.calibrate(*rig_of(small_spec, fr, 0), small_spec.T_cam_from_tag)
     c = pol.history[-1]
     e = geo.extrinsic_error(T, small_spec.projector.T)
     dt_mm, dr_deg = np.linalg.norm(e[:3]) * 1e3, np.degrees(np.linalg.norm(e[3:]))
@@ -65,8 +70,9 @@ def test_decoded_pixels_land_where_geometry_says(small_spec, fr):
     (measured: 95 % within 0.5, max 0.67). The local homographies' sub-pixel values:
     median under 0.1 px, max under 0.25 px (measured 0.04 and 0.11)."""
     T = small_spec.T_cam_from_tag
-    cap = sl.capture(small_spec, fr, CLEAN, np.random.default_rng(1))
-    dec = sl.decode(cap, small_spec, sl.region_mask(small_spec, T, 0.4, cap.white.shape))
+    view, rig = rig_of(small_spec, fr, 1)
+    cap = sl.capture(view, rig)
+    dec = sl.decode(cap, view, sl.region_mask(view, T, 0.4, cap.white.shape))
 
     def truth(cam_px):
         X = geo.intersect_plane(np.zeros(3), geo.backproject_rays(small_spec.camera.K, cam_px), T)
@@ -100,7 +106,7 @@ def test_projector_gamma_breaks_the_uncompensated_decoder(small_spec, fr):
     }
     out = {}
     for name, (spec, mode, gamma) in runs.items():
-        c = sl.calibrate(spec, fr, CLEAN, np.random.default_rng(0), T, mode=mode, gamma=gamma)
+        c = sl.calibrate(*rig_of(spec, fr, 0), T, mode=mode, gamma=gamma)
         assert c.ok, name
         e = geo.extrinsic_error(c.T_proj_from_cam, small_spec.projector.T)
         out[name] = (c.rms_px, np.linalg.norm(e[:3]), c.images)
@@ -139,12 +145,33 @@ def test_eval_table_has_every_policy_on_the_same_trials(tmp_path, tiny_model):
     assert list(summary) == ["model", "geometric", "structured-light", "oracle"]
     assert {s["trials"] for s in summary.values()} == {2}
     s = summary["structured-light"]
-    assert s["median_images"] == 42 and s["median_wall_s"] > 0 and s["lost"] == 0
     for p in summary.values():
-        print(f"{p['policy']:17s} images {p['median_images']:4.0f}  final error {p['median_final_error_m']:.2e} m  "
+        print(f"{p['policy']:17s} images {p['median_images']:4.0f}  final error {p['median_final_error_mm']:.3f} mm  "
               f"wall {p['median_wall_s']:.2f} s")
+    # both calibrations decoded and landed under 1 mm (measured ~0.1 mm at 256 px)
+    assert s["median_images"] == 42 and s["median_wall_s"] > 0
+    assert s["lost"] == 0 and s["success_rate"] == 1.0 and s["max_final_error_mm"] < 1.0, s
     trials = {}
     for line in (out / "trials.csv").read_text().splitlines()[1:]:
         cols = line.split(",")
         trials.setdefault(cols[1], set()).add(cols[0])
     assert len(set(map(frozenset, trials.values()))) == 1  # the same trial ids for every policy
+
+
+def test_a_failed_decode_is_lost_not_converged(small_spec, fr):
+    """A calibration that cannot decode enough points (here: it demands more points than
+    the camera has pixels) returns None; the closed loop then counts the trial lost, never
+    converged, and it is no success even if the believed extrinsic happened to be close."""
+    from eval.closed_loop import EvalConfig, run_trial, summarize
+    from gen.config import load_config, override
+
+    view, rig = rig_of(small_spec, fr, 0)
+    pol = sl.StructuredLightPolicy("xy", min_points=10**9)
+    T, images = pol.calibrate(view, rig, small_spec.T_cam_from_tag)
+    assert T is None and images == 42 and not pol.history[-1].ok
+    cfg = override(load_config(DEFAULT_CONFIG), width=128, height=128, samples=4)
+    ecfg = EvalConfig(trials=1, policies=("structured-light",), tag_pose="truth")
+    (res,) = run_trial(cfg, ecfg, 0, {"structured-light": sl.StructuredLightPolicy("xy", min_points=10**9)})
+    assert res.lost and not res.converged and res.final_error_m == res.errors_m[0]
+    s = summarize([res], ecfg)[0]
+    assert s["lost"] == 1 and s["success_rate"] == 0.0 and s["false_stops"] == 0

@@ -51,6 +51,10 @@ class TrainConfig:
     """Seed of initialisation, data order and on-the-fly draws."""
     max_steps: int = 0
     """Stop after this many optimizer steps in total (0 = no limit); for smoke runs."""
+    val_fraction: float = 0.15
+    """Fraction of the training split's scenes held out for validation and best.pt (by scene:
+    the last ones by index, at least one when there are two or more). The test split is never
+    read during training."""
 
     def check(self):
         out = []
@@ -60,6 +64,8 @@ class TrainConfig:
         for n in ("lr", "label_scale", "roi_side_m"):
             if not getattr(self, n) > 0:
                 out.append((n, "must be positive", getattr(self, n)))
+        if not 0 <= self.val_fraction < 1:
+            out.append(("val_fraction", "must lie in [0, 1)", self.val_fraction))
         for n in ("workers", "threads", "max_steps", "seed"):
             if getattr(self, n) < 0:
                 out.append((n, "must be >= 0", getattr(self, n)))

@@ -27,9 +27,9 @@ class InputTransform:
     """Frame -> network input, as recorded in a checkpoint: ``full`` or ``roi``.
 
     ``roi`` centres a metric crop on the tag corners found by OpenCV's detector
-    (``corners="detect"``), falling back to the label's corners when the detector misses
-    (training only); ``corners="label"`` uses the label's corners with ``jitter_px`` of
-    Gaussian noise, standing in for the detector's error.
+    (``corners="detect"``, gen.detect.find_tag; a miss raises, it never falls back to the
+    label); ``corners="label"`` uses the label's corners with ``jitter_px`` of Gaussian
+    noise, standing in for the detector's error (training only).
     """
 
     def __init__(self, mode: str, full_size: int = 700, roi_size: int = 128, roi_side_m: float = 0.25,
@@ -42,14 +42,12 @@ class InputTransform:
         return self.roi_size if self.mode == "roi" else self.full_size
 
     def tag_corners(self, img, row, rng=None):
+        """(4, 2) corners: the detector's (None when it misses: no fallback to the label), or the
+        row's with jitter."""
         if self.corners == "detect":
-            from gen.detect import detect_tags
+            from gen.detect import find_tag
 
-            dets = [d for d in detect_tags(img, refine="none") if d.tag_id == row.get("tag_id", d.tag_id)]
-            if dets:
-                return dets[0].corners_px
-            if "tag_corners_px" not in row:
-                return None
+            return find_tag(img, row.get("tag_family", "tag36h11"), row.get("tag_id", 0), ecc=False)
         c = np.asarray(row["tag_corners_px"], float)
         if self.jitter_px > 0 and rng is not None:
             c = c + rng.normal(0.0, self.jitter_px, c.shape)
@@ -64,16 +62,37 @@ class InputTransform:
         return roi_crop(img, c, row["tag_size_m"], self.roi_side_m, self.roi_size)
 
 
+def train_val_scenes(root, val_fraction: float) -> tuple[list[str], list[str]]:
+    """The training split's scene ids, divided by index into (train, validation).
+
+    The last ``ceil(val_fraction * n)`` scenes validate (at least one when n >= 2 and
+    ``val_fraction > 0``); the test split is not touched."""
+    import math
+
+    ids = sorted({r["scene_id"] for r in read_labels(root, "train")})
+    k = 0 if val_fraction <= 0 or len(ids) < 2 else min(len(ids) - 1, max(1, math.ceil(val_fraction * len(ids))))
+    return ids[: len(ids) - k], ids[len(ids) - k:]
+
+
 class FrameDataset(Dataset):
-    """The dataset's PNG frames of one split (``train``, ``test`` or ``all``)."""
+    """The dataset's PNG frames of one split (``train``, ``test`` or ``all``).
+
+    ``scenes``: keep only these scene ids. ``count_misses``: items are ``(x, y, found)``,
+    with ``found`` False (and x zeros) where the detector missed the tag, so evaluation
+    counts a miss instead of substituting the label's corners."""
 
     def __init__(self, root, split: str = "train", transform: InputTransform | None = None,
-                 label_scale: float = 1.0, augment_seed: int | None = None):
+                 label_scale: float = 1.0, augment_seed: int | None = None, scenes=None,
+                 count_misses: bool = False):
         self.root = Path(root)
         self.manifest = load_manifest(self.root)
         if split not in ("train", "test", "all"):
             raise ProcamError("split", "must be train, test or all", split)
         self.rows = read_labels(self.root, split)
+        if scenes is not None:
+            keep = set(scenes)
+            self.rows = [r for r in self.rows if r["scene_id"] in keep]
+        self.count_misses = count_misses
         self.transform = transform
         self.label_scale = label_scale
         self.augment_seed = augment_seed
@@ -89,10 +108,17 @@ class FrameDataset(Dataset):
         row = self.rows[i]
         img = read_image_rgb(self.root / row["frame"])
         rng = None if self.augment_seed is None else np.random.default_rng([self.augment_seed, self.epoch, i])
-        x = self.transform(img, row, rng) if self.transform else img
+        y = torch.tensor(row["label"], dtype=torch.float32) * self.label_scale
+        try:
+            x = self.transform(img, row, rng) if self.transform else img
+        except ProcamError:
+            if not self.count_misses:
+                raise
+            s = self.transform.size
+            return torch.zeros(3, s, s), y, False
         if rng is not None:
             x = augment(x, rng)
-        return to_tensor(x), torch.tensor(row["label"], dtype=torch.float32) * self.label_scale
+        return (to_tensor(x), y, True) if self.count_misses else (to_tensor(x), y)
 
 
 class OnTheFlyDataset(Dataset):
@@ -105,10 +131,13 @@ class OnTheFlyDataset(Dataset):
     """
 
     def __init__(self, root, split: str, frames_per_epoch: int, seed: int, transform: InputTransform,
-                 label_scale: float = 1.0, do_augment: bool = True):
+                 label_scale: float = 1.0, do_augment: bool = True, scenes=None, relight: bool = True):
         self.root = Path(root)
         man = load_manifest(self.root)
         rows = read_labels(self.root, split)
+        if scenes is not None:
+            keep = set(scenes)
+            rows = [r for r in rows if r["scene_id"] in keep]
         self.scene_ids = sorted({r["scene_id"] for r in rows})
         if not self.scene_ids:
             raise ProcamError("--data", f"has no {split} scenes", str(root))
@@ -122,6 +151,9 @@ class OnTheFlyDataset(Dataset):
         self.dof, self.range_m, self.rot_rad = seq["dof"], seq["offset_range_m"], seq["rot_range_rad"]
         self.n, self.seed, self.transform = frames_per_epoch, seed, transform
         self.label_scale, self.do_augment = label_scale, do_augment
+        from gen.transport import relight_ranges  # relight: lamps and world re-drawn per frame
+
+        self.relight = relight_ranges(man["config"]) if relight else None
         self.epoch = 0
         self._cache: dict = {}
 
@@ -166,7 +198,7 @@ class OnTheFlyDataset(Dataset):
         comp = self._compositor(sid)
         region = self._region(comp)
         img, row = draw_frame(comp, rng, self.range_m * shrink, self.dof, self.rot_rad * shrink,
-                              pipeline=pipe, region=region)
+                              pipeline=pipe, region=region, relight=self.relight)
         if region is not None:
             for k in ("tag_corners_px", "highlight_corners_px"):
                 row[k] = (np.asarray(row[k]) - region[:2]).tolist()

@@ -16,7 +16,7 @@ from gen.errors import ProcamError
 from gen.serde import to_dict
 
 from .config import TrainConfig, resolve_device
-from .data import FrameDataset, InputTransform, OnTheFlyDataset, dataset_dof, manifest_hash
+from .data import FrameDataset, InputTransform, OnTheFlyDataset, dataset_dof, manifest_hash, train_val_scenes
 from .model import OffsetRegressor, load_backbone_weights, load_checkpoint, save_checkpoint
 
 METRICS = "metrics.csv"
@@ -36,11 +36,16 @@ def make_meta(cfg: TrainConfig) -> dict:
     dof, axes = dataset_dof(cfg.data)
     from gen.versions import versions
 
+    fit, val = train_val_scenes(cfg.data, cfg.val_fraction)
+
     return {"backbone": cfg.backbone, "dof": dof, "axes": axes, "label_scale": cfg.label_scale,
             "label_units": "m * label_scale (x, y, z); rad * label_scale (rx, ry, rz); correction, camera frame",
             "input": cfg.input, "full_size": cfg.full_size, "roi_size": cfg.roi_size, "roi_side_m": cfg.roi_side_m,
             "normalization": "ImageNet mean/std inside the model; input RGB in [0, 1]",
-            "manifest_hash": manifest_hash(cfg.data), "config": to_dict(cfg), "versions": versions()}
+            "manifest_hash": manifest_hash(cfg.data), "config": to_dict(cfg), "versions": versions(),
+            "train_scenes": fit, "val_scenes": val,
+            "selection": "best.pt: lowest val_l2_mean_mm on val_scenes (held-out training scenes); "
+                         "the test split is never read in training"}
 
 
 def _loader(ds, cfg: TrainConfig, shuffle: bool, epoch: int, sampler=None):
@@ -53,14 +58,27 @@ def _loader(ds, cfg: TrainConfig, shuffle: bool, epoch: int, sampler=None):
 
 @torch.no_grad()
 def evaluate(model, loader, device, label_scale: float, axes) -> dict:
-    """Per-axis mean absolute error and L2 error of predictions, in mm (or mrad)."""
+    """Per-axis mean absolute error and L2 error of predictions, in mm (or mrad).
+
+    Batches of ``(x, y, found)`` (FrameDataset with ``count_misses``) leave out the frames
+    whose tag the detector missed and count them in ``val_tag_misses``."""
     model.eval()
-    errs = []
-    for x, y in loader:
+    errs, misses = [], 0
+    for batch in loader:
+        x, y = batch[0], batch[1]
+        if len(batch) == 3:
+            found = torch.as_tensor(batch[2], dtype=torch.bool)
+            misses += int((~found).sum())
+            x, y = x[found], y[found]
+            if len(x) == 0:
+                continue
         p = model(x.to(device, non_blocking=True)).float().cpu()
         errs.append((p - y) / label_scale)
+    out = {"val_frames": 0, "val_tag_misses": misses}
+    if not errs:
+        return out
     e = torch.cat(errs).numpy() * 1e3  # m -> mm
-    out = {f"val_mae_{a}_mm": float(np.abs(e[:, k]).mean()) for k, a in enumerate(axes)}
+    out.update({f"val_mae_{a}_mm": float(np.abs(e[:, k]).mean()) for k, a in enumerate(axes)})
     t = e[:, : min(3, e.shape[1])]
     l2 = np.linalg.norm(t, axis=1)
     out.update(val_l2_mean_mm=float(l2.mean()), val_l2_median_mm=float(np.median(l2)), val_frames=int(len(e)))
@@ -126,13 +144,19 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
         net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if cuda else None)
 
     tf_train, tf_val = input_transform(meta, True), input_transform(meta, False)
+    fit_scenes, val_scenes = meta["train_scenes"], meta["val_scenes"]
+    if not fit_scenes:
+        raise ProcamError("--data", "has no training frames", cfg.data)
     if cfg.source == "onthefly":
-        train_ds = OnTheFlyDataset(cfg.data, "train", cfg.frames_per_epoch, cfg.seed, tf_train, cfg.label_scale, cfg.augment)
+        train_ds = OnTheFlyDataset(cfg.data, "train", cfg.frames_per_epoch, cfg.seed, tf_train, cfg.label_scale,
+                                   cfg.augment, scenes=fit_scenes)
     else:
-        train_ds = FrameDataset(cfg.data, "train", tf_train, cfg.label_scale, cfg.seed if cfg.augment else None)
+        train_ds = FrameDataset(cfg.data, "train", tf_train, cfg.label_scale, cfg.seed if cfg.augment else None,
+                                scenes=fit_scenes)
     if len(train_ds) == 0:
         raise ProcamError("--data", "has no training frames", cfg.data)
-    val_ds = FrameDataset(cfg.data, "test", tf_val, cfg.label_scale)
+    # validation (and best.pt) on held-out training scenes, through the detector as at test time
+    val_ds = FrameDataset(cfg.data, "train", tf_val, cfg.label_scale, scenes=val_scenes, count_misses=True)
     if len(val_ds) == 0:
         val_ds = None
 

@@ -1,0 +1,111 @@
+"""Tag detection a rig would get, and the geometric baseline's recovery from large offsets.
+
+Part 1: trials' ambient frames (projector black) drawn from --config (default
+configs/far_dim.toml: light level down to 0.3, camera up to 1.5 m, tags 0.06-0.16 m), full
+size; the tag is searched with the plain detector (``detect_tags``, the old path) and with
+``find_tag`` (metered exposures, several scales, ECC), side by side on the same frames.
+Prints the found rates, their ratio, seconds per frame and the corner error of the found
+tags against the true projection.
+Part 2 (--recovery N): N geometric closed-loop trials on configs/default.toml and
+configs/paper.toml with initial offsets up to one tag size (±0.07 m per axis, so |o| up to
+0.099 m; tags 0.08-0.12 m), tag pose from the detector: success rate and lost trials.
+Usage: .venv/bin/python benchmarks/detection.py [--trials 100] [--samples 16] [--recovery 20]
+"""
+from __future__ import annotations
+
+import os
+import sys
+
+# benchmarks/gen.py is named like the `gen` package: keep this folder off the import path
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
+
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+
+def detection(cfg_path: str, trials: int, samples: int, seed: int) -> None:
+    from tqdm import tqdm
+
+    from eval.closed_loop import trial_rng
+    from eval.rig import SimRig
+    from gen.config import load_config, override
+    from gen.detect import detect_tags, find_tag
+    from gen.pattern import tag_corners_px
+    from gen.randomize import sample_config
+    from gen.render import FrameRenderer
+
+    cfg = override(load_config(cfg_path), samples=samples)
+    found_old = found_new = 0
+    t_old = t_new = 0.0
+    errs, misses = [], []
+    for i in tqdm(range(trials), desc="scenes", unit="scene"):
+        rng = trial_rng(seed, i)
+        spec, pipe, factors = sample_config(cfg, rng)
+        fr = FrameRenderer(spec, cfg.render, "transport")
+        black = np.zeros((spec.projector.height, spec.projector.width, 3), np.float32)
+        amb = SimRig(spec, fr, pipe, np.random.default_rng(i)).project_capture(black)
+        t0 = time.perf_counter()
+        old = [d for d in detect_tags(amb, spec.tag.family) if d.tag_id == spec.tag.tag_id]
+        t1 = time.perf_counter()
+        new = find_tag(amb, spec.tag.family, spec.tag.tag_id)
+        t2 = time.perf_counter()
+        t_old, t_new = t_old + t1 - t0, t_new + t2 - t1
+        found_old += bool(old)
+        found_new += new is not None
+        if new is not None:
+            errs.append(float(np.abs(new - tag_corners_px(spec)).max()))
+        else:
+            misses.append((i, {k: factors.get(k) for k in ("light_level", "camera_distance_m", "tag_size_m")},
+                           float(np.mean(amb))))
+    n = trials
+    print(f"\n[{cfg_path}] {n} scenes at {cfg.camera.width}x{cfg.camera.height}, {samples} spp")
+    print(f"  detect_tags (old): found {found_old}/{n} = {found_old / n:.1%}, {t_old / n * 1e3:.0f} ms/frame")
+    print(f"  find_tag    (new): found {found_new}/{n} = {found_new / n:.1%}, {t_new / n * 1e3:.0f} ms/frame")
+    print(f"  ratio new/old found: {found_new / max(found_old, 1):.3f}x; time {t_new / max(t_old, 1e-9):.2f}x")
+    if errs:
+        print(f"  corner error of found tags vs truth: median {np.median(errs):.2f} px, max {np.max(errs):.2f} px")
+    for m in misses:
+        print(f"  missed: trial {m[0]} {m[1]} mean sRGB {m[2]:.1f}")
+
+
+def recovery(trials: int, samples: int) -> None:
+    from eval.closed_loop import EvalConfig, evaluate
+    from gen.config import load_config, override
+
+    for path in ("configs/default.toml", "configs/paper.toml"):
+        cfg = override(load_config(path), samples=samples)
+        cfg = dataclasses.replace(cfg, sequence=dataclasses.replace(cfg.sequence, offset_range_m=0.07))
+        ecfg = EvalConfig(trials=trials, policies=("geometric",), seed=7)
+        t0 = time.perf_counter()
+        results, summary = evaluate(cfg, ecfg)
+        s = summary[0]
+        print(f"\n[{path}] geometric, {trials} trials, offsets up to ±0.07 m per axis "
+              f"(median initial {s['median_initial_error_mm']:.1f} mm), {time.perf_counter() - t0:.0f} s")
+        print(f"  success {s['success_rate']:.0%}, median {s['median_final_error_mm']:.3f} mm, "
+              f"p95 {s['p95_final_error_mm']:.3f} mm, lost {s['lost']}, tag misses {s['tag_misses']}, "
+              f"false stops {s['false_stops']}, hit max iters {s['hit_max_iters']}")
+        for r in results:
+            if r.lost or r.final_error_m >= ecfg.success_m:
+                print(f"  trial {r.trial}: initial {r.errors_m[0] * 1e3:.1f} mm -> {r.final_error_m * 1e3:.2f} mm"
+                      f" lost={r.lost} tag={r.factors.get('tag_size_m'):.3f} m")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--config", default="configs/far_dim.toml")
+    ap.add_argument("--trials", type=int, default=100)
+    ap.add_argument("--samples", type=int, default=16)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--recovery", type=int, default=0, help="geometric trials per config with large offsets")
+    a = ap.parse_args()
+    if a.trials:
+        detection(a.config, a.trials, a.samples, a.seed)
+    if a.recovery:
+        recovery(a.recovery, a.samples)
+
+
+if __name__ == "__main__":
+    main()
