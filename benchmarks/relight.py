@@ -1,9 +1,20 @@
-"""Render once, relight many: full Cycles per frame vs one bases render + composites.
+"""Render once, relight many: fidelity where the signal is, and speed.
 
-One 700x700 scene (configs/default.toml), a 10-step sequence (offsets 0.01 m -> 0 along
-camera x). Prints s/frame for each renderer, their ratio, ms per composite, the
-amortised ratio for a 30-step closed loop, and PSNR of transport against full renders at
-32 and 128 samples. Usage: .venv/bin/python benchmarks/relight.py [--steps 10]
+Part 1, fidelity, on the tests' scene (configs/default.toml at 320x320, f = 640 px, offset
+(6, 4) mm; tests/conftest.py): transport from seed-0 bases against an independent-seed
+Cycles render (seed 1) and a high-sample one (seed 2), each beside the Cycles-vs-Cycles
+floor on the same pixels, separately on the highlight's lit interior, its edge band
+(±1.5 px about the edges) and the unlit rest; linear RMS and PSNR (peak 1.0). The
+baseline, measured in the same run, is the compositor without the pixel filter (one sample
+at each pixel centre, the path before issue 15). Then the finest Gray-code bit's contrast
+(OpenCV's pattern 18 and its inverse), and a relit composite (world and lamp re-drawn)
+against Cycles renders of that lighting.
+Part 2, speed, on configs/default.toml at 700x700, 32 samples: a 10-step sequence with a
+full Cycles render per frame vs one bases render + composites; ms per composite with and
+without the pixel filter.
+
+Usage: .venv/bin/python benchmarks/relight.py [--samples 64] [--hi-samples 1024] [--steps 10]
+       [--skip-fidelity] [--skip-speed]
 """
 from __future__ import annotations
 
@@ -20,67 +31,146 @@ import time
 import numpy as np
 
 from gen import geometry as geo
-from gen.camera_pipeline import CameraPipeline, apply
-from gen.config import load_config, scene_from_config
-from gen.render import FrameRenderer
+from gen.config import load_config, override, scene_from_config
+from gen.render import FrameRenderer, render_linear
+from gen.transport import (Compositor, draw_lighting, expected_bright, highlight_regions, projector_lit_mask,
+                           region_errors, stripe_contrast)
 
 
-def psnr_u8(a, b):
-    return 10 * np.log10(255.0 ** 2 / np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2))
+def fmt(errs, floor=None):
+    out = []
+    for k in ("interior", "edge", "rest"):
+        s = f"{k} {errs[k]['rms']:.5f} ({errs[k]['psnr_db']:.1f} dB)"
+        if floor is not None:
+            s += f" = {errs[k]['rms'] / floor[k]['rms']:.2f}x floor"
+        out.append(s)
+    return "; ".join(out)
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--config", default="configs/default.toml")
-    ap.add_argument("--steps", type=int, default=10)
-    args = ap.parse_args()
+def fidelity(args):
+    cfg = load_config(args.config)
+    cfg = override(cfg, width=320, height=320, samples=args.samples)
+    cfg = dataclasses.replace(cfg, camera=dataclasses.replace(cfg.camera, fx=640.0, fy=640.0))
+    spec = scene_from_config(cfg)
+    st = cfg.render
+    T_b = geo.apply_offset(spec.projector.T, [0.006, 0.004])
+    t = time.perf_counter()
+    tr = FrameRenderer(spec, st, "transport")
+    comp = tr.compositor
+    t_bases = time.perf_counter() - t
+    point = Compositor(spec, comp.bases, footprint=False)
+    em = tr.emission(T_b)
+    regions = highlight_regions(spec, T_b)
+    cyc = lambda s, seed, samples=args.samples, em=em: render_linear(  # noqa: E731
+        dataclasses.replace(s, seed=seed), em, dataclasses.replace(st, samples=samples))["Combined"][..., :3]
+    c0, c1 = cyc(spec, 0), cyc(spec, 1)
+    t = time.perf_counter()
+    hi = cyc(spec, 2, args.hi_samples)
+    t_hi = time.perf_counter() - t
+    T, P = comp.composite(em), point.composite(em)
+    floor = region_errors(c0, c1, regions)
+    floor_hi = region_errors(c0, hi, regions)
+    print(f"Fidelity: {spec.camera.width}x{spec.camera.height}, {args.samples} samples, offset (6, 4) mm, CPU; "
+          f"pixels: " + ", ".join(f"{k} {v.sum()}" for k, v in regions.items()) + f"; bases {t_bases:.1f} s")
+    print(f"  floor, cycles seed 0 vs seed 1:           {fmt(floor)}")
+    print(f"  transport vs cycles seed 1:               {fmt(region_errors(T, c1, regions), floor)}")
+    print(f"  baseline (no pixel filter) vs seed 1:     {fmt(region_errors(P, c1, regions), floor)}")
+    print(f"  cycles seed 0 vs {args.hi_samples} samples ({t_hi:.0f} s):    {fmt(floor_hi)}")
+    print(f"  transport vs {args.hi_samples} samples:               {fmt(region_errors(T, hi, regions), floor_hi)}")
+    print(f"  baseline vs {args.hi_samples} samples:                {fmt(region_errors(P, hi, regions), floor_hi)}")
+    e_T, e_P = region_errors(T, c1, regions)["edge"], region_errors(P, c1, regions)["edge"]
+    print(f"  edge band ratio to floor: transport {e_T['rms'] / floor['edge']['rms']:.2f}x, baseline "
+          f"{e_P['rms'] / floor['edge']['rms']:.2f}x (bar 1.25x); edge RMS baseline/transport "
+          f"{e_P['rms'] / e_T['rms']:.2f}x")
+
+    from eval.structured_light import gray_code
+
+    _, pats, _, _ = gray_code(spec.projector.width, spec.projector.height)
+    rgb = lambda a: np.repeat((a.astype(np.float32) / 255.0)[..., None], 3, axis=2)  # noqa: E731
+    pt, inv = rgb(pats[18]), rgb(pats[19])
+    g = [cyc(spec, 1, em=e) for e in (pt, inv)]
+    mask = projector_lit_mask(comp.bases)
+    ex = expected_bright(comp, pt[..., 0])
+    bits = lambda a, b: float((((a - b).sum(-1) > 0) == ex)[mask].mean())  # noqa: E731
+    c_c = stripe_contrast(*g, ex, mask)
+    gt, gp = [comp.composite(e) for e in (pt, inv)], [point.composite(e) for e in (pt, inv)]
+    c_t, c_p = stripe_contrast(*gt, ex, mask), stripe_contrast(*gp, ex, mask)
+    print(f"Finest Gray-code bit (2 projector px stripes), {mask.sum()} lit pixels: contrast cycles {c_c:.3f}, "
+          f"transport {c_t:.3f} ({c_t / c_c:.2f}x), baseline {c_p:.3f} ({c_p / c_c:.2f}x); bits correct "
+          f"cycles {bits(*g):.3f}, transport {bits(*gt):.3f}, baseline {bits(*gp):.3f}")
+
+    from gen.randomize import RandomizeConfig
+
+    light = draw_lighting(spec, np.random.default_rng(3), RandomizeConfig())
+    relit = light.apply(spec)
+    r0, r1 = cyc(relit, 0), cyc(relit, 1)
+    rf = region_errors(r0, r1, regions)
+    R = comp.composite(em, gains=light.gains(spec))
+    print(f"Relit (world {spec.world.strength:.3f} -> {relit.world.strength:.3f}, lamp "
+          f"{spec.lights[0].power_w if spec.lights else 0:.2f} -> {relit.lights[0].power_w if relit.lights else 0:.2f} W, "
+          f"colour {tuple(round(c, 2) for c in relit.lights[0].color) if relit.lights else ()}):")
+    print(f"  floor:                    {fmt(rf)}")
+    print(f"  relit transport vs seed 1: {fmt(region_errors(R, r1, regions), rf)}")
+    n_groups = len(comp.bases.group_names())
+    print(f"Lighting per render: {n_groups} light groups ({', '.join(comp.bases.group_names())}), each with "
+          f"intensity and colour free at composite time: {2 * n_groups} continuous parameters")
+
+
+def speed(args):
     cfg = load_config(args.config)
     spec = scene_from_config(cfg)
     st32 = dataclasses.replace(cfg.render, samples=32)
     offsets = [[0.01 * (1 - k / (args.steps - 1)), 0.0] for k in range(args.steps)]
     Ts = [geo.apply_offset(spec.projector.T, o) for o in offsets]
-    FrameRenderer(dataclasses.replace(spec, camera=dataclasses.replace(spec.camera)), dataclasses.replace(st32, samples=1), "cycles").frame(Ts[0])  # warm-up
-
+    FrameRenderer(spec, dataclasses.replace(st32, samples=1), "cycles").frame(Ts[0])  # warm-up
     t = time.perf_counter()
     cy = FrameRenderer(spec, st32, "cycles")
-    cyc_frames = [apply(cy.frame(T), CameraPipeline(), None) for T in Ts]
+    for T in Ts:
+        cy.frame(T)
     t_cycles = (time.perf_counter() - t) / args.steps
-
     t = time.perf_counter()
     tr = FrameRenderer(spec, st32, "transport")
-    t_bases = time.perf_counter()
-    tr.compositor  # the one render
-    t_bases = time.perf_counter() - t_bases
-    comp_times = []
-    tr_frames = []
+    tb = time.perf_counter()
+    tr.compositor
+    t_bases = time.perf_counter() - tb
     for T in Ts:
-        em = tr.emission(T)
-        c0 = time.perf_counter()
-        lin = tr.compositor.composite(em)
-        comp_times.append(time.perf_counter() - c0)
-        tr_frames.append(apply(lin, CameraPipeline(), None))
+        tr.frame(T)
     t_transport = (time.perf_counter() - t) / args.steps
-    pattern_ms = []
-    for T in Ts:
-        c0 = time.perf_counter()
-        tr.emission(T)
-        pattern_ms.append((time.perf_counter() - c0) * 1e3)
-
-    t128 = time.perf_counter()
-    ref128 = apply(FrameRenderer(spec, dataclasses.replace(st32, samples=128), "cycles").frame(Ts[0]), CameraPipeline(), None)
-    t128 = time.perf_counter() - t128
+    point = Compositor(spec, tr.compositor.bases, footprint=False)
+    ems = [tr.emission(T) for T in Ts]
+    ms = {}
+    for name, comp in (("footprint", tr.compositor), ("point", point)):
+        comp.composite(ems[0])
+        times = []
+        for _ in range(3):
+            for em in ems:
+                c0 = time.perf_counter()
+                comp.composite(em)
+                times.append(time.perf_counter() - c0)
+        ms[name] = np.median(times) * 1e3
     per_frame_30 = (t_bases + 30 * (t_transport - t_bases / args.steps)) / 30
-    print(f"scene {spec.camera.width}x{spec.camera.height}, {args.steps}-step sequence, 32 samples, CPU")
-    print(f"cycles:    {t_cycles:8.3f} s/frame (a full render per step)")
-    print(f"transport: {t_transport:8.3f} s/frame (bases render {t_bases:.2f} s, amortised over {args.steps})")
-    print(f"ratio cycles/transport, {args.steps} steps: {t_cycles / t_transport:.1f}x")
-    print(f"ratio cycles/transport, 30 steps (closed loop, estimated from the same figures): {t_cycles / per_frame_30:.1f}x")
-    print(f"composite: median {np.median(comp_times) * 1e3:.2f} ms, max {np.max(comp_times) * 1e3:.2f} ms; "
-          f"pattern raster+response: median {np.median(pattern_ms):.2f} ms")
-    print(f"PSNR transport vs cycles, 32 samples, same seed, step 0: {psnr_u8(tr_frames[0], cyc_frames[0]):.1f} dB "
-          f"(mean over steps {np.mean([psnr_u8(a, b) for a, b in zip(tr_frames, cyc_frames)]):.1f} dB)")
-    print(f"PSNR transport(32) vs cycles at 128 samples: {psnr_u8(tr_frames[0], ref128):.1f} dB; "
-          f"cycles(32) vs cycles(128): {psnr_u8(cyc_frames[0], ref128):.1f} dB  (128-sample render {t128:.1f} s)")
+    print(f"Speed: {spec.camera.width}x{spec.camera.height}, {args.steps}-step sequence, 32 samples, CPU")
+    print(f"  cycles:    {t_cycles:8.3f} s/frame (a full render per step)")
+    print(f"  transport: {t_transport:8.3f} s/frame (bases render {t_bases:.2f} s, amortised over {args.steps})")
+    print(f"  ratio cycles/transport, {args.steps} steps: {t_cycles / t_transport:.1f}x; 30 steps (estimated): "
+          f"{t_cycles / per_frame_30:.1f}x")
+    print(f"  composite at {spec.camera.width}x{spec.camera.height}: {ms['footprint']:.2f} ms with the pixel filter, "
+          f"{ms['point']:.2f} ms without (baseline); ratio {ms['footprint'] / ms['point']:.2f}x")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--config", default="configs/default.toml")
+    ap.add_argument("--samples", type=int, default=64)
+    ap.add_argument("--hi-samples", type=int, default=1024)
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--skip-fidelity", action="store_true")
+    ap.add_argument("--skip-speed", action="store_true")
+    args = ap.parse_args()
+    if not args.skip_fidelity:
+        fidelity(args)
+    if not args.skip_speed:
+        speed(args)
 
 
 if __name__ == "__main__":

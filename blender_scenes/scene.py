@@ -20,8 +20,20 @@ from gen import geometry as geo
 from gen.spec import RenderSettings, SceneSpec
 from gen.tagimage import tag_texture
 
-#: Light groups: everything but the projector is "ambient".
-AMBIENT, PROJECTOR = "ambient", "projector"
+#: Light groups: the projector, the world, and one per lamp (``lamp_<i>``, spec.lights order),
+#: so the ambient light is their sum and each can be re-weighted at composite time
+#: (gen.transport.Bases, docs/design.md#render-once-relight-many).
+PROJECTOR, WORLD = "projector", "world"
+
+
+def lamp_group(i: int) -> str:
+    """Light-group name of ``spec.lights[i]``."""
+    return f"lamp_{i}"
+
+
+def light_groups(spec: SceneSpec) -> list[str]:
+    """Every light group of a scene: projector, world, lamp_0..lamp_{n-1}."""
+    return [PROJECTOR, WORLD] + [lamp_group(i) for i in range(len(spec.lights))]
 
 
 def _matrix(T: np.ndarray) -> Matrix:
@@ -133,7 +145,6 @@ def _table(spec: SceneSpec):
         nt.links.new(out, mix.inputs["B"])
         nt.links.new(mix.outputs["Result"], bsdf.inputs["Base Color"])
     obj.data.materials.append(mat)
-    obj.lightgroup = AMBIENT
     return obj
 
 
@@ -156,7 +167,6 @@ def _tag(spec: SceneSpec):
     nt.links.new(img_node.outputs["Color"], mix.inputs["Factor"])
     nt.links.new(mix.outputs["Result"], bsdf.inputs["Base Color"])
     obj.data.materials.append(mat)
-    obj.lightgroup = AMBIENT
     return obj
 
 
@@ -179,7 +189,6 @@ def _distractors(spec: SceneSpec):
         obj.name = f"distractor_{i}"
         mat, _ = _principled(f"distractor_{i}", d.color, d.roughness, 0.5)
         obj.data.materials.append(mat)
-        obj.lightgroup = AMBIENT
 
 
 def _camera(spec: SceneSpec):
@@ -277,7 +286,7 @@ def _lights(spec: SceneSpec):
         bpy.context.scene.collection.objects.link(obj)
         T = geo.look_at(l.position, l.target)
         obj.matrix_world = _matrix(T @ geo.T_BLENDER_FROM_CV)
-        obj.lightgroup = AMBIENT
+        obj.lightgroup = lamp_group(i)
 
 
 def _world(spec: SceneSpec):
@@ -286,7 +295,7 @@ def _world(spec: SceneSpec):
     bg.inputs["Color"].default_value = (*spec.world.color, 1.0)
     bg.inputs["Strength"].default_value = spec.world.strength
     bpy.context.scene.world = world
-    world.lightgroup = AMBIENT
+    world.lightgroup = WORLD
 
 
 def build_scene(spec: SceneSpec, emission: np.ndarray, settings: RenderSettings):
@@ -298,7 +307,7 @@ def build_scene(spec: SceneSpec, emission: np.ndarray, settings: RenderSettings)
     scene = bpy.context.scene
     scene.render.engine = "CYCLES"
     vl = scene.view_layers[0]
-    for name in (AMBIENT, PROJECTOR):
+    for name in light_groups(spec):
         vl.lightgroups.add(name=name)
     _world(spec)
     _table(spec)
@@ -359,15 +368,17 @@ def render(spec: SceneSpec, emission: np.ndarray, settings: RenderSettings, exr_
            data_passes: bool = False) -> Path:
     """Render ``spec`` with Cycles to a multilayer half-float EXR at ``exr_path``.
 
-    Always writes the Combined pass and the light-group passes ``Combined_ambient`` and
-    ``Combined_projector``; ``data_passes`` adds Position (world, m) for the transport
-    bases, and with ``settings.denoise`` the Normal and Denoising Albedo/Normal passes.
+    Always writes the Combined pass and one light-group pass per emitter
+    (``Combined_projector``, ``Combined_world``, ``Combined_lamp_<i>``: :func:`light_groups`);
+    ``data_passes`` adds Position (world, m; Cycles writes it from each pixel's first
+    sample) and Normal (world, averaged over the samples) for the transport bases, and with
+    ``settings.denoise`` the Denoising Albedo/Normal passes.
     """
     scene = build_scene(spec, emission, settings)
     vl = scene.view_layers[0]
     vl.use_pass_combined = True
     vl.use_pass_position = data_passes
-    vl.use_pass_normal = data_passes and settings.denoise
+    vl.use_pass_normal = data_passes
     vl.cycles.denoising_store_passes = data_passes and settings.denoise
     r = scene.render
     r.image_settings.media_type = "MULTI_LAYER_IMAGE"

@@ -1,24 +1,39 @@
 """Render once, relight many: frames composited from light-transport bases (no bpy).
 
-For direct light from a point projector (DESIGN.md):
+For direct light from a point projector (docs/design.md#render-once-relight-many):
 
-    frame = ambient + projector_white ⊙ emission(π_proj(X))
+    frame = Σ_k gain_k ⊙ group_k + projector_white ⊙ F[emission ∘ π_proj](X)
 
-``ambient`` and ``projector_white`` are the Cycles light-group passes of one render with
-the projector emitting white, ``X`` is the Position pass (world, m) and π_proj projects
-into the projector image with the *true* extrinsic. Sampling uses the same filtering as
-Blender's Image Texture (Linear = bilinear between pixel centres, Closest = nearest, CLIP =
-black outside).
+``group_k`` are the Cycles light-group passes of one render (the world and each lamp; their
+sum with unit gains is the ambient light), ``projector_white`` is the projector's pass with
+it emitting white, ``X`` the surface point seen through each pixel and π_proj the
+projection into the projector image with the *true* extrinsic. ``F`` is the camera's pixel
+filter: Cycles averages each pixel's samples over Blender's default Blackman-Harris filter
+(``filter_width`` 1.5 px; Cycles doubles it, so the support is ±1.5 px, σ = 0.42 px), and so
+does the compositor: wherever the sampled pattern varies near a pixel, the emission is
+sampled at :data:`FOOTPRINT_TAPS` sub-pixel offsets on the pixel's tangent plane (from
+the Position and Normal passes) and averaged with Blackman-Harris weights; elsewhere one
+sample at the pixel centre is exact. Sampling uses Blender's Image Texture filtering
+(Linear = bilinear between pixel centres, Closest = nearest, CLIP = black outside).
+
+Cycles writes the Position pass from each pixel's first sample only (measured with Blender
+5.0.1: at the pixel centre to 0.001 px) and the Normal pass averaged over the samples. The
+footprint is the pixel's tangent plane: the pixel-centre ray meets the plane through the
+Position sample along the normal, and the taps follow that plane (bases without normals
+estimate them from the positions).
 
 Limits (measured in tests/test_transport.py and benchmarks/relight.py):
 - light that bounces off the lit scene is rendered with a white pattern, so indirect
   light from the pattern is approximated by ``projector_white``'s indirect part scaled
   by the pattern at the *receiving* point;
-- pixels on object silhouettes average the positions of two surfaces, so the pattern is
-  sampled at a point between them.
+- the filter is applied to the pattern, not to the product with ``projector_white``, so
+  where the projector's light itself changes within a pixel (albedo and shadow edges)
+  the product is approximated;
+- at silhouettes the footprint stays on the surface of the pixel's first sample.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,33 +46,175 @@ from .spec import SceneSpec
 
 BASES_FILE = "bases.exr"
 
+#: Blender's default pixel filter: Blackman-Harris, ``filter_width`` 1.5 px. Cycles builds
+#: its filter table over ±filter_width for this filter (film.cpp doubles the width), and
+#: draws x and y offsets independently (a separable filter).
+FILTER_WIDTH_PX = 1.5
+#: Spacing of the footprint taps (camera px): 5 x 5 taps over ±1 px (the Blackman-Harris
+#: weight beyond is under 0.6 % of the centre's). A 1-D model of the test rig's edge (a
+#: bilinear-filtered projector step, 0.55 camera px per projector px) puts the tap
+#: approximation within 0.3 % RMS (2.7 % max) of the continuous filter; 0.25 px spacing
+#: (81 taps) gains 0.2 % and costs 3x.
+TAP_STEP_PX = 0.5
+
+
+def blackman_harris(x: np.ndarray, width: float = FILTER_WIDTH_PX) -> np.ndarray:
+    """Cycles' Blackman-Harris pixel filter (unnormalized) at offsets ``x`` (px), support ±width."""
+    x = np.asarray(x, np.float64)
+    v = 2 * np.pi * (x / (2 * width) + 0.5)
+    f = 0.35875 - 0.48829 * np.cos(v) + 0.14128 * np.cos(2 * v) - 0.01168 * np.cos(3 * v)
+    return np.where(np.abs(x) <= width, f, 0.0)
+
+
+def footprint_taps(width: float = FILTER_WIDTH_PX, step: float = TAP_STEP_PX) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel offsets (K, 2) (px, x and y) and their weights (K,) summing to 1."""
+    n = int(math.floor((width - 1e-9) / step))
+    o = np.arange(-n, n + 1) * step
+    w1 = blackman_harris(o, width)
+    keep = w1 > 1e-3 * w1.max()
+    o, w1 = o[keep], w1[keep]
+    ox, oy = np.meshgrid(o, o)
+    w = np.outer(w1, w1)
+    return np.stack([ox.ravel(), oy.ravel()], axis=1).astype(np.float32), (w / w.sum()).ravel().astype(np.float32)
+
+
+FOOTPRINT_TAPS = footprint_taps()
+
 
 @dataclass(frozen=True)
 class Bases:
-    """Per-scene light-transport bases, all (H, W, 3) float32 linear, camera image grid."""
+    """Per-scene light-transport bases, all (H, W, 3) float32, camera image grid."""
 
     ambient: np.ndarray
-    """Everything but the projector (world, lamps), linear radiance."""
+    """Everything but the projector (world, lamps), linear radiance (the sum of ``groups``)."""
     projector: np.ndarray
-    """The projector alone, emitting white (1.0) over its whole image."""
+    """The projector alone, emitting white (1.0) over its whole image, linear radiance."""
     position: np.ndarray
-    """World position of the first hit (m); zeros where nothing was hit."""
+    """World position (m) of the first hit of each pixel's first Cycles sample; zeros where
+    nothing was hit."""
+    normal: np.ndarray | None = None
+    """World shading normal (unit vector, averaged over the pixel's samples); None in bases
+    written before light groups and normals were stored (then estimated from positions)."""
+    groups: tuple[tuple[str, np.ndarray], ...] = ()
+    """The ambient light per emitter: (light-group name, linear radiance) for ``world`` and
+    each ``lamp_<i>`` (spec.lights order); empty when only the sum was stored."""
+
+    def group_names(self) -> tuple[str, ...]:
+        return tuple(n for n, _ in self.groups) if self.groups else ("ambient",)
 
     def save(self, path) -> None:
-        """Half-float colour, float32 position (half would be 0.2 mm at 0.5 m), ZIP."""
-        write_exr(path, {"ambient": self.ambient, "projector": self.projector, "position": self.position},
-                  half=("ambient", "projector"))
+        """Half-float colour and normals, float32 position (half would be 0.2 mm at 0.5 m), ZIP.
+
+        With light groups only the groups are stored (ambient is their sum)."""
+        layers = {"projector": self.projector, "position": self.position}
+        if self.groups:
+            layers.update({f"group_{n}": a for n, a in self.groups})
+        else:
+            layers["ambient"] = self.ambient
+        if self.normal is not None:
+            layers["normal"] = self.normal
+        write_exr(path, layers, half=tuple(k for k in layers if k != "position"))
 
     @staticmethod
     def load(path) -> "Bases":
         layers = read_exr(path)
-        return Bases(layers["ambient"][..., :3], layers["projector"][..., :3], layers["position"][..., :3])
+        return Bases._from_layers(layers, "group_", "ambient", "projector", "position", "normal")
 
     @staticmethod
     def from_render(layers: dict[str, np.ndarray]) -> "Bases":
         """From blender_scenes.render(data_passes=True) layers."""
-        return Bases(layers["Combined_ambient"][..., :3], layers["Combined_projector"][..., :3],
-                     layers["Position"][..., :3])
+        return Bases._from_layers(layers, "Combined_", "Combined_ambient", "Combined_projector", "Position", "Normal")
+
+    @staticmethod
+    def _from_layers(layers, prefix, ambient, projector, position, normal) -> "Bases":
+        groups = [(k[len(prefix):], layers[k][..., :3]) for k in layers
+                  if k.startswith(prefix) and k not in (ambient, projector)]
+        groups.sort(key=lambda g: (g[0] != "world", len(g[0]), g[0]))  # world, lamp_0, lamp_1, ..., lamp_10
+        if groups:
+            amb = np.sum([a for _, a in groups], axis=0, dtype=np.float32)
+        else:
+            amb = layers[ambient][..., :3]
+        n = layers[normal][..., :3] if normal in layers else None
+        return Bases(amb, layers[projector][..., :3], layers[position][..., :3], n, tuple(groups))
+
+
+def _camera_rays(spec: SceneSpec, h: int, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """World rays through pixel centres, (H*W, 3), scaled to unit camera-z; their
+    derivatives per pixel in x and y (3,); the camera centre (3,)."""
+    c = spec.camera
+    Rw = c.T[:3, :3]
+    K_inv = np.linalg.inv(c.K)
+    yy, xx = np.mgrid[0:h, 0:w]
+    pix = np.stack([xx.ravel(), yy.ravel(), np.ones(h * w)], axis=1)
+    rays = pix @ (Rw @ K_inv).T
+    return rays, Rw @ K_inv[:, 0], Rw @ K_inv[:, 1], c.T[:3, 3]
+
+
+def _estimate_normals(position: np.ndarray) -> np.ndarray:
+    """Normals from the cross product of smoothed position gradients (bases without a Normal pass)."""
+    P = cv2.blur(position.astype(np.float32), (5, 5))
+    dx = np.zeros_like(P)
+    dy = np.zeros_like(P)
+    dx[:, 1:-1] = P[:, 2:] - P[:, :-2]
+    dy[1:-1] = P[2:] - P[:-2]
+    return np.cross(dx, dy)
+
+
+def pixel_footprints(spec: SceneSpec, position: np.ndarray, normal: np.ndarray | None):
+    """Pixel-centre surface points and their derivatives along the image axes.
+
+    Returns (X (H*W, 3) world m, dX/dx (H*W, 3), dX/dy (H*W, 3) m per px, valid (H*W,)).
+    X is the pixel-centre ray's intersection with the plane through the Position sample
+    along the normal; where that is ill-posed (no hit, grazing, or the plane point lies
+    more than 2 px of footprint from the sample: a silhouette), X is the sample itself and
+    the derivatives are zero (a point sample).
+    """
+    h, w = position.shape[:2]
+    Xs = position.reshape(-1, 3).astype(np.float64)
+    n = (normal if normal is not None else _estimate_normals(position)).reshape(-1, 3).astype(np.float64)
+    r, a, b, C = _camera_rays(spec, h, w)
+    nlen = np.linalg.norm(n, axis=1)
+    rlen = np.linalg.norm(r, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        nn = n / nlen[:, None]
+        nr = np.einsum("ij,ij->i", nn, r)
+        t = np.einsum("ij,ij->i", nn, Xs - C) / nr
+        X = C + t[:, None] * r
+        # dX/dδ for the ray r + δ a on the fixed plane: t (a - (n·a / n·r) r)
+        dXdx = t[:, None] * (a[None] - (nn @ a / nr)[:, None] * r)
+        dXdy = t[:, None] * (b[None] - (nn @ b / nr)[:, None] * r)
+        px_m = np.linalg.norm(dXdx, axis=1) + np.linalg.norm(dXdy, axis=1)
+        valid = ((nlen > 1e-6) & (np.abs(nr) > 0.02 * rlen) & (t > 0) & np.isfinite(px_m)
+                 & (np.linalg.norm(X - Xs, axis=1) <= 2.0 * px_m) & (np.abs(Xs).sum(axis=1) > 0))
+    X[~valid] = Xs[~valid]
+    dXdx[~valid] = 0.0
+    dXdy[~valid] = 0.0
+    return X, dXdx, dXdy, valid
+
+
+def projector_coords(spec: SceneSpec, X_world: np.ndarray, dX: tuple[np.ndarray, ...] = ()):
+    """π_proj of world points (N, 3) with the true extrinsic -> (u, v) (N,) projector px
+    (-1e6 behind the projector: sampled as black), and for each derivative dX (N, 3) in
+    ``dX`` the derivative (du, dv)."""
+    T = geo.invert_T(spec.T_world_from_proj)
+    P = X_world @ T[:3, :3].T + T[:3, 3]
+    K = spec.projector.K
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = P[:, 2]
+        u = K[0, 0] * P[:, 0] / z + K[0, 2]
+        v = K[1, 1] * P[:, 1] / z + K[1, 2]
+        ders = []
+        for d in dX:
+            dP = d @ T[:3, :3].T
+            ders.append((K[0, 0] * (dP[:, 0] * z - P[:, 0] * dP[:, 2]) / z ** 2,
+                         K[1, 1] * (dP[:, 1] * z - P[:, 1] * dP[:, 2]) / z ** 2))
+    bad = ~(z > 1e-6)
+    u[bad] = -1e6
+    v[bad] = -1e6
+    for du, dv in ders:
+        du[bad] = 0.0
+        dv[bad] = 0.0
+    return u, v, ders
 
 
 def projector_maps(spec: SceneSpec, position: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -67,51 +224,109 @@ def projector_maps(spec: SceneSpec, position: np.ndarray) -> tuple[np.ndarray, n
     pixels behind the projector get -1e6 (sampled as black).
     """
     h, w = position.shape[:2]
-    X = geo.transform_points(geo.invert_T(spec.T_world_from_proj), position.reshape(-1, 3))
-    K = spec.projector.K
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2]
-        v = K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]
-    bad = ~(X[:, 2] > 1e-6)
-    u[bad] = -1e6
-    v[bad] = -1e6
+    u, v, _ = projector_coords(spec, position.reshape(-1, 3).astype(np.float64))
     return u.reshape(h, w).astype(np.float32), v.reshape(h, w).astype(np.float32)
 
 
-class Compositor:
-    """Composites any projector emission for one scene in a few milliseconds."""
+#: Channel weights that turn a sampled pattern into one value for change detection
+#: (incommensurate, so no change of one channel cancels another's).
+_DETECT_W = np.array([[1.0, 1.618034, 2.718282, 3.141593]], np.float32)
+_DETECT_K = np.ones((5, 5), np.uint8)
 
-    def __init__(self, spec: SceneSpec, bases: Bases):
+
+class Compositor:
+    """Composites any projector emission (and relit ambient light) for one scene in milliseconds.
+
+    ``footprint=False`` samples the pattern once at each pixel centre (no pixel filter).
+    """
+
+    def __init__(self, spec: SceneSpec, bases: Bases, footprint: bool = True):
         self.spec = spec
         self.bases = bases
-        self.map_u, self.map_v = projector_maps(spec, bases.position)
+        self.footprint = footprint
+        h, w = bases.position.shape[:2]
+        X, dXdx, dXdy, self.valid = pixel_footprints(spec, bases.position, bases.normal)
+        u, v, ((dudx, dvdx), (dudy, dvdy)) = projector_coords(spec, X, (dXdx, dXdy))
+        f32 = lambda a: a.reshape(h, w).astype(np.float32)  # noqa: E731
+        self.map_u, self.map_v = f32(u), f32(v)
+        self.jacobian = np.stack([f32(dudx), f32(dudy), f32(dvdx), f32(dvdy)], axis=-1)
+        """(H, W, 4) du/dx, du/dy, dv/dx, dv/dy: projector px per camera px at each pixel."""
         self._interp = cv2.INTER_LINEAR if spec.projector.interpolation == "Linear" else cv2.INTER_NEAREST
         # fixed-point maps: about twice as fast to remap, 1/32 px interpolation steps
         self._m1, self._m2 = cv2.convertMaps(self.map_u, self.map_v, cv2.CV_16SC2)
 
     def sample(self, emission: np.ndarray, region=None) -> np.ndarray:
-        """emission(π_proj(X)): the projector image sampled per camera pixel (H, W, C).
+        """F[emission ∘ π_proj]: the projector image seen through each camera pixel (H, W, C).
 
         ``region`` (x0, y0, x1, y1) restricts it to that window of the camera image.
         """
         e = np.ascontiguousarray(emission, dtype=np.float32)
         m1, m2 = self._m1, self._m2
+        x0, y0 = 0, 0
         if region is not None:
             x0, y0, x1, y1 = region
             m1, m2 = np.ascontiguousarray(m1[y0:y1, x0:x1]), np.ascontiguousarray(m2[y0:y1, x0:x1])
         s = cv2.remap(e, m1, m2, self._interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        return s if s.ndim == 3 else s[..., None]
+        if s.ndim == 2:
+            s = s[..., None]
+        if self.footprint:
+            self._filter_footprints(e, s, x0, y0)
+        return s
 
-    def composite(self, emission: np.ndarray, region=None) -> np.ndarray:
+    def _filter_footprints(self, e: np.ndarray, s: np.ndarray, x0: int, y0: int) -> None:
+        """Replace, in place, the centre samples of pixels whose 5 x 5 neighbourhood of
+        centre samples is not constant (the footprint, ±1.5 px, may see a change) by the
+        Blackman-Harris-weighted mean over the footprint taps. Changes narrower than the
+        sample spacing could hide between centre samples only where a projector pixel is
+        under half a camera pixel."""
+        c = s.shape[2]
+        g = s[..., 0] if c == 1 else cv2.transform(s, _DETECT_W[:, :c])
+        grad = cv2.morphologyEx(g, cv2.MORPH_GRADIENT, _DETECT_K)
+        nz = cv2.findNonZero((grad > 0).astype(np.uint8))
+        if nz is None:
+            return
+        xs, ys = nz[:, 0, 0], nz[:, 0, 1]
+        gx, gy = xs + x0, ys + y0
+        offs, wts = FOOTPRINT_TAPS
+        J = self.jacobian[gy, gx]  # (N, 4)
+        tu = self.map_u[gy, gx][:, None] + J[:, 0:1] * offs[None, :, 0] + J[:, 1:2] * offs[None, :, 1]
+        tv = self.map_v[gy, gx][:, None] + J[:, 2:3] * offs[None, :, 0] + J[:, 3:4] * offs[None, :, 1]
+        # cv2.remap wants maps under 32767 rows and columns: lay the taps out in rows of 2048
+        total = tu.size
+        pad = (-total) % 2048
+        mu = np.pad(tu.astype(np.float32).ravel(), (0, pad)).reshape(-1, 2048)
+        mv = np.pad(tv.astype(np.float32).ravel(), (0, pad)).reshape(-1, 2048)
+        taps = cv2.remap(e, mu, mv, self._interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        taps = taps.reshape(-1, c)[:total].reshape(len(xs), len(wts), c)
+        s[ys, xs] = np.einsum("nkc,k->nc", taps, wts)
+
+    def ambient(self, gains: dict | None = None, region=None) -> np.ndarray:
+        """Ambient light (H, W, 3): the bases' own, or Σ_k gains[k] ⊙ group_k for a relit
+        scene (``gains`` from :meth:`Lighting.gains`; groups missing from it keep gain 1)."""
+        if gains is None:
+            amb = self.bases.ambient
+            return amb if region is None else amb[region[1]:region[3], region[0]:region[2]]
+        groups = self.bases.groups or (("ambient", self.bases.ambient),)
+        out = None
+        for name, a in groups:
+            if region is not None:
+                a = a[region[1]:region[3], region[0]:region[2]]
+            g = np.asarray(gains.get(name, (1.0, 1.0, 1.0)), np.float32)
+            out = a * g if out is None else cv2.add(out, a * g)
+        return out
+
+    def composite(self, emission: np.ndarray, region=None, gains: dict | None = None) -> np.ndarray:
         """Linear frame (H, W, 3) float32 for a projector emission (H_p, W_p, 3|1).
 
         ``emission`` is what :func:`gen.pattern.projector_emission` returns; ``region``
-        (x0, y0, x1, y1) composites only that window of the frame.
+        (x0, y0, x1, y1) composites only that window of the frame; ``gains`` relights the
+        ambient light (:meth:`ambient`).
         """
-        proj, amb = self.bases.projector, self.bases.ambient
+        proj = self.bases.projector
         if region is not None:
             x0, y0, x1, y1 = region
-            proj, amb = proj[y0:y1, x0:x1], amb[y0:y1, x0:x1]
+            proj = proj[y0:y1, x0:x1]
+        amb = self.ambient(gains, region)
         s = self.sample(emission, region)
         if s.shape[2] == 1:
             s = s * proj
@@ -119,6 +334,71 @@ class Compositor:
             s *= proj
         s += amb
         return s
+
+
+@dataclass(frozen=True)
+class Lighting:
+    """A re-drawn lighting of one scene's world and lamps, applied at composite time
+    (the lamps keep their kind, position and size; only power and colour change)."""
+
+    world_strength: float
+    """World background strength (Blender units, ~W/m^2/sr)."""
+    world_color: tuple[float, float, float]
+    """World colour, linear RGB in [0, 1]."""
+    lamp_power_w: tuple[float, ...] = ()
+    """Power of each lamp (W), in spec.lights order."""
+    lamp_color: tuple[tuple[float, float, float], ...] = ()
+    """Colour of each lamp, linear RGB with max channel 1 (from a colour temperature)."""
+
+    def gains(self, spec: SceneSpec) -> dict[str, tuple[float, float, float]]:
+        """Per light group, the RGB gain that turns the bases' light into this lighting
+        (``ambient``: the world's strength ratio, for bases stored without groups)."""
+        def ratio(new_p, old_p, new_c, old_c):
+            if old_p <= 0:
+                return (0.0, 0.0, 0.0)  # nothing was rendered to scale
+            return tuple(float(new_p / old_p * (n / o if o > 0 else 0.0)) for n, o in zip(new_c, old_c))
+
+        w = spec.world
+        out = {"world": ratio(self.world_strength, w.strength, self.world_color, w.color)}
+        out["ambient"] = (self.world_strength / w.strength if w.strength > 0 else 1.0,) * 3
+        for i, (l, p, c) in enumerate(zip(spec.lights, self.lamp_power_w, self.lamp_color)):
+            out[f"lamp_{i}"] = ratio(p, l.power_w, c, l.color)
+        return out
+
+    def apply(self, spec: SceneSpec) -> SceneSpec:
+        """``spec`` with this lighting (what a Cycles render of the relit scene is given)."""
+        import dataclasses
+
+        lights = tuple(dataclasses.replace(l, power_w=float(p), color=tuple(c))
+                       for l, p, c in zip(spec.lights, self.lamp_power_w, self.lamp_color))
+        world = dataclasses.replace(spec.world, strength=float(self.world_strength), color=tuple(self.world_color))
+        return dataclasses.replace(spec, world=world, lights=lights)
+
+
+def draw_lighting(spec: SceneSpec, rng: np.random.Generator, ranges) -> Lighting:
+    """A new lighting for ``spec`` from the randomization ranges ``ranges``
+    (gen.randomize.RandomizeConfig: light_level, world_strength, world_color,
+    light_power_w, light_temperature_k), as a scene of the dataset would draw it."""
+    from .randomize import _u, kelvin_to_rgb
+
+    level = _u(rng, ranges.light_level)
+    strength = _u(rng, ranges.world_strength) * level
+    color = tuple(_u(rng, ranges.world_color) for _ in range(3))
+    powers, colors = [], []
+    for _ in spec.lights:
+        powers.append(_u(rng, ranges.light_power_w) * level)
+        colors.append(kelvin_to_rgb(_u(rng, ranges.light_temperature_k)))
+    return Lighting(strength, color, tuple(powers), tuple(colors))
+
+
+def relight_ranges(config: dict):
+    """The RandomizeConfig to relight a dataset's scenes with, from its manifest's
+    ``config`` dict; None when that config does not randomize (frames keep their light)."""
+    from .randomize import RandomizeConfig
+    from .serde import from_dict
+
+    r = from_dict(RandomizeConfig, config.get("randomize", {}))
+    return r if r.enabled else None
 
 
 def load_compositor(scene_dir) -> Compositor:
@@ -138,8 +418,12 @@ def draw_offset(rng: np.random.Generator, dof: str, offset_range_m: float, rot_r
 
 def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m: float, dof: str = "xy",
                rot_range_rad: float = 0.0, pipeline=None, T_cam_from_tag: np.ndarray | None = None,
-               region=None):
+               region=None, relight=None):
     """An on-the-fly training frame: a new offset, composited (milliseconds).
+
+    ``relight`` (a gen.randomize.RandomizeConfig, e.g. :func:`relight_ranges`) re-draws the
+    world's and every lamp's intensity and colour (:func:`draw_lighting`) after the offset,
+    so the labels of a seed do not depend on it; None keeps the rendered light.
 
     Returns (sRGB (H, W, 3) uint8, labels dict as :func:`gen.labels.frame_labels`).
     ``pipeline`` is a :class:`gen.camera_pipeline.CameraPipeline` (default: identity).
@@ -152,9 +436,82 @@ def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m:
 
     spec = compositor.spec
     offset = draw_offset(rng, dof, offset_range_m, rot_range_rad)
+    gains = None if relight is None else draw_lighting(spec, rng, relight).gains(spec)
     T_b = geo.apply_offset(spec.projector.T, offset)
     emission = highlight_emission(spec, T_b, T_cam_from_tag)
     origin = (0, 0) if region is None else region[:2]
-    img = apply(compositor.composite(emission, region), pipeline or CameraPipeline(), rng, origin=origin,
+    img = apply(compositor.composite(emission, region, gains), pipeline or CameraPipeline(), rng, origin=origin,
                 frame_size=(spec.camera.width, spec.camera.height))
     return img, frame_labels(spec, T_b, T_cam_from_tag, dof=dof)
+
+
+# -- fidelity: where the highlight's edges are, and errors region by region --------------
+
+#: Half-width of the edge band about the highlight's edges (camera px): the pixel filter's support.
+EDGE_BAND_PX = 1.5
+REGIONS = ("interior", "edge", "rest")
+
+
+def highlight_regions(spec: SceneSpec, T_proj_from_cam_believed: np.ndarray, T_cam_from_tag=None,
+                      band_px: float = EDGE_BAND_PX) -> dict[str, np.ndarray]:
+    """Boolean (H, W) masks of the camera image: ``edge`` (pixel centres within ``band_px``
+    of the highlight's edges, where it lands with the true projector), ``interior`` (inside
+    it, beyond the band) and ``rest`` (outside, beyond the band)."""
+    from .pattern import highlight_corners_px
+
+    poly = highlight_corners_px(spec, T_proj_from_cam_believed, T_cam_from_tag)
+    h, w = spec.camera.height, spec.camera.width
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    P = np.stack([xx, yy], axis=-1)
+    dist = np.full((h, w), np.inf)
+    sign = np.sign((poly[1, 0] - poly[0, 0]) * (poly[2, 1] - poly[0, 1]) - (poly[1, 1] - poly[0, 1]) * (poly[2, 0] - poly[0, 0]))
+    inside = np.ones((h, w), bool)
+    for a, b in zip(poly, np.roll(poly, -1, axis=0)):
+        d = b - a
+        t = np.clip(((P - a) @ d) / (d @ d), 0.0, 1.0)
+        dist = np.minimum(dist, np.linalg.norm(P - (a + t[..., None] * d), axis=-1))
+        inside &= sign * (d[0] * (P[..., 1] - a[1]) - d[1] * (P[..., 0] - a[0])) >= 0
+    edge = dist <= band_px
+    return {"interior": inside & ~edge, "edge": edge, "rest": ~inside & ~edge}
+
+
+def region_errors(a: np.ndarray, b: np.ndarray, regions: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
+    """Linear RMS of a - b (over the region's pixels and the 3 channels) and its PSNR
+    (dB, peak 1.0 = linear full scale) per region."""
+    out = {}
+    for name, m in regions.items():
+        d = (np.asarray(a, np.float64)[..., :3] - np.asarray(b, np.float64)[..., :3])[m]
+        rms = float(np.sqrt(np.mean(d ** 2))) if d.size else float("nan")
+        out[name] = {"rms": rms, "psnr_db": float(20 * np.log10(1.0 / rms)) if rms > 0 else float("inf"),
+                     "pixels": int(m.sum())}
+    return out
+
+
+def stripe_contrast(frame_pattern: np.ndarray, frame_inverse: np.ndarray, expected: np.ndarray,
+                    mask: np.ndarray) -> float:
+    """Contrast of a stripe pattern against its inverse over ``mask``: Σ s·(P − I) / Σ (P + I)
+    of linear luma, s = +1 where the pattern is expected bright (``expected``, bool) and −1
+    elsewhere. 1 = fully resolved stripes, 0 = none; sensor noise averages out (no |·|)."""
+    from .camera_pipeline import LUMA
+
+    P = np.asarray(frame_pattern, np.float64)[..., :3] @ np.asarray(LUMA)
+    I = np.asarray(frame_inverse, np.float64)[..., :3] @ np.asarray(LUMA)
+    sgn = np.where(expected, 1.0, -1.0)
+    return float((sgn * (P - I))[mask].sum() / (P + I)[mask].sum())
+
+
+def expected_bright(compositor: Compositor, pattern: np.ndarray) -> np.ndarray:
+    """(H, W) bool: is ``pattern`` (H_p, W_p) in [0, 1] bright at the projector pixel nearest
+    to each camera pixel centre's point (exact geometry, no filter)."""
+    s = cv2.remap(np.ascontiguousarray(pattern, np.float32), compositor.map_u, compositor.map_v,
+                  cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return s > 0.5
+
+
+def projector_lit_mask(bases: Bases, fraction: float = 0.25) -> np.ndarray:
+    """Pixels the projector lights directly: its white pass's luma above ``fraction`` of its
+    99th percentile (shadows, the background and the projector's cone edge are left out)."""
+    from .camera_pipeline import LUMA
+
+    L = bases.projector @ np.asarray(LUMA, np.float32)
+    return L > fraction * np.percentile(L, 99)

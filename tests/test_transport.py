@@ -1,6 +1,7 @@
 """Render once, relight many: composites agree with full Cycles renders."""
 import dataclasses
 
+import cv2
 import numpy as np
 import pytest
 
@@ -9,7 +10,8 @@ from gen.camera_pipeline import CameraPipeline, apply
 from gen.config import scene_from_config
 from gen.render import FrameRenderer, render_linear
 from gen.spec import DistractorSpec, RenderSettings
-from gen.transport import Bases, Compositor
+from gen.transport import (Bases, Compositor, draw_lighting, expected_bright, highlight_regions, projector_lit_mask,
+                           region_errors, stripe_contrast)
 
 from conftest import SAMPLES, small_config
 
@@ -20,28 +22,133 @@ def psnr_u8(a, b):
     return 10 * np.log10(255.0 ** 2 / np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2))
 
 
+#: How far transport's linear RMS against an independent-seed Cycles render may exceed the
+#: Cycles-vs-Cycles two-seed floor on the same pixels, per region (a PSNR at most
+#: 20·log10(tol) dB below the floor's). Measured on this scene (320², 64 samples, offset
+#: (6, 4) mm): edge 0.87, interior 1.00, rest 1.00; without the pixel filter the edge is 2.69.
+#: The edge bound is issue 15's bar; a 5 % projector-intensity error gives interior 1.50 /
+#: edge 1.26, a 0.25 px edge shift gives edge 2.5-2.8, so both fail.
+TOL = {"interior": 1.15, "edge": 1.25, "rest": 1.10}
+OFFSET = [0.006, 0.004]
+
+
 @pytest.fixture(scope="module")
 def renderers(small_spec):
     return (FrameRenderer(small_spec, SETTINGS, "transport"), FrameRenderer(small_spec, SETTINGS, "cycles"),
             FrameRenderer(dataclasses.replace(small_spec, seed=1), SETTINGS, "cycles"))
 
 
-def test_transport_matches_cycles(small_spec, renderers):
-    """Same scene, pattern, seed and samples: the composite agrees with a full render to
-    >= 35 dB sRGB PSNR. Noise floor (two Cycles renders, seeds 0 and 1) measured ~43 dB;
-    transport vs Cycles with the same seed ~57 dB (their noise is correlated)."""
-    tr, cy, cy_other_seed = renderers
-    T_b = geo.apply_offset(small_spec.projector.T, [0.006, 0.004])
-    a = apply(tr.frame(T_b), CameraPipeline(), None)
-    b = apply(cy.frame(T_b), CameraPipeline(), None)
-    c = apply(cy_other_seed.frame(T_b), CameraPipeline(), None)
-    noise_floor = psnr_u8(b, c)
-    assert psnr_u8(a, b) >= 35.0
-    assert psnr_u8(a, b) > noise_floor  # better than Cycles against itself
+@pytest.fixture(scope="module")
+def fidelity(small_spec, renderers):
+    """Transport (seed-0 bases) and Cycles at seeds 0 and 1, linear, with the regions."""
+    tr, cy, cy1 = renderers
+    T_b = geo.apply_offset(small_spec.projector.T, OFFSET)
+    regions = highlight_regions(small_spec, T_b)
+    c0, c1 = cy.frame(T_b), cy1.frame(T_b)
+    return dict(T_b=T_b, regions=regions, transport=tr.frame(T_b), c0=c0, c1=c1,
+                floor=region_errors(c0, c1, regions))
+
+
+def region_failures(frame, fid, tol=TOL):
+    """Regions where ``frame``'s PSNR against the seed-1 Cycles render falls more than
+    20·log10(tol) dB below the two-seed floor's."""
+    got = region_errors(frame, fid["c1"], fid["regions"])
+    return {k: round(fid["floor"][k]["psnr_db"] - got[k]["psnr_db"], 2) for k in tol
+            if got[k]["psnr_db"] < fid["floor"][k]["psnr_db"] - 20 * np.log10(tol[k])}
+
+
+def test_regions_cover_the_highlight(fidelity):
+    r = fidelity["regions"]
+    assert r["edge"].sum() > 400 and r["interior"].sum() > 2000  # the highlight spans ~60 px
+    assert not (r["edge"] & r["interior"]).any() and (r["edge"] | r["interior"] | r["rest"]).all()
+
+
+def test_transport_matches_cycles_region_by_region(small_spec, fidelity):
+    """Against an independent-seed Cycles render, on the edge band, the lit interior and
+    the rest, transport is within TOL of the two-seed floor (PSNR, linear)."""
+    assert region_failures(fidelity["transport"], fidelity) == {}
     # red-region corners: one detector on both frames, 0.25 px (measured 0.18 px)
+    a = apply(fidelity["transport"], CameraPipeline(), None)
+    b = apply(fidelity["c0"], CameraPipeline(), None)
     tag = pat.tag_corners_px(small_spec)
     ra, rb = detect.highlight_corners(a, tag), detect.highlight_corners(b, tag)
     assert np.abs(ra - rb).max() < 0.25
+
+
+def test_region_check_fails_a_five_percent_intensity_error(renderers, fidelity):
+    amb = renderers[0].compositor.bases.ambient
+    brighter = amb + 1.05 * (fidelity["transport"] - amb)
+    assert "interior" in region_failures(brighter, fidelity)
+    dimmer = amb + 0.95 * (fidelity["transport"] - amb)
+    assert "interior" in region_failures(dimmer, fidelity)
+
+
+@pytest.mark.parametrize("axis", [0, 1])
+def test_region_check_fails_a_quarter_pixel_edge_shift(small_spec, renderers, fidelity, axis):
+    """The projected pattern moved by 0.25 camera px along x or y (through each pixel's
+    footprint Jacobian), everything else unchanged."""
+    comp = renderers[0].compositor
+    shifted = Compositor(small_spec, comp.bases)
+    J = shifted.jacobian
+    shifted.map_u = shifted.map_u + 0.25 * J[..., axis]
+    shifted.map_v = shifted.map_v + 0.25 * J[..., 2 + axis]
+    shifted._m1, shifted._m2 = cv2.convertMaps(shifted.map_u, shifted.map_v, cv2.CV_16SC2)
+    frame = shifted.composite(renderers[0].emission(fidelity["T_b"]))
+    assert "edge" in region_failures(frame, fidelity)
+
+
+def test_point_sampling_fails_the_edge_check(small_spec, renderers, fidelity):
+    """The pixel filter is what makes the edges right: without it the edge band fails."""
+    point = Compositor(small_spec, renderers[0].compositor.bases, footprint=False)
+    assert "edge" in region_failures(point.composite(renderers[0].emission(fidelity["T_b"])), fidelity)
+
+
+def test_finest_gray_code_bit_contrast_matches_cycles(small_spec, renderers):
+    """OpenCV's finest column Gray-code bit (2 projector px stripes, ~1.1 camera px here)
+    and its inverse: contrast within 20 % of Cycles' (issue 15). 16 samples suffice: the
+    signed contrast averages the noise out. Measured (against 64 samples) 0.133 (transport)
+    vs 0.139 (Cycles);
+    point sampling gives 0.47."""
+    from eval.structured_light import gray_code
+
+    comp = renderers[0].compositor
+    p = small_spec.projector
+    _, patterns, _, _ = gray_code(p.width, p.height)
+    pt, inv = (patterns[18].astype(np.float32) / 255.0, patterns[19].astype(np.float32) / 255.0)
+    rgb = lambda a: np.repeat(a[..., None], 3, axis=2)  # noqa: E731
+    settings = RenderSettings(samples=16)
+    spec1 = dataclasses.replace(small_spec, seed=1)
+    cyc = [render_linear(spec1, rgb(a), settings)["Combined"][..., :3] for a in (pt, inv)]
+    mask = projector_lit_mask(comp.bases)
+    expected = expected_bright(comp, pt)
+    c_cycles = stripe_contrast(*cyc, expected, mask)
+    c_transport = stripe_contrast(comp.composite(rgb(pt)), comp.composite(rgb(inv)), expected, mask)
+    point = Compositor(small_spec, comp.bases, footprint=False)
+    c_point = stripe_contrast(point.composite(rgb(pt)), point.composite(rgb(inv)), expected, mask)
+    assert abs(c_transport / c_cycles - 1) < 0.2, (c_transport, c_cycles)
+    assert c_point / c_cycles > 1.5  # the check can fail
+
+
+def test_relit_composite_matches_a_cycles_render_of_that_lighting(small_spec, renderers, fidelity):
+    """One render, another lighting: world and lamp re-drawn (strength, colour, colour
+    temperature) at composite time agree with Cycles renders of the relit scene, region by
+    region, as the unlit composite does (32 samples for the relit pair)."""
+    from gen.randomize import RandomizeConfig
+
+    comp = renderers[0].compositor
+    assert comp.bases.group_names() == ("world", "lamp_0")
+    light = draw_lighting(small_spec, np.random.default_rng(3), RandomizeConfig())
+    relit = light.apply(small_spec)
+    assert relit.lights[0].color != small_spec.lights[0].color and relit.world.strength != small_spec.world.strength
+    T_b = fidelity["T_b"]
+    st = RenderSettings(samples=32)
+    r0 = FrameRenderer(relit, st, "cycles").frame(T_b)
+    r1 = FrameRenderer(dataclasses.replace(relit, seed=1), st, "cycles").frame(T_b)
+    fid = dict(regions=fidelity["regions"], c1=r1, floor=region_errors(r0, r1, fidelity["regions"]))
+    frame = comp.composite(renderers[0].emission(T_b), gains=light.gains(small_spec))
+    assert region_failures(frame, fid) == {}
+    # and the unrelit composite is not that lighting
+    assert "rest" in region_failures(fidelity["transport"], fid)
 
 
 def test_bases_round_trip_through_exr(small_spec, renderers, tmp_path):
