@@ -1,6 +1,6 @@
 """Camera pipeline in linear light, then sRGB (numpy/OpenCV, no bpy).
 
-Order: exposure and white balance -> vignetting -> optical blur -> sensor noise (shot +
+Order: metered gain, exposure compensation and white balance -> vignetting -> optical blur -> sensor noise (shot +
 read, in linear units of full scale) -> clip -> sRGB OETF -> 8 bit -> optional JPEG.
 The same function serves Cycles frames and composited frames.
 """
@@ -31,6 +31,9 @@ class CameraPipeline:
     """Read noise std (linear, full scale = 1)."""
     jpeg_quality: int = 0
     """JPEG quality 1-100 applied to the 8-bit frame; 0 = lossless (no JPEG)."""
+    meter_gain: float = 1.0
+    """Auto-exposure (linear factor) from metering the scene once (:func:`meter`), locked
+    for every frame of the scene or trial; the exposure compensation applies on top."""
 
     @property
     def is_noisy(self) -> bool:
@@ -45,9 +48,27 @@ class CameraPipeline:
                 out.append((n, "must be >= 0", getattr(self, n)))
         if not 0 <= self.jpeg_quality <= 100:
             out.append(("jpeg_quality", "must lie in [0, 100]", self.jpeg_quality))
+        if not self.meter_gain > 0:
+            out.append(("meter_gain", "must be positive", self.meter_gain))
         if any(g <= 0 for g in self.white_balance):
             out.append(("white_balance", "gains must be positive", list(self.white_balance)))
         return out
+
+
+#: Rec. 709 luma weights of linear RGB.
+LUMA = (0.2126, 0.7152, 0.0722)
+#: Limits of the metered gain (linear factor): a black or a blown-out metering frame
+#: stays within 6 stops of the rendered level.
+METER_LIMITS = (1.0 / 64.0, 64.0)
+
+
+def meter(linear_rgb: np.ndarray, target: float = 0.18) -> float:
+    """Average metering: the linear gain that brings the frame's mean linear luma to
+    ``target`` (0.18: mid grey), within :data:`METER_LIMITS`."""
+    m = float(np.mean(np.asarray(linear_rgb, np.float64)[..., :3] @ np.asarray(LUMA)))
+    if not m > 0:
+        return METER_LIMITS[1]
+    return float(np.clip(target / m, *METER_LIMITS))
 
 
 def linear_to_srgb(x: np.ndarray) -> np.ndarray:
@@ -95,7 +116,7 @@ def apply(linear_rgb: np.ndarray, cam: CameraPipeline, rng: np.random.Generator 
     blocks line up with the frame's when x0, y0 are multiples of 8).
     """
     x = np.asarray(linear_rgb, np.float32)[..., :3]
-    gain = (2.0 ** cam.exposure_ev) * np.asarray(cam.white_balance, np.float32)
+    gain = cam.meter_gain * (2.0 ** cam.exposure_ev) * np.asarray(cam.white_balance, np.float32)
     x = x * gain
     h, w = x.shape[:2]
     fw, fh = frame_size or (w, h)

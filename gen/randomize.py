@@ -104,6 +104,10 @@ class RandomizeConfig:
     """Vignetting strength."""
     jpeg_quality: IntRange = (75, 100)
     """JPEG quality (100 still encodes JPEG); set [0, 0] for lossless."""
+    meter_target: float = 0.18
+    """Auto-exposure target: each scene is metered once (gen.render.meter_scene: mean linear
+    luma of the scene with the projector on) and its frames scaled to this mean before the
+    exposure compensation; 0 = no metering (the rendered level)."""
     projector_black_level: Range | None = None
     """Projector black level: emitted fraction at pattern value 0, in [0, 1).
     Unset (default): keep [projector] black_level."""
@@ -132,6 +136,8 @@ class RandomizeConfig:
                 out.append((name, "min > max", list(v)))
             elif v is not None and not ok(v):
                 out.append((name, message, list(v)))
+        if self.meter_target < 0:
+            out.append(("meter_target", "must be >= 0 (0 = no metering)", self.meter_target))
         if not self.table_textures:
             out.append(("table_textures", "needs at least one", []))
         return out

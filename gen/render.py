@@ -68,8 +68,42 @@ def render_cycles_frame(spec: SceneSpec, settings: RenderSettings, T_proj_from_c
     return layers["Combined"][..., :3]
 
 
+#: Metering render: the camera's image scaled to this fraction of its size (at least
+#: METER_MIN_PX wide), this many samples. The mean of ~20k pixels moves by well under 1 %
+#: with the sampling noise, and both renderers meter the same render, so a scene's metered
+#: gain (and its labels) do not depend on --renderer.
+METER_SCALE, METER_MIN_PX, METER_SAMPLES = 0.25, 64, 16
+
+
+def scaled_camera_spec(spec: SceneSpec, width: int) -> SceneSpec:
+    """``spec`` with its camera image resampled to ``width`` px wide (same field of view)."""
+    import dataclasses
+
+    c = spec.camera
+    s = width / c.width
+    cam = dataclasses.replace(c, width=int(width), height=max(1, int(round(c.height * s))), fx=c.fx * s, fy=c.fy * s,
+                              cx=(c.cx + 0.5) * s - 0.5, cy=(c.cy + 0.5) * s - 0.5)
+    return dataclasses.replace(spec, camera=cam)
+
+
+def meter_scene(spec: SceneSpec, settings: RenderSettings, target: float) -> float:
+    """A rig camera's auto-exposure, locked for a scene or trial: the gain
+    (gen.camera_pipeline.meter) that brings the mean luma of the scene, lit by its ambient
+    light and the projector showing the highlight on the tag (true extrinsic), to ``target``.
+    One small Cycles render (METER_SCALE, METER_SAMPLES); deterministic for a spec."""
+    import dataclasses
+
+    from .camera_pipeline import meter
+
+    small = scaled_camera_spec(spec, max(METER_MIN_PX, int(round(spec.camera.width * METER_SCALE))))
+    st = dataclasses.replace(settings, samples=METER_SAMPLES, denoise=False)
+    emission = pat.highlight_emission(spec, spec.projector.T)
+    return meter(render_linear(small, emission, st)["Combined"][..., :3], target)
+
+
 def render_bases(spec: SceneSpec, settings: RenderSettings):
-    """One Cycles render with the projector emitting white -> transport Bases."""
+    """One Cycles render with the projector emitting white -> transport Bases (light groups
+    per emitter, Position and Normal passes)."""
     from .transport import Bases
 
     white = np.ones((spec.projector.height, spec.projector.width, 3), np.float32)

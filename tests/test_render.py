@@ -109,3 +109,29 @@ def test_red_region_with_offset_matches_highlight_corners(small_spec, frames, of
     # believed moved +x/+y in the camera frame -> highlight moves -x/-y in the image
     # (camera x right, y down: image axes follow the camera's)
     assert np.sign(shift[0]) == -np.sign(off[0]) and np.sign(shift[1]) == -np.sign(off[1])
+
+
+def test_camera_pipeline_meter_gain():
+    """meter(): mean linear luma to the target; the pipeline applies it before exposure."""
+    from gen.camera_pipeline import meter
+
+    img = np.full((8, 8, 3), 0.045, np.float32)
+    assert np.isclose(meter(img, 0.18), 4.0)
+    assert meter(np.zeros((4, 4, 3), np.float32)) == 64.0  # black: capped at +6 stops
+    a = apply(img, CameraPipeline(meter_gain=4.0), None)
+    b = apply(img * 4.0, CameraPipeline(), None)
+    assert np.array_equal(a, b)
+    c = apply(img, CameraPipeline(meter_gain=4.0, exposure_ev=1.0), None)
+    assert np.array_equal(c, apply(img * 8.0, CameraPipeline(), None))
+
+
+def test_scene_metering_exposes_for_mid_grey(small_spec):
+    """The small metering render (1/4 size, 16 samples) sets the full frame's mean linear
+    luma to the target within 3 % (measured 0.3 %), the same gain on every call."""
+    from gen.camera_pipeline import LUMA
+    from gen.render import meter_scene
+
+    g = meter_scene(small_spec, SETTINGS, 0.18)
+    assert g == meter_scene(small_spec, SETTINGS, 0.18)
+    lin = render_cycles_frame(small_spec, RenderSettings(samples=16), small_spec.projector.T)
+    assert abs(float(np.mean(lin @ np.asarray(LUMA))) * g / 0.18 - 1) < 0.03
