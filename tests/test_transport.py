@@ -238,6 +238,15 @@ def test_on_the_fly_frame_is_fast_and_labelled(small_spec, renderers):
     assert np.allclose(geo.apply_correction(T_b, label["label"]), small_spec.projector.T, atol=1e-12)
     img2, label2 = draw_frame(comp, np.random.default_rng(5), offset_range_m=0.02, dof="xy")
     assert label2 == label and np.array_equal(img, img2)
+    # relit (training's default): the same offset and labels, another light
+    from gen.randomize import RandomizeConfig
+
+    img3, label3 = draw_frame(comp, np.random.default_rng(5), offset_range_m=0.02, dof="xy", relight=RandomizeConfig())
+    assert label3 == label and not np.array_equal(img, img3)
+    # bases stored without light groups (before issue 15) relight the ambient light as one
+    old = Compositor(small_spec, dataclasses.replace(comp.bases, groups=()))
+    img4, label4 = draw_frame(old, np.random.default_rng(5), offset_range_m=0.02, dof="xy", relight=RandomizeConfig())
+    assert label4 == label and not np.array_equal(img, img4)
 
 
 def test_region_composite_is_the_full_composite_cut_out(small_spec, renderers):
