@@ -72,13 +72,16 @@ def test_report_files(report):
     summary = json.loads((report / "summary.json").read_text())
     assert [s["policy"] for s in summary] == ["geometric", "oracle"]
     for s in summary:
-        assert {"policy", "trials", "median_final_error_m", "p95_final_error_m", "max_final_error_m",
-                "success_rate", "median_iterations", "diverged"} <= s.keys()
+        assert {"policy", "trials", "median_final_error_mm", "p95_final_error_mm", "max_final_error_mm",
+                "median_final_rot_error_mrad", "success_rate", "false_stops", "lost", "tag_misses",
+                "median_iterations", "diverged"} <= s.keys()
+        assert not any(k.endswith("_m") for k in s), s  # millimetres and mrad only
     assert (report / "trials.csv").read_text().count("\n") > 4
     for f in ("error_vs_iteration.png", "final_error_hist.png", "trial.gif", "report.html", "breakdown.json"):
         assert (report / f).stat().st_size > 0, f
     html = (report / "report.html").read_text()
-    assert "ResNet-50, 100 real sequences" in html and "0.0005 m" in html
+    assert "ResNet-50, 100 real sequences" in html and "median mm" in html and "false stops" in html
+    assert "<td>0.500</td>" in html or "<td>0.5</td>" in html  # the paper's 5e-4 m, shown in mm
 
 
 @pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian's chromium is installed by .ci/run")
@@ -95,6 +98,24 @@ def test_report_renders_in_headless_chromium(report, tmp_path):
     assert img.shape[0] >= 1000 and img.std() > 10  # not blank
     # the plots are drawn: a good share of the page is neither white nor one flat colour
     assert (img.min(axis=2) < 200).mean() > 0.05
+    # at a 1200 px wide window: no horizontal scrolling, the summary table inside the page,
+    # the error-vs-iteration plot drawn at least 900 px wide (its panels' labels readable)
+    probe = tmp_path / "probe.html"
+    probe.write_text((report / "report.html").read_text().replace("</body>", """<script>
+      window.addEventListener('load', () => { const b = document.body;
+        b.setAttribute('data-sw', document.documentElement.scrollWidth);
+        b.setAttribute('data-table', Math.ceil(document.getElementById('summary').getBoundingClientRect().right));
+        b.setAttribute('data-plot', Math.floor(document.querySelector("img[alt='error_vs_iteration']").getBoundingClientRect().width));
+      });</script></body>"""))
+    dom = subprocess.run(base + ["--window-size=1200,1600", "--virtual-time-budget=5000", "--dump-dom", probe.as_uri()],
+                         capture_output=True, text=True, timeout=120).stdout
+    import re
+
+    got = {k: int(re.search(f'data-{k}="(\\d+)"', dom).group(1)) for k in ("sw", "table", "plot")}
+    assert got["sw"] <= 1200 and got["table"] <= 1200 and got["plot"] >= 900, got
+    shot2 = tmp_path / "shot1200.png"
+    subprocess.run(base + [f"--screenshot={shot2}", "--window-size=1200,2400", url], capture_output=True, timeout=120)
+    assert read_image_rgb(shot2).shape[1] == 1200
 
 
 def test_eval_bad_input(tmp_path):
@@ -125,3 +146,85 @@ def test_eval_refuses_a_model_of_another_dof(tmp_path):
     xyz.write_text(DEFAULT_CONFIG.read_text().replace('dof = "xy"', 'dof = "xyz"'))
     r = run_cli("eval", "--config", xyz, "--model", tmp_path / "run" / "best.pt", "--out", tmp_path / "o", "--trials", "1")
     assert r.returncode == 2 and "--model" in r.stderr and "dof" in r.stderr, r.stderr
+
+
+def _poisoned(spec):
+    """The spec with every true pose replaced by NaN: camera, projector, tag."""
+    nan = tuple(tuple(float("nan") for _ in range(4)) for _ in range(4))
+    return dataclasses.replace(spec, camera=dataclasses.replace(spec.camera, T_world_from_cam=nan),
+                               projector=dataclasses.replace(spec.projector, T_proj_from_cam=nan),
+                               tag=dataclasses.replace(spec.tag, T_world_from_tag=nan))
+
+
+def test_policies_are_not_handed_the_truth(tmp_path):
+    """The Context a policy gets has no true pose or scene spec; the policies' view of the rig is
+    built from a spec whose true poses are all NaN here, and model, geometric and
+    structured-light give the same trials to the last bit (the oracle too: it alone is handed
+    T_true, through set_truth)."""
+    from eval.closed_loop import Context
+    from eval.rig import RigView
+    from train.config import TrainConfig
+    from train.loop import train
+
+    names = {f.name for f in dataclasses.fields(Context)}
+    assert not names & {"T_true", "spec", "renderer", "pipeline"}, names
+    r = run_cli("gen", "--config", DEFAULT_CONFIG, "--out", tmp_path / "ds", "--sequences", "2", "--width", "96",
+                "--height", "96", "--samples", "2")
+    assert r.returncode == 0, r.stderr
+    train(TrainConfig(data=str(tmp_path / "ds"), out=str(tmp_path / "run"), backbone="resnet18", weights="none",
+                      input="roi", roi_size=32, source="disk", max_steps=1, batch_size=2, workers=0), progress=False)
+    cfg = cfg_at(200, 4)
+    ecfg = EvalConfig(trials=1, max_iters=3, policies=("model", "geometric", "structured-light", "oracle"))
+    runs = []
+    for view in (None, lambda spec, dof: RigView.from_spec(_poisoned(spec), dof)):
+        pols = make_policies(ecfg.policies, "xy", tmp_path / "run" / "best.pt")
+        runs.append({r.policy: r for r in run_trial(cfg, ecfg, 0, pols, rig_view=view)})
+    for p in ecfg.policies:
+        a, b = runs[0][p], runs[1][p]
+        assert a.errors_m == b.errors_m and a.rot_errors_rad == b.rot_errors_rad, p
+        assert (a.lost, a.converged, a.iterations) == (b.lost, b.converged, b.iterations), p
+        assert all(map(math.isfinite, b.errors_m)), p
+    assert not runs[1]["structured-light"].lost  # it did measure, from the captures alone
+
+
+class _StopAtOnce:
+    """A policy that always predicts no correction: it stops at the first frame."""
+
+    def __call__(self, ctx):
+        return np.zeros(2)
+
+
+def test_a_stop_far_from_the_truth_is_a_false_stop():
+    """A policy that stops at once while the initial offset (a few cm) is far above the 1 mm
+    success bar: every trial converged by its own criterion, none succeeded, and each is
+    counted a false stop; the oracle on the same trials has none."""
+    from eval.closed_loop import summarize
+
+    cfg = cfg_at(128, 4)
+    ecfg = EvalConfig(trials=3, policies=("oracle",), tag_pose="truth")
+    results = []
+    for i in range(3):
+        results += run_trial(cfg, ecfg, i, {"stopper": _StopAtOnce(), **make_policies(("oracle",), "xy")})
+    rows = {s["policy"]: s for s in summarize(results, ecfg)}
+    st, orc = rows["stopper"], rows["oracle"]
+    assert st["false_stops"] == 3 and st["success_rate"] == 0.0 and st["median_iterations"] == 0
+    assert st["median_final_error_mm"] == st["median_initial_error_mm"] > 1.0
+    assert orc["false_stops"] == 0 and orc["success_rate"] == 1.0
+
+
+def test_a_tag_nobody_can_see_is_a_tag_miss(tmp_path):
+    """A room with no light at all (world strength 0, no lamps): the ambient frame is black
+    but for noise, the detector finds no tag, and every policy's trial is lost and counted a
+    tag miss; nothing falls back to the true tag pose."""
+    dark = tmp_path / "dark.toml"
+    dark.write_text(f'extends = "{DEFAULT_CONFIG}"\nlights = []\n[world]\nstrength = 0.0\n[randomize]\nenabled = false\n')
+    from gen.config import load_config
+    from eval.closed_loop import summarize
+
+    cfg = override(load_config(dark), width=160, height=160, samples=4)
+    assert cfg.lights == () and cfg.world.strength == 0.0
+    ecfg = EvalConfig(trials=1, policies=("geometric", "oracle"))
+    res = run_trial(cfg, ecfg, 0, make_policies(ecfg.policies, "xy"))
+    assert all(r.lost and r.tag_missed and not r.converged for r in res)
+    rows = summarize(res, ecfg)
+    assert all(s["tag_misses"] == 1 and s["lost"] == 1 and s["success_rate"] == 0.0 for s in rows)

@@ -207,13 +207,30 @@ def test_twin_highlight_corners_within_1px_of_the_pseudo_real(world):
 
 
 def test_twin_appearance_is_fitted(world):
-    """The twin's tag region is closer to the real frame than an unfitted render's would be:
-    fitted gains are positive and the tag-region PSNR beats a constant mid-grey guess."""
+    """The twin's tag region matches its real frame better than the best structure-free guess:
+    fitted gains are positive, and on every pair the tag-region PSNR of twin vs real beats
+    that of a constant image at the real region's own mean level (which already matches the
+    exposure; only a twin with the tag, paper and highlight in place can beat it) by at least
+    3 dB, and a mid-grey image by more. Measured here: twin 24-30 dB, constant 10-14 dB."""
+    from eval.gap_metrics import psnr, region_box
     from gen.capture import load_real
+    from gen.io import read_image_rgb
 
+    _, real_rows = load_real(world["real"])
     _, rows = load_real(world["twin"])
-    for r in rows:
-        assert all(g > 0 for g in r["twin"]["ambient_gain"]) and r["twin"]["projector_gain"][0] > 0
+    twins = {r["frame"]: r for r in rows}
+    assert len(twins) == len(real_rows)
+    for rr in real_rows:
+        tr = twins[rr["frame"]]
+        assert all(g > 0 for g in tr["twin"]["ambient_gain"]) and tr["twin"]["projector_gain"][0] > 0
+        real = read_image_rgb(world["real"] / rr["frame"])
+        twin = read_image_rgb(world["twin"] / tr["frame"])
+        y0, y1, x0, x1 = region_box(np.asarray(rr["tag_corners_px"], float), 0.5, real.shape)
+        a, b = real[y0:y1, x0:x1], twin[y0:y1, x0:x1]
+        flat = np.full_like(a, int(round(float(a.mean()))))
+        p_twin, p_flat, p_grey = psnr(b, a), psnr(flat, a), psnr(np.full_like(a, 128), a)
+        print(f"{rr['frame']}: twin {p_twin:.1f} dB, mean-level constant {p_flat:.1f} dB, mid-grey {p_grey:.1f} dB")
+        assert p_twin > p_flat + 3.0 and p_twin > p_grey + 3.0, (rr["frame"], p_twin, p_flat, p_grey)
 
 
 # ---------------------------------------------------------------------------- gap

@@ -1,6 +1,7 @@
 """Training smoke tests on a tiny generated dataset (CPU)."""
 import dataclasses
 import json
+import os
 import subprocess
 import sys
 
@@ -43,8 +44,8 @@ def test_training_loss_falls(tiny_ds, tmp_path):
     from train.loop import evaluate, input_transform, make_meta
     from train.model import OffsetRegressor
 
-    cfg = small_cfg(tiny_ds, tmp_path / "run", epochs=30, batch_size=4, lr=1e-3)
-    ds = FrameDataset(tiny_ds, "train", input_transform(make_meta(cfg), train=False), cfg.label_scale)
+    cfg = small_cfg(tiny_ds, tmp_path / "run", epochs=30, batch_size=4, lr=1e-3, val_fraction=0.0)
+    ds = FrameDataset(tiny_ds, "train", input_transform(make_meta(cfg), train=False, corners="label"), cfg.label_scale)
     dl = DataLoader(ds, batch_size=20)
     torch.manual_seed(cfg.seed)
     before = evaluate(OffsetRegressor("resnet18", 2), dl, "cpu", cfg.label_scale, ["x", "y"])["val_l2_mean_mm"]
@@ -53,6 +54,30 @@ def test_training_loss_falls(tiny_ds, tmp_path):
     after = evaluate(after_model, dl, "cpu", cfg.label_scale, ["x", "y"])["val_l2_mean_mm"]
     assert after < before / 3.0, (before, after)
     assert len((tmp_path / "run" / "metrics.csv").read_text().splitlines()) == 31
+
+
+def test_validation_is_carved_from_training_scenes(tiny_ds, tmp_path):
+    """best.pt is chosen on held-out *training* scenes: with 4 training scenes and
+    val_fraction 0.25 the last one validates, the other three train, and no test-split scene
+    is in either list. Validation detects the tag as at test time: every one of the val
+    scene's 5 frames is either scored or counted as a miss, never cropped with the label."""
+    from gen.dataset import read_labels
+
+    train(small_cfg(tiny_ds, tmp_path / "run", max_steps=2, val_fraction=0.25), progress=False)
+    meta = load_checkpoint(tmp_path / "run" / "best.pt")["meta"]
+    train_ids = sorted({r["scene_id"] for r in read_labels(tiny_ds, "train")})
+    test_ids = {r["scene_id"] for r in read_labels(tiny_ds, "test")}
+    assert meta["train_scenes"] == train_ids[:3] and meta["val_scenes"] == train_ids[3:]
+    assert not (set(meta["train_scenes"]) | set(meta["val_scenes"])) & test_ids
+    import csv
+
+    from gen.serde import raise_on_check
+
+    (m,) = list(csv.DictReader((tmp_path / "run" / "metrics.csv").open()))
+    assert int(float(m["val_frames"])) + int(float(m["val_tag_misses"])) == 5, m
+    with pytest.raises(ProcamError) as e:
+        raise_on_check(TrainConfig(val_fraction=1.0))
+    assert e.value.field == "val_fraction"
 
 
 def test_checkpoint_round_trip_and_exact_resume(tiny_ds, tmp_path):
@@ -111,6 +136,24 @@ def test_predict_cli_prints_the_correction(tiny_ds, tmp_path):
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert set(out["correction"]) == {"x", "y"} and "m" in out["units"]
+    # the printed correction is the network's output over the label scale (mm -> m), axis by
+    # axis: recomputed here from the checkpoint's weights on the crop the detector's corners give
+    from gen.detect import find_tag
+    from train.data import to_tensor
+    from train.loop import input_transform
+    from train.model import load_checkpoint, model_from_checkpoint
+
+    ck = load_checkpoint(tmp_path / "run" / "best.pt")
+    net = model_from_checkpoint(ck).eval()
+    img = read_image_rgb(tiny_ds / row["frame"])
+    corners = find_tag(img, row["tag_family"], row["tag_id"], ecc=False)
+    x = input_transform(ck["meta"], train=False, corners="label")(
+        img, {"tag_size_m": row["tag_size_m"], "tag_corners_px": corners.tolist()})
+    with torch.no_grad():
+        want = net(to_tensor(x)[None])[0].numpy() / ck["meta"]["label_scale"]
+    got = np.array([out["correction"]["x"], out["correction"]["y"]])
+    assert np.allclose(got, want, rtol=1e-4, atol=1e-9), (got, want)
+    assert np.all(np.abs(got) < 0.5)  # metres: a 2-step model predicts about zero, never mm-scale numbers
 
 
 def test_train_bad_input(tiny_ds, tmp_path):
@@ -135,9 +178,14 @@ def test_train_bad_input(tiny_ds, tmp_path):
     r = run_cli("train", "--data", tiny_ds, "--out", tmp_path / "r4", "--resume", "--workers", "0")
     assert r.returncode == 2 and "--resume" in r.stderr
     # ImageNet weights without a network: a one-line hint
-    r = run_cli("train", "--data", tiny_ds, "--out", tmp_path / "r5", "--backbone", "resnet18", "--max-steps", "1", "--workers", "0")
-    if r.returncode == 2:
-        assert "--weights none" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    # an empty torch cache and no reachable network (a proxy on a closed port) on any machine
+    env = dict(os.environ, TORCH_HOME=str(tmp_path / "torch_home"), HTTPS_PROXY="http://127.0.0.1:9",
+               HTTP_PROXY="http://127.0.0.1:9", https_proxy="http://127.0.0.1:9", http_proxy="http://127.0.0.1:9")
+    r = subprocess.run([sys.executable, "-m", "gen.cli", "train", "--data", str(tiny_ds), "--out", str(tmp_path / "r5"),
+                        "--backbone", "resnet18", "--max-steps", "1", "--workers", "0"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 2, r.stderr
+    assert "--weights none" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
 def test_model_dof_must_match_the_data(tiny_ds, tmp_path):
