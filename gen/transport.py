@@ -33,6 +33,7 @@ Limits (measured in tests/test_transport.py and benchmarks/relight.py):
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -254,6 +255,7 @@ class Compositor:
         self._interp = cv2.INTER_LINEAR if spec.projector.interpolation == "Linear" else cv2.INTER_NEAREST
         # fixed-point maps: about twice as fast to remap, 1/32 px interpolation steps
         self._m1, self._m2 = cv2.convertMaps(self.map_u, self.map_v, cv2.CV_16SC2)
+        self._means = None  # per-group mean radiance, for meter_ratio
 
     def sample(self, emission: np.ndarray, region=None) -> np.ndarray:
         """F[emission ∘ π_proj]: the projector image seen through each camera pixel (H, W, C).
@@ -315,6 +317,23 @@ class Compositor:
             out = a * g if out is None else cv2.add(out, a * g)
         return out
 
+    def meter_ratio(self, gains: dict) -> float:
+        """How a scene meter (gen.render.meter_scene: mean luma of the ambient light plus the
+        projector's highlight at the true pose) changes its gain when the ambient light is
+        relit with ``gains``: old mean / new mean (means of the bases, cached)."""
+        from .camera_pipeline import LUMA
+        from .pattern import highlight_emission
+
+        if self._means is None:
+            groups = self.bases.groups or (("ambient", self.bases.ambient),)
+            proj = self.sample(highlight_emission(self.spec, self.spec.projector.T)) * self.bases.projector
+            self._means = ({n: a.reshape(-1, 3).mean(axis=0) for n, a in groups}, proj.reshape(-1, 3).mean(axis=0))
+        means, proj = self._means
+        luma = np.asarray(LUMA)
+        old = float((sum(means.values()) + proj) @ luma)
+        new = float((sum(np.asarray(gains.get(n, (1.0, 1.0, 1.0))) * m for n, m in means.items()) + proj) @ luma)
+        return old / new if new > 0 else 1.0
+
     def composite(self, emission: np.ndarray, region=None, gains: dict | None = None) -> np.ndarray:
         """Linear frame (H, W, 3) float32 for a projector emission (H_p, W_p, 3|1).
 
@@ -367,8 +386,6 @@ class Lighting:
 
     def apply(self, spec: SceneSpec) -> SceneSpec:
         """``spec`` with this lighting (what a Cycles render of the relit scene is given)."""
-        import dataclasses
-
         lights = tuple(dataclasses.replace(l, power_w=float(p), color=tuple(c))
                        for l, p, c in zip(spec.lights, self.lamp_power_w, self.lamp_color))
         world = dataclasses.replace(spec.world, strength=float(self.world_strength), color=tuple(self.world_color))
@@ -423,7 +440,8 @@ def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m:
 
     ``relight`` (a gen.randomize.RandomizeConfig, e.g. :func:`relight_ranges`) re-draws the
     world's and every lamp's intensity and colour (:func:`draw_lighting`) after the offset,
-    so the labels of a seed do not depend on it; None keeps the rendered light.
+    so the labels of a seed do not depend on it; None keeps the rendered light. A metered
+    pipeline (meter_gain != 1) re-meters the relit scene (:meth:`Compositor.meter_ratio`).
 
     Returns (sRGB (H, W, 3) uint8, labels dict as :func:`gen.labels.frame_labels`).
     ``pipeline`` is a :class:`gen.camera_pipeline.CameraPipeline` (default: identity).
@@ -437,10 +455,13 @@ def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m:
     spec = compositor.spec
     offset = draw_offset(rng, dof, offset_range_m, rot_range_rad)
     gains = None if relight is None else draw_lighting(spec, rng, relight).gains(spec)
+    pipeline = pipeline or CameraPipeline()
+    if gains is not None and pipeline.meter_gain != 1.0:  # the camera meters the new light as a new scene
+        pipeline = dataclasses.replace(pipeline, meter_gain=pipeline.meter_gain * compositor.meter_ratio(gains))
     T_b = geo.apply_offset(spec.projector.T, offset)
     emission = highlight_emission(spec, T_b, T_cam_from_tag)
     origin = (0, 0) if region is None else region[:2]
-    img = apply(compositor.composite(emission, region, gains), pipeline or CameraPipeline(), rng, origin=origin,
+    img = apply(compositor.composite(emission, region, gains), pipeline, rng, origin=origin,
                 frame_size=(spec.camera.width, spec.camera.height))
     return img, frame_labels(spec, T_b, T_cam_from_tag, dof=dof)
 
