@@ -182,7 +182,7 @@ def _imagenet_net(spec: str):
 
     m = OffsetRegressor("resnet50", 1).eval()
     try:
-        load_backbone_weights(m, "resnet50", spec)
+        load_backbone_weights(m, "resnet50", spec, field="--imagenet-weights")
     except ProcamError as e:
         if spec == "imagenet":
             return None, f"unavailable: {e}"
