@@ -210,6 +210,16 @@ def test_existing_checkpoints_load_through_the_safe_path(tiny_ds, tmp_path):
     assert not torch.equal(fresh.net.fc.weight, m.net.fc.weight)  # the head stays new
 
 
+def test_gap_imagenet_weights_path_goes_through_the_same_loader(crafted):
+    """``procam gap --imagenet-weights PATH`` loads through load_backbone_weights too."""
+    from train.model import OffsetRegressor, load_backbone_weights
+
+    with pytest.raises(ProcamError, match=r"^--imagenet-weights: refused: .*posix.system"):
+        load_backbone_weights(OffsetRegressor("resnet18", 1), "resnet18", str(crafted["weights"]),
+                              field="--imagenet-weights")
+    assert not crafted["marker"].exists()
+
+
 def test_foreign_plain_files_get_one_line_errors(tmp_path):
     from train.model import OffsetRegressor, load_backbone_weights, load_checkpoint, save_checkpoint
 
@@ -226,6 +236,9 @@ def test_foreign_plain_files_get_one_line_errors(tmp_path):
     (tmp_path / "text.pt").write_text("not a checkpoint")
     with pytest.raises(ProcamError, match="corrupt or foreign weights file"):
         load_backbone_weights(m, "resnet18", str(tmp_path / "text.pt"))
+    torch.save({"conv1.weight": torch.zeros(8, 3, 3, 3)}, tmp_path / "shape.pt")
+    with pytest.raises(ProcamError, match="tensor shapes differ"):
+        load_backbone_weights(m, "resnet18", str(tmp_path / "shape.pt"))
     torch.save([torch.zeros(1)], tmp_path / "list.pt")
     with pytest.raises(ProcamError, match="not a state dict"):
         load_backbone_weights(m, "resnet18", str(tmp_path / "list.pt"))

@@ -47,10 +47,11 @@ class OffsetRegressor(nn.Module):
         return torch.flatten(n.avgpool(x), 1)
 
 
-def load_backbone_weights(model: OffsetRegressor, backbone: str, weights: str) -> None:
+def load_backbone_weights(model: OffsetRegressor, backbone: str, weights: str, field: str = "--weights") -> None:
     """imagenet | none | PATH (a torchvision state dict, or a procam checkpoint); the fc stays new.
 
-    PATH is read by :func:`load_plain` (tensors and plain values only, no code runs)."""
+    PATH is read by :func:`load_plain` (tensors and plain values only, no code runs); errors
+    name ``field`` (the flag that gave ``weights``)."""
     if weights == "none":
         return
     if weights == "imagenet":
@@ -62,24 +63,24 @@ def load_backbone_weights(model: OffsetRegressor, backbone: str, weights: str) -
             with contextlib.redirect_stdout(io.StringIO()):  # torch prints "Downloading: ..." first
                 state = enum.get_state_dict(progress=False)
         except Exception as e:  # no network and no cached copy
-            raise ProcamError("--weights", f"ImageNet weights for {backbone} are not available offline ({type(e).__name__})",
+            raise ProcamError(field, f"ImageNet weights for {backbone} are not available offline ({type(e).__name__})",
                               "imagenet", hint="pass --weights none or --weights PATH to a local state dict") from None
     else:
         if not Path(weights).is_file():
-            raise ProcamError("--weights", "no such file", weights, hint="use imagenet, none or a path")
-        state = load_plain(weights, "--weights", "weights file")
+            raise ProcamError(field, "no such file", weights, hint="use imagenet, none or a path")
+        state = load_plain(weights, field, "weights file")
         if isinstance(state, dict) and "model" in state and "meta" in state:
-            state = check_checkpoint(state, "--weights", weights)["model"]
+            state = check_checkpoint(state, field, weights)["model"]
             state = {k[len("net."):]: v for k, v in state.items() if k.startswith("net.")}
         elif not _is_state_dict(state):
-            raise ProcamError("--weights", "not a state dict (names -> tensors) or a procam checkpoint", weights)
+            raise ProcamError(field, "not a state dict (names -> tensors) or a procam checkpoint", weights)
     state = {k: v for k, v in state.items() if not k.startswith("fc.")}
     try:
         missing, unexpected = model.net.load_state_dict(state, strict=False)
     except RuntimeError:  # a key of the right name with the wrong shape
-        missing, unexpected = ["(shapes)"], []
+        raise ProcamError(field, f"does not fit {backbone} (tensor shapes differ)", weights) from None
     if unexpected or [m for m in missing if not m.startswith("fc.")]:
-        raise ProcamError("--weights", f"does not fit {backbone} (missing {len(missing)}, unexpected {len(unexpected)} keys)", weights)
+        raise ProcamError(field, f"does not fit {backbone} (missing {len(missing)}, unexpected {len(unexpected)} keys)", weights)
 
 
 def _is_plain(v) -> bool:
