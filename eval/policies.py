@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from gen import geometry as geo
-from gen.detect import highlight_corners, tag_pose_from_corners
+from gen.detect import highlight_corners, highlight_region, tag_pose_from_corners
 
 
 class OraclePolicy:
@@ -51,13 +51,21 @@ class GeometricPolicy:
 
         rig = ctx.rig
         tag_px = ctx.tag_corners_px
-        hl = highlight_corners(ctx.image, tag_px, rig.highlight.color, ambient_rgb_u8=ctx.ambient)
-        if hl is None:
-            return None
         obj = geo.square_corners(rig.tag.size_m)[:, :2]
         H = cv2.getPerspectiveTransform(tag_px.astype(np.float32), obj.astype(np.float32))
-        hl_tag = cv2.perspectiveTransform(hl.reshape(-1, 1, 2).astype(np.float64), H).reshape(-1, 2)
-        d_tag = hl_tag.mean(axis=0)  # highlight centre in the tag plane; the target is (0, 0)
+        hl = highlight_corners(ctx.image, tag_px, rig.highlight.color, ambient_rgb_u8=ctx.ambient)
+        if hl is not None:
+            hl_tag = cv2.perspectiveTransform(hl.reshape(-1, 1, 2).astype(np.float64), H).reshape(-1, 2)
+            d_tag = hl_tag.mean(axis=0)  # highlight centre in the tag plane; the target is (0, 0)
+        else:
+            # no clean quadrilateral (cut by the image's edge or an object): step towards the
+            # centroid, in the tag plane, of the part that is in view; the next frames refine it
+            seg = highlight_region(ctx.image, rig.highlight.color, ctx.ambient)
+            if seg is None:
+                return None  # nothing in view is lit by the highlight: lost
+            ys, xs = np.nonzero(seg[1])
+            pts = np.stack([xs, ys], axis=1).astype(np.float64).reshape(-1, 1, 2)
+            d_tag = cv2.perspectiveTransform(pts, H).reshape(-1, 2).mean(axis=0)
         T_cam_from_tag = ctx.T_cam_from_tag
         if T_cam_from_tag is None:
             T_cam_from_tag = tag_pose_from_corners(tag_px, rig.camera.K, rig.tag.size_m)

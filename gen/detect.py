@@ -129,17 +129,13 @@ def redness(image_rgb_u8: np.ndarray, color=(1.0, 0.0, 0.0), ambient_rgb_u8: np.
     return lin[..., c] / np.maximum(denom, 2e-3) - 1.0
 
 
-def highlight_corners(image_rgb_u8: np.ndarray, reference_corners: np.ndarray,
-                      color=(1.0, 0.0, 0.0), upsample: int = 8,
-                      ambient_rgb_u8: np.ndarray | None = None) -> np.ndarray | None:
-    """Corners (4, 2) of the projected highlight quadrilateral, ordered like ``reference_corners``.
+def highlight_region(image_rgb_u8: np.ndarray, color=(1.0, 0.0, 0.0),
+                     ambient_rgb_u8: np.ndarray | None = None):
+    """(strength (H, W) float32, mask (H, W) bool of the highlight's largest piece), or None.
 
-    The highlight strength (:func:`redness`) is thresholded at half of its robust
-    maximum on an ``upsample``-times bilinear grid around the region; each side is a
-    least-squares line through the contour points away from the corners, and the corners
-    are the sides' intersections. Returns None when no quadrilateral is found.
-    ``ambient_rgb_u8``: optional frame with the projector black (see :func:`redness`).
-    """
+    The whole frame is segmented (:func:`redness`, against the ambient frame when given), so
+    a highlight that lies partly on the paper and partly on the table, or is cut by an
+    object, is still found; None only when nothing in view is lit by it."""
     s = redness(image_rgb_u8, color, ambient_rgb_u8)
     s = cv2.medianBlur(s.astype(np.float32), 3)
     hi = np.percentile(s, 99.5)
@@ -153,13 +149,32 @@ def highlight_corners(image_rgb_u8: np.ndarray, reference_corners: np.ndarray,
     if n < 2:
         return None
     k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    x, y, w, h = stats[k, :4]
+    return s, lab == k
+
+
+def highlight_corners(image_rgb_u8: np.ndarray, reference_corners: np.ndarray,
+                      color=(1.0, 0.0, 0.0), upsample: int = 8,
+                      ambient_rgb_u8: np.ndarray | None = None) -> np.ndarray | None:
+    """Corners (4, 2) of the projected highlight quadrilateral, ordered like ``reference_corners``.
+
+    The highlight strength (:func:`redness`) is thresholded at half of its robust
+    maximum on an ``upsample``-times bilinear grid around the region; each side is a
+    least-squares line through the contour points away from the corners, and the corners
+    are the sides' intersections. Returns None when no quadrilateral is found.
+    ``ambient_rgb_u8``: optional frame with the projector black (see :func:`redness`).
+    """
+    seg = highlight_region(image_rgb_u8, color, ambient_rgb_u8)
+    if seg is None:
+        return None
+    s, comp = seg
+    ys, xs = np.nonzero(comp)
+    x, y, w, h = xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1
     pad = 4
     x0, y0 = max(x - pad, 0), max(y - pad, 0)
     x1, y1 = min(x + w + pad, s.shape[1]), min(y + h + pad, s.shape[0])
     roi = s[y0:y1, x0:x1]
     # robust plateau level: median of the strong component's pixels
-    level = float(np.median(s[lab == k]))
+    level = float(np.median(s[comp]))
     big = cv2.resize(roi, ((x1 - x0) * upsample, (y1 - y0) * upsample), interpolation=cv2.INTER_LINEAR)
     # INTER_LINEAR's grid: big pixel j centre maps to roi coordinate (j + 0.5)/up - 0.5
     bm = (big > 0.5 * level).astype(np.uint8)

@@ -228,3 +228,45 @@ def test_a_tag_nobody_can_see_is_a_tag_miss(tmp_path):
     assert all(r.lost and r.tag_missed and not r.converged for r in res)
     rows = summarize(res, ecfg)
     assert all(s["tag_misses"] == 1 and s["lost"] == 1 and s["success_rate"] == 0.0 for s in rows)
+
+
+def test_geometric_steps_towards_a_highlight_cut_by_an_object():
+    """A highlight whose corner is hidden (here: the frame's ambient pasted over the part of
+    the highlight beyond a diagonal line, as a box in front of it would) has no clean
+    quadrilateral; the geometric policy then steps towards the centroid of the part in view
+    instead of giving up: its correction points within 45 degrees of the true one, and it
+    is lost only when no highlight is in view at all."""
+    from eval.closed_loop import Context
+    from eval.policies import GeometricPolicy
+    from eval.rig import RigView, SimRig
+    from gen import geometry as geo
+    from gen.camera_pipeline import CameraPipeline, apply
+    from gen.detect import find_tag, highlight_corners, highlight_region
+    from gen.render import FrameRenderer
+
+    cfg = cfg_at(256, 8)
+    from gen.config import scene_from_config
+
+    spec = scene_from_config(cfg)
+    fr = FrameRenderer(spec, cfg.render, "transport")
+    pipe = CameraPipeline(read_noise=0.002, shot_noise=0.0005)
+    black = np.zeros((spec.projector.height, spec.projector.width, 3), np.float32)
+    amb = SimRig(spec, fr, pipe, np.random.default_rng(0)).project_capture(black)
+    tag_px = find_tag(amb, spec.tag.family, spec.tag.tag_id)
+    T_b = geo.apply_offset(spec.projector.T, [0.02, 0.015])
+    img = apply(fr.frame(T_b, spec.T_cam_from_tag), pipe, np.random.default_rng(1))
+    _, comp = highlight_region(img, spec.highlight.color, amb)
+    ys, xs = np.nonzero(comp)
+    cx, cy = xs.mean(), ys.mean()
+    yy, xx = np.mgrid[0:img.shape[0], 0:img.shape[1]]
+    cut = (xx - cx) + (yy - cy) > 0.3 * (xs.max() - xs.min())  # beyond a diagonal: one corner gone
+    hidden = img.copy()
+    hidden[cut] = amb[cut]
+    assert highlight_corners(hidden, tag_px, spec.highlight.color, ambient_rgb_u8=amb) is None
+    pol = GeometricPolicy("xy")
+    ctx = Context(RigView.from_spec(spec, "xy"), hidden, T_b, amb, tag_px, spec.T_cam_from_tag)
+    c = pol(ctx)
+    want = geo.extrinsic_error(spec.projector.T, T_b)[:2]
+    cos = float(c @ want / np.linalg.norm(c) / np.linalg.norm(want))
+    assert cos > np.cos(np.radians(45)), (c, want)
+    assert pol(Context(ctx.rig, amb, T_b, amb, tag_px, spec.T_cam_from_tag)) is None  # nothing lit: lost
