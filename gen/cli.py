@@ -76,7 +76,7 @@ _TRAIN_FLAGS = {  # flag -> TrainConfig field
     "data": "data", "out": "out", "backbone": "backbone", "weights": "weights", "input": "input",
     "epochs": "epochs", "batch_size": "batch_size", "device": "device", "source": "source", "lr": "lr",
     "workers": "workers", "frames_per_epoch": "frames_per_epoch", "max_steps": "max_steps", "seed": "seed",
-    "roi_size": "roi_size", "threads": "threads",
+    "roi_size": "roi_size", "threads": "threads", "val_fraction": "val_fraction",
 }
 
 
@@ -323,6 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int)
     p.add_argument("--threads", type=int)
     p.add_argument("--seed", type=int)
+    p.add_argument("--val-fraction", type=float, help="share of the training scenes held out to choose best.pt (default 0.15)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"])
     p.add_argument("--resume", action="store_true", help="continue RUN/last.pt exactly where it stopped")
     p.set_defaults(func=cmd_train)
