@@ -124,11 +124,13 @@ def test_checkpoint_round_trip_and_exact_resume(tiny_ds, tmp_path):
 def test_predict_cli_prints_the_correction(tiny_ds, tmp_path):
     train(small_cfg(tiny_ds, tmp_path / "run", max_steps=2), progress=False)
     from gen.dataset import read_labels
-    from gen.detect import detect_tags
     from gen.io import read_image_rgb
 
     # a frame where the detector finds the tag at this tiny size (tag ~20 px)
-    rows = [r for r in read_labels(tiny_ds) if detect_tags(read_image_rgb(tiny_ds / r["frame"]), refine="none")]
+    from gen.detect import find_tag
+
+    rows = [r for r in read_labels(tiny_ds)
+            if find_tag(read_image_rgb(tiny_ds / r["frame"]), r["tag_family"], r["tag_id"], ecc=False) is not None]
     assert rows
     row = rows[0]
     r = run_cli("predict", "--model", tmp_path / "run" / "best.pt", "--image", tiny_ds / row["frame"],
@@ -138,7 +140,6 @@ def test_predict_cli_prints_the_correction(tiny_ds, tmp_path):
     assert set(out["correction"]) == {"x", "y"} and "m" in out["units"]
     # the printed correction is the network's output over the label scale (mm -> m), axis by
     # axis: recomputed here from the checkpoint's weights on the crop the detector's corners give
-    from gen.detect import find_tag
     from train.data import to_tensor
     from train.loop import input_transform
     from train.model import load_checkpoint, model_from_checkpoint
