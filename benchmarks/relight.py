@@ -8,7 +8,9 @@ floor on the same pixels, separately on the highlight's lit interior, its edge b
 baseline, measured in the same run, is the compositor without the pixel filter (one sample
 at each pixel centre, the path before issue 15). Then the finest Gray-code bit's contrast
 (OpenCV's pattern 18 and its inverse), and a relit composite (world and lamp re-drawn)
-against Cycles renders of that lighting.
+against Cycles renders of that lighting. Transport uses the default bases (RenderSettings:
+at most 16 samples, light groups denoised); the same figures for bases at the full sample
+count without denoising are printed beside them.
 Part 2, speed, on configs/default.toml at 700x700, 32 samples: a 10-step sequence with a
 full Cycles render per frame vs one bases render + composites; ms per composite with and
 without the pixel filter.
@@ -58,7 +60,12 @@ def fidelity(args):
     tr = FrameRenderer(spec, st, "transport")
     comp = tr.compositor
     t_bases = time.perf_counter() - t
-    point = Compositor(spec, comp.bases, footprint=False)
+    t = time.perf_counter()
+    old_st = dataclasses.replace(st, bases_samples=0, bases_denoise=False)
+    old_bases = FrameRenderer(spec, old_st, "transport").compositor.bases
+    t_old = time.perf_counter() - t
+    raw = Compositor(spec, old_bases)  # the pixel filter on bases as rendered before (samples, no denoising)
+    point = Compositor(spec, old_bases, footprint=False)  # the path before issue 15
     em = tr.emission(T_b)
     regions = highlight_regions(spec, T_b)
     cyc = lambda s, seed, samples=args.samples, em=em: render_linear(  # noqa: E731
@@ -67,17 +74,23 @@ def fidelity(args):
     t = time.perf_counter()
     hi = cyc(spec, 2, args.hi_samples)
     t_hi = time.perf_counter() - t
-    T, P = comp.composite(em), point.composite(em)
+    T, P, T_raw = comp.composite(em), point.composite(em), raw.composite(em)
     floor = region_errors(c0, c1, regions)
     floor_hi = region_errors(c0, hi, regions)
     print(f"Fidelity: {spec.camera.width}x{spec.camera.height}, {args.samples} samples, offset (6, 4) mm, CPU; "
-          f"pixels: " + ", ".join(f"{k} {v.sum()}" for k, v in regions.items()) + f"; bases {t_bases:.1f} s")
-    print(f"  floor, cycles seed 0 vs seed 1:           {fmt(floor)}")
-    print(f"  transport vs cycles seed 1:               {fmt(region_errors(T, c1, regions), floor)}")
-    print(f"  baseline (no pixel filter) vs seed 1:     {fmt(region_errors(P, c1, regions), floor)}")
-    print(f"  cycles seed 0 vs {args.hi_samples} samples ({t_hi:.0f} s):    {fmt(floor_hi)}")
-    print(f"  transport vs {args.hi_samples} samples:               {fmt(region_errors(T, hi, regions), floor_hi)}")
-    print(f"  baseline vs {args.hi_samples} samples:                {fmt(region_errors(P, hi, regions), floor_hi)}")
+          f"pixels: " + ", ".join(f"{k} {v.sum()}" for k, v in regions.items()))
+    b = st.bases()
+    print(f"  transport: bases at {b.samples} samples{', light groups denoised' if st.bases_denoise else ''} "
+          f"({t_bases:.1f} s); baseline (before issue 15): bases at {args.samples} samples ({t_old:.1f} s), "
+          f"no pixel filter")
+    print(f"  floor, cycles seed 0 vs seed 1:              {fmt(floor)}")
+    print(f"  transport vs cycles seed 1:                  {fmt(region_errors(T, c1, regions), floor)}")
+    print(f"  pixel filter, {args.samples}-sample bases vs seed 1:   {fmt(region_errors(T_raw, c1, regions), floor)}")
+    print(f"  baseline vs seed 1:                          {fmt(region_errors(P, c1, regions), floor)}")
+    print(f"  cycles seed 0 vs {args.hi_samples} samples ({t_hi:.0f} s):       {fmt(floor_hi)}")
+    print(f"  transport vs {args.hi_samples} samples:                  {fmt(region_errors(T, hi, regions), floor_hi)}")
+    print(f"  pixel filter, {args.samples}-sample bases vs {args.hi_samples}: {fmt(region_errors(T_raw, hi, regions), floor_hi)}")
+    print(f"  baseline vs {args.hi_samples} samples:                   {fmt(region_errors(P, hi, regions), floor_hi)}")
     e_T, e_P = region_errors(T, c1, regions)["edge"], region_errors(P, c1, regions)["edge"]
     print(f"  edge band ratio to floor: transport {e_T['rms'] / floor['edge']['rms']:.2f}x, baseline "
           f"{e_P['rms'] / floor['edge']['rms']:.2f}x (bar 1.25x); edge RMS baseline/transport "

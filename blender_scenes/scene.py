@@ -372,14 +372,19 @@ def render(spec: SceneSpec, emission: np.ndarray, settings: RenderSettings, exr_
     (``Combined_projector``, ``Combined_world``, ``Combined_lamp_<i>``: :func:`light_groups`);
     ``data_passes`` adds Position (world, m; Cycles writes it from each pixel's first
     sample) and Normal (world, averaged over the samples) for the transport bases, and with
-    ``settings.denoise`` the Denoising Albedo/Normal passes.
+    ``settings.denoise`` the Denoising Albedo/Normal passes. With ``data_passes`` and
+    ``settings.bases_denoise`` the light-group passes are also written denoised to
+    :func:`denoised_path` (``exr_path`` keeps them as rendered).
     """
     scene = build_scene(spec, emission, settings)
     vl = scene.view_layers[0]
     vl.use_pass_combined = True
     vl.use_pass_position = data_passes
     vl.use_pass_normal = data_passes
-    vl.cycles.denoising_store_passes = data_passes and settings.denoise
+    denoise_groups = data_passes and settings.bases_denoise
+    vl.cycles.denoising_store_passes = (data_passes and settings.denoise) or denoise_groups
+    if denoise_groups:
+        _denoise_light_groups(scene, spec, denoised_path(exr_path))
     r = scene.render
     r.image_settings.media_type = "MULTI_LAYER_IMAGE"
     r.image_settings.file_format = "OPEN_EXR_MULTILAYER"
@@ -391,6 +396,35 @@ def render(spec: SceneSpec, emission: np.ndarray, settings: RenderSettings, exr_
     with _quiet():
         bpy.ops.render.render(write_still=True)
     return exr_path
+
+
+def denoised_path(exr_path) -> Path:
+    """Where :func:`render` writes the denoised light-group passes beside ``exr_path``."""
+    p = Path(exr_path)
+    return p.with_name(p.stem + "_denoised.exr")
+
+
+def _denoise_light_groups(scene, spec: SceneSpec, out_path: Path) -> None:
+    """Compositor: every light-group pass through OpenImageDenoise (Denoise node, guided by
+    Denoising Albedo and Normal; its default prefilter and quality), written as layers
+    ``Combined_<group>`` of a float multilayer EXR at ``out_path``."""
+    tree = bpy.data.node_groups.new("procam_denoise", "CompositorNodeTree")
+    scene.compositing_node_group = tree
+    rl = tree.nodes.new("CompositorNodeRLayers")
+    fo = tree.nodes.new("CompositorNodeOutputFile")
+    fo.format.media_type = "MULTI_LAYER_IMAGE"
+    fo.format.file_format = "OPEN_EXR_MULTILAYER"
+    fo.format.color_depth = "32"
+    fo.format.exr_codec = "ZIP"
+    fo.directory = str(out_path.parent)
+    fo.file_name = out_path.name
+    for g in light_groups(spec):
+        dn = tree.nodes.new("CompositorNodeDenoise")
+        tree.links.new(rl.outputs[f"Combined_{g}"], dn.inputs["Image"])
+        tree.links.new(rl.outputs["Denoising Albedo"], dn.inputs["Albedo"])
+        tree.links.new(rl.outputs["Denoising Normal"], dn.inputs["Normal"])
+        fo.file_output_items.new("RGBA", f"Combined_{g}")
+        tree.links.new(dn.outputs["Image"], fo.inputs[f"Combined_{g}"])
 
 
 @contextlib.contextmanager

@@ -25,7 +25,10 @@ def render_exr(spec: SceneSpec, emission: np.ndarray, settings: RenderSettings, 
 
     with _device_errors(settings.device):
         blender_scenes.render(spec, emission, settings, exr_path, data_passes=data_passes)
-    return read_exr(exr_path)
+    layers = read_exr(exr_path)
+    if data_passes and settings.bases_denoise:  # denoised light groups replace the rendered ones
+        layers.update(read_exr(blender_scenes.denoised_path(exr_path)))
+    return layers
 
 
 @contextlib.contextmanager
@@ -103,11 +106,12 @@ def meter_scene(spec: SceneSpec, settings: RenderSettings, target: float) -> flo
 
 def render_bases(spec: SceneSpec, settings: RenderSettings):
     """One Cycles render with the projector emitting white -> transport Bases (light groups
-    per emitter, Position and Normal passes)."""
+    per emitter, Position and Normal passes), at ``settings.bases()``: by default at most 16
+    samples with the light groups denoised (benchmarks/relight.py measures the fidelity)."""
     from .transport import Bases
 
     white = np.ones((spec.projector.height, spec.projector.width, 3), np.float32)
-    return Bases.from_render(render_linear(spec, white, settings, data_passes=True))
+    return Bases.from_render(render_linear(spec, white, settings.bases(), data_passes=True))
 
 
 class FrameRenderer:

@@ -310,9 +310,24 @@ class RenderSettings:
     """CPU render threads; 0 = all cores."""
     max_bounces: int = 4
     """Cycles total path bounces."""
+    bases_samples: int = 16
+    """Cycles samples of a scene's transport bases render: at most this many (and at most
+    ``samples``); 0 = ``samples``."""
+    bases_denoise: bool = True
+    """Denoise the bases' light-group passes with OpenImageDenoise (the compositor's Denoise
+    node, guided by the albedo and normal passes); Position and Normal stay as rendered."""
+
+    def bases(self) -> "RenderSettings":
+        """The settings of the bases render (samples, denoising: see the two fields above)."""
+        import dataclasses
+
+        n = self.samples if self.bases_samples <= 0 else min(self.samples, self.bases_samples)
+        return dataclasses.replace(self, samples=n, denoise=False)
 
     def check(self):
         out = _positive(self, ["samples"])
+        if self.bases_samples < 0:
+            out.append(("bases_samples", "must be >= 0 (0 = samples)", self.bases_samples))
         if self.threads < 0:
             out.append(("threads", "must be >= 0", self.threads))
         if self.max_bounces < 0:

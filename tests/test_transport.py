@@ -23,12 +23,13 @@ def psnr_u8(a, b):
 
 
 #: How far transport's linear RMS against an independent-seed Cycles render may exceed the
-#: Cycles-vs-Cycles two-seed floor on the same pixels, per region (a PSNR at most
-#: 20·log10(tol) dB below the floor's). Measured on this scene (320², 64 samples, offset
-#: (6, 4) mm): edge 0.87, interior 1.00, rest 1.00; without the pixel filter the edge is 2.69.
-#: The edge bound is issue 15's bar; a 5 % projector-intensity error gives interior 1.50 /
-#: edge 1.26, a 0.25 px edge shift gives edge 2.5-2.8, so both fail.
-TOL = {"interior": 1.15, "edge": 1.25, "rest": 1.10}
+#: Cycles-vs-Cycles two-seed floor on the same pixels (64 samples), per region (a PSNR at
+#: most 20·log10(tol) dB below the floor's). Measured on this scene (320², offset (6, 4) mm)
+#: with the default bases (16 samples, light groups denoised): edge 0.81, interior 1.16,
+#: rest 0.74 (64-sample bases without denoising: 0.87, 1.00, 1.00); without the pixel
+#: filter the edge is 2.7. The edge bound is issue 15's bar; a 5 % projector-intensity
+#: error gives interior 1.5-1.6, a 0.25 px edge shift gives edge 2.5-2.8, so both fail.
+TOL = {"interior": 1.30, "edge": 1.25, "rest": 1.10}
 OFFSET = [0.006, 0.004]
 
 
@@ -107,8 +108,7 @@ def test_finest_gray_code_bit_contrast_matches_cycles(small_spec, renderers):
     """OpenCV's finest column Gray-code bit (2 projector px stripes, ~1.1 camera px here)
     and its inverse: contrast within 20 % of Cycles' (issue 15). 16 samples suffice: the
     signed contrast averages the noise out. Measured (against 64 samples) 0.133 (transport)
-    vs 0.139 (Cycles);
-    point sampling gives 0.47."""
+    vs 0.139 (Cycles); point sampling gives 0.47."""
     from eval.structured_light import gray_code
 
     comp = renderers[0].compositor
