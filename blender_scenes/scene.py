@@ -170,25 +170,132 @@ def _tag(spec: SceneSpec):
     return obj
 
 
+def _everyday(d) -> "bpy.types.Object":
+    """An everyday shape fitted into the distractor's size_m x size_m x height_m box (base
+    at z = 0, centred on x, y = 0); modifiers are applied to the mesh."""
+    s, h = d.size_m, d.height_m
+    if d.shape == "cone":
+        bpy.ops.mesh.primitive_cone_add(radius1=s / 2, radius2=s / 10, depth=h, vertices=48)
+    elif d.shape == "torus":
+        bpy.ops.mesh.primitive_torus_add(major_radius=0.35 * s, minor_radius=0.15 * s, major_segments=48, minor_segments=16)
+    elif d.shape == "monkey":
+        bpy.ops.mesh.primitive_monkey_add(size=1.0)  # Suzanne, upright, facing -y
+    elif d.shape == "cup":
+        bpy.ops.mesh.primitive_cylinder_add(radius=s / 2, depth=h, vertices=48, end_fill_type="NOTHING")
+        mod = bpy.context.active_object.modifiers.new("wall", "SOLIDIFY")
+        mod.thickness = 0.1 * s
+        mod.offset = -1.0
+    else:  # rounded_box
+        bpy.ops.mesh.primitive_cube_add(size=1.0)
+        bpy.context.active_object.data.transform(Matrix.Diagonal((s, s, h, 1.0)))
+        mod = bpy.context.active_object.modifiers.new("round", "BEVEL")
+        mod.width = 0.2 * min(s, h)
+        mod.segments = 4
+    obj = bpy.context.active_object
+    for mod in list(obj.modifiers):
+        bpy.ops.object.modifier_apply(modifier=mod.name)
+    if d.shape == "monkey":
+        smooth = obj.modifiers.new("smooth", "SUBSURF")
+        smooth.levels = smooth.render_levels = 1
+        bpy.ops.object.modifier_apply(modifier=smooth.name)
+    co = np.array([v.co[:] for v in obj.data.vertices])
+    lo, hi = co.min(axis=0), co.max(axis=0)
+    ext = np.maximum(hi - lo, 1e-9)
+    k = np.array([s, s, h]) / ext
+    if d.shape in ("monkey", "torus"):  # keep the shape, fit it in the box
+        k[:] = k.min()
+    c = (lo + hi) / 2
+    obj.data.transform(Matrix.Diagonal((*k, 1.0)) @ Matrix.Translation((-c[0], -c[1], -lo[2])))
+    for p in obj.data.polygons:
+        p.use_smooth = d.shape in ("monkey", "torus", "cup", "cone")
+    return obj
+
+
 def _distractors(spec: SceneSpec):
     for i, d in enumerate(spec.distractors):
         r = d.size_m / 2
+        z = 0.0
         if d.shape == "cube":
             bpy.ops.mesh.primitive_cube_add(size=1.0)
             obj = bpy.context.active_object
             obj.scale = (d.size_m, d.size_m, d.height_m)
+            z = d.height_m / 2
         elif d.shape == "cylinder":
             bpy.ops.mesh.primitive_cylinder_add(radius=r, depth=d.height_m, vertices=48)
             obj = bpy.context.active_object
-        else:
+            z = d.height_m / 2
+        elif d.shape == "sphere":
             bpy.ops.mesh.primitive_uv_sphere_add(radius=r, segments=48, ring_count=24)
             obj = bpy.context.active_object
-        z = d.height_m / 2 if d.shape != "sphere" else r
+            z = r
+        else:
+            obj = _everyday(d)
         obj.location = (d.position[0], d.position[1], d.position[2] + z)
         obj.rotation_euler = (0.0, 0.0, d.yaw)
         obj.name = f"distractor_{i}"
         mat, _ = _principled(f"distractor_{i}", d.color, d.roughness, 0.5)
         obj.data.materials.append(mat)
+
+
+def _noisy_material(name, color, roughness, scale, contrast):
+    """Principled material whose base colour a 3-D noise darkens by up to ``contrast``."""
+    mat, bsdf = _principled(name, color, roughness, 0.3)
+    nt = mat.node_tree
+    coord = nt.nodes.new("ShaderNodeTexCoord")
+    tex = nt.nodes.new("ShaderNodeTexNoise")
+    tex.inputs["Scale"].default_value = scale
+    tex.inputs["Detail"].default_value = 4.0
+    nt.links.new(coord.outputs["Object"], tex.inputs["Vector"])
+    mix = nt.nodes.new("ShaderNodeMix")
+    mix.data_type = "RGBA"
+    mix.blend_type = "MULTIPLY"
+    mix.inputs["Factor"].default_value = contrast
+    mix.inputs["A"].default_value = (*color, 1.0)
+    nt.links.new(tex.outputs["Fac"], mix.inputs["B"])
+    nt.links.new(mix.outputs["Result"], bsdf.inputs["Base Color"])
+    return mat
+
+
+def _camera_only(obj):
+    """Seen by camera rays only: indirect, glossy and shadow rays pass through it (the room is
+    a backdrop: the table's light stays the world's and the lamps', and a render costs about
+    what it did without the room; with full visibility, 3.3x at 256 px, 16 samples)."""
+    obj.visible_diffuse = obj.visible_glossy = obj.visible_transmission = False
+    obj.visible_volume_scatter = obj.visible_shadow = False
+
+
+def _room(spec: SceneSpec):
+    """Floor, four walls and the table's edge as a thin slab, all camera-only (:func:`_camera_only`)."""
+    room = spec.room
+    if room is None:
+        return
+    x0, x1, y0, y1 = room.walls_m
+    z0, hgt = room.floor_z_m, room.wall_height_m
+    floor = _plane("floor", x1 - x0, y1 - y0)
+    floor.location = ((x0 + x1) / 2, (y0 + y1) / 2, z0)
+    floor.data.materials.append(_noisy_material("floor", room.floor_color, room.floor_roughness,
+                                                room.texture_scale, room.texture_contrast))
+    _camera_only(floor)
+    wall_mat = _noisy_material("walls", room.wall_color, room.wall_roughness, room.texture_scale, room.texture_contrast)
+    for name, (cx, cy), width, yaw in (("wall_xmin", (x0, (y0 + y1) / 2), y1 - y0, math.pi / 2),
+                                       ("wall_xmax", (x1, (y0 + y1) / 2), y1 - y0, -math.pi / 2),
+                                       ("wall_ymin", ((x0 + x1) / 2, y0), x1 - x0, 0.0),
+                                       ("wall_ymax", ((x0 + x1) / 2, y1), x1 - x0, math.pi)):
+        w = _plane(name, width, hgt)
+        w.rotation_euler = (math.pi / 2, 0.0, yaw)  # upright: the plane's local y becomes world z
+        w.location = (cx, cy, z0 + hgt / 2)
+        w.data.materials.append(wall_mat)
+        _camera_only(w)
+    # the table top's thickness, so its edge is not paper-thin against the floor
+    sx, sy = spec.table.size_m
+    bpy.ops.mesh.primitive_cube_add(size=1.0)
+    slab = bpy.context.active_object
+    slab.name = "table_edge"
+    slab.data.transform(Matrix.Diagonal((sx, sy, 0.03, 1.0)))
+    slab.location = (0.0, 0.0, -0.015 - 1e-4)
+    mat, _ = _principled("table_edge", spec.table.color, spec.table.roughness, spec.table.specular)
+    slab.data.materials.append(mat)
+    _camera_only(slab)
 
 
 def _camera(spec: SceneSpec):
@@ -291,9 +398,29 @@ def _lights(spec: SceneSpec):
 
 def _world(spec: SceneSpec):
     world = bpy.data.worlds.new("world")
-    bg = world.node_tree.nodes["Background"]
+    nt = world.node_tree
+    bg = nt.nodes["Background"]
     bg.inputs["Color"].default_value = (*spec.world.color, 1.0)
     bg.inputs["Strength"].default_value = spec.world.strength
+    if spec.room is not None:  # horizon (world colour) to zenith (sky colour) with elevation
+        coord = nt.nodes.new("ShaderNodeTexCoord")
+        sep = nt.nodes.new("ShaderNodeSeparateXYZ")
+        nt.links.new(coord.outputs["Generated"], sep.inputs["Vector"])
+        ramp = nt.nodes.new("ShaderNodeMapRange")
+        ramp.clamp = True
+        ramp.inputs["From Min"].default_value = 0.0
+        ramp.inputs["From Max"].default_value = 1.0
+        nt.links.new(sep.outputs["Z"], ramp.inputs["Value"])
+        mix = nt.nodes.new("ShaderNodeMix")
+        mix.data_type = "RGBA"
+        mix.inputs["A"].default_value = (*spec.world.color, 1.0)
+        mix.inputs["B"].default_value = (*spec.room.sky_color, 1.0)
+        nt.links.new(ramp.outputs["Result"], mix.inputs["Factor"])
+        nt.links.new(mix.outputs["Result"], bg.inputs["Color"])
+        # a textured world gets an importance map; Auto (1024) made a 256 px, 16-sample render
+        # 2.4x slower here, a 64 px map costs ~18 %
+        world.cycles.sampling_method = "MANUAL"
+        world.cycles.sample_map_resolution = 64
     bpy.context.scene.world = world
     world.lightgroup = WORLD
 
@@ -313,6 +440,7 @@ def build_scene(spec: SceneSpec, emission: np.ndarray, settings: RenderSettings)
     _table(spec)
     _tag(spec)
     _distractors(spec)
+    _room(spec)
     _lights(spec)
     _camera(spec)
     _projector(spec, emission)

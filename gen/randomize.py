@@ -14,7 +14,7 @@ import numpy as np
 from . import geometry as geo
 from .camera_pipeline import CameraPipeline
 from .errors import ProcamError
-from .spec import DistractorSpec, LightSpec, Vec3
+from .spec import DistractorSpec, LightSpec, RoomSpec, Vec3
 
 Range = tuple[float, float]
 IntRange = tuple[int, int]
@@ -108,6 +108,30 @@ class RandomizeConfig:
     """Auto-exposure target: each scene is metered once (gen.render.meter_scene: mean linear
     luma of the scene with the projector on) and its frames scaled to this mean before the
     exposure compensation; 0 = no metering (the rendered level)."""
+    room: bool = True
+    """Stand the table in a room (gen.spec.RoomSpec: floor, walls, sky gradient)."""
+    room_wall_distance_m: Range = (1.3, 3.0)
+    """Distance of each wall from the table's centre (m), drawn per wall."""
+    room_table_height_m: Range = (0.7, 0.8)
+    """Height of the table top above the floor (m)."""
+    room_wall_albedo: Range = (0.15, 0.85)
+    """Mean linear albedo of the walls."""
+    room_floor_albedo: Range = (0.05, 0.5)
+    """Mean linear albedo of the floor."""
+    room_tint: Range = (0.8, 1.2)
+    """Per-channel multiplier of the wall and floor albedo (colour cast), clipped to [0, 1]."""
+    room_roughness: Range = (0.3, 1.0)
+    """Wall and floor roughness."""
+    room_texture_contrast: Range = (0.0, 0.5)
+    """Contrast of the noise on walls and floor."""
+    sky_color: Range = (0.3, 1.0)
+    """Each channel of the world's zenith colour (the horizon keeps world_color)."""
+    everyday_shapes: tuple[str, ...] = ("cone", "torus", "monkey", "cup", "rounded_box")
+    """Everyday distractor shapes (gen.spec.DISTRACTOR_SHAPES) that replace a drawn primitive."""
+    everyday_fraction: float = 0.5
+    """Chance that a distractor is one of everyday_shapes instead of a cube, cylinder or sphere.
+    The room and these shapes come from a child generator spawned after every other draw,
+    so older seeds keep their scenes, offsets and noise."""
     projector_black_level: Range | None = None
     """Projector black level: emitted fraction at pattern value 0, in [0, 1).
     Unset (default): keep [projector] black_level."""
@@ -138,6 +162,16 @@ class RandomizeConfig:
                 out.append((name, message, list(v)))
         if self.meter_target < 0:
             out.append(("meter_target", "must be >= 0 (0 = no metering)", self.meter_target))
+        from .spec import DISTRACTOR_SHAPES
+
+        bad = [x for x in self.everyday_shapes if x not in DISTRACTOR_SHAPES]
+        if bad:
+            out.append(("everyday_shapes", f"unknown shapes; known: {', '.join(DISTRACTOR_SHAPES)}", bad))
+        if not 0.0 <= self.everyday_fraction <= 1.0:
+            out.append(("everyday_fraction", "must lie in [0, 1]", self.everyday_fraction))
+        if self.room_wall_distance_m[0] <= 1.0:
+            out.append(("room_wall_distance_m", "walls must stand more than 1 m from the table's centre",
+                        list(self.room_wall_distance_m)))
         if not self.table_textures:
             out.append(("table_textures", "needs at least one", []))
         return out
@@ -197,6 +231,7 @@ def sample_config(base, rng: np.random.Generator, max_tries: int = 50):
                 response[k] = _u(rng, rng_k)
         if response:
             spec = dataclasses.replace(spec, projector=dataclasses.replace(spec.projector, **response))
+        spec = _furnish(spec, r, rng)
         p = spec.projector
         factors = dict(factors, projector_black_level=p.black_level, projector_gamma=p.gamma, projector_blur_px=p.blur_px)
         return spec, pipe, factors
@@ -259,3 +294,28 @@ def _draw(base, r: RandomizeConfig, rng):
                    camera_distance_m=dist, projector_baseline_m=baseline, n_distractors=len(distractors),
                    n_lights=len(lights), projector_power_scale=power_scale)
     return cfg, factors
+
+
+def _furnish(spec, r: RandomizeConfig, rng: np.random.Generator):
+    """The room and the everyday distractor shapes, drawn from a child of ``rng`` (spawned,
+    so ``rng`` itself draws nothing more and older seeds keep every later draw)."""
+    if not r.room and not (r.everyday_fraction > 0 and r.everyday_shapes and spec.distractors):
+        return spec
+    child = rng.spawn(1)[0]
+    room = None
+    if r.room:
+        tint = lambda a: tuple(min(1.0, a * _u(child, r.room_tint)) for _ in range(3))  # noqa: E731
+        x0, x1, y0, y1 = (_u(child, r.room_wall_distance_m) for _ in range(4))
+        half = [s / 2 for s in spec.table.size_m]  # the walls stand beyond the table's edges
+        room = RoomSpec(floor_z_m=-_u(child, r.room_table_height_m),
+                        walls_m=(-max(x0, half[0] + 0.3), max(x1, half[0] + 0.3), -max(y0, half[1] + 0.3), max(y1, half[1] + 0.3)),
+                        wall_color=tint(_u(child, r.room_wall_albedo)), wall_roughness=_u(child, r.room_roughness),
+                        floor_color=tint(_u(child, r.room_floor_albedo)), floor_roughness=_u(child, r.room_roughness),
+                        texture_scale=_u(child, (2.0, 10.0)), texture_contrast=_u(child, r.room_texture_contrast),
+                        sky_color=tuple(_u(child, r.sky_color) for _ in range(3)))
+    distractors = []
+    for d in spec.distractors:
+        if r.everyday_shapes and child.random() < r.everyday_fraction:
+            d = dataclasses.replace(d, shape=r.everyday_shapes[int(child.integers(len(r.everyday_shapes)))])
+        distractors.append(d)
+    return dataclasses.replace(spec, room=room, distractors=tuple(distractors))

@@ -220,10 +220,16 @@ class WorldSpec:
         )
 
 
+#: Distractor shapes: Blender primitives, and everyday objects built from primitives and
+#: modifiers (each fits in its size_m x size_m x height_m box, which the visibility checks use).
+DISTRACTOR_SHAPES = ("cube", "cylinder", "sphere", "cone", "torus", "monkey", "cup", "rounded_box")
+
+
 @dataclass(frozen=True)
 class DistractorSpec:
-    shape: Literal["cube", "cylinder", "sphere"] = "cube"
-    """Primitive shape."""
+    shape: Literal["cube", "cylinder", "sphere", "cone", "torus", "monkey", "cup", "rounded_box"] = "cube"
+    """Shape: a primitive (cube, cylinder, sphere, cone, torus, monkey = Suzanne) or cup (open
+    cylinder, solidified), rounded_box (bevelled box)."""
     position: Vec3 = (0.2, 0.1, 0.0)
     """Centre of the base on the table (m, world)."""
     size_m: float = 0.05
@@ -239,6 +245,48 @@ class DistractorSpec:
 
     def check(self):
         return _positive(self, ["size_m", "height_m"]) + _unit_rgb("color", self.color)
+
+
+@dataclass(frozen=True)
+class RoomSpec:
+    """The room around the table: a floor below it, four walls, a sky gradient above."""
+
+    floor_z_m: float = -0.75
+    """Floor height (world z, m); the table top is z = 0."""
+    walls_m: tuple[float, float, float, float] = (-2.0, 2.0, -2.0, 2.0)
+    """Wall planes x_min, x_max, y_min, y_max (world, m), around the table's centre."""
+    wall_height_m: float = 2.8
+    """Wall height above the floor (m)."""
+    wall_color: Vec3 = (0.6, 0.58, 0.55)
+    """Wall base colour, linear RGB in [0, 1]."""
+    wall_roughness: float = 0.8
+    """Wall roughness, [0, 1]."""
+    floor_color: Vec3 = (0.25, 0.2, 0.15)
+    """Floor base colour, linear RGB in [0, 1]."""
+    floor_roughness: float = 0.6
+    """Floor roughness, [0, 1]."""
+    texture_scale: float = 4.0
+    """Frequency (1/m) of the noise that varies the wall and floor colour."""
+    texture_contrast: float = 0.3
+    """How strongly that noise darkens the wall and floor colour, [0, 1]."""
+    sky_color: Vec3 = (0.45, 0.55, 0.8)
+    """World colour at the zenith, linear RGB; the world's own colour is the horizon's, and the
+    world shades between them with elevation (so the environment is not one flat colour)."""
+
+    def check(self):
+        out = []
+        x0, x1, y0, y1 = self.walls_m
+        if not (x0 < -0.5 < 0.5 < x1 and y0 < -0.5 < 0.5 < y1):
+            out.append(("walls_m", "must enclose the table's centre by 0.5 m", list(self.walls_m)))
+        if self.floor_z_m >= 0:
+            out.append(("floor_z_m", "must lie below the table top (z = 0)", self.floor_z_m))
+        out += _positive(self, ["wall_height_m", "texture_scale"])
+        for n in ("wall_color", "floor_color", "sky_color"):
+            out += _unit_rgb(n, getattr(self, n))
+        for n in ("wall_roughness", "floor_roughness", "texture_contrast"):
+            if not 0.0 <= getattr(self, n) <= 1.0:
+                out.append((n, "must lie in [0, 1]", getattr(self, n)))
+        return out
 
 
 @dataclass(frozen=True)
@@ -272,6 +320,8 @@ class SceneSpec:
     """The projected highlight."""
     seed: int = 0
     """Cycles sampling seed for this scene."""
+    room: RoomSpec | None = None
+    """Walls, floor and sky around the table; None: the table stands under the world colour."""
 
     @property
     def T_world_from_proj(self) -> np.ndarray:

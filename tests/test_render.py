@@ -135,3 +135,55 @@ def test_scene_metering_exposes_for_mid_grey(small_spec):
     assert g == meter_scene(small_spec, SETTINGS, 0.18)
     lin = render_cycles_frame(small_spec, RenderSettings(samples=16), small_spec.projector.T)
     assert abs(float(np.mean(lin @ np.asarray(LUMA))) * g / 0.18 - 1) < 0.03
+
+
+def test_everyday_distractors_fit_their_boxes():
+    """Each everyday shape is built inside its size_m x size_m x height_m box on the table
+    (the box the visibility checks use), and the room stands around the table."""
+    import bpy
+
+    from blender_scenes.scene import build_scene
+    from gen.spec import DISTRACTOR_SHAPES, DistractorSpec, RoomSpec
+
+    shapes = [s for s in DISTRACTOR_SHAPES if s not in ("cube", "cylinder", "sphere")]
+    ds = tuple(DistractorSpec(shape=s, position=(0.3, -0.3 + 0.15 * k, 0.0), size_m=0.06, height_m=0.09, yaw=0.0)
+               for k, s in enumerate(shapes))
+    spec = dataclasses.replace(scene_from_config(small_config()), distractors=ds, room=RoomSpec())
+    build_scene(spec, np.zeros((spec.projector.height, spec.projector.width, 3), np.float32), SETTINGS)
+    for k, d in enumerate(ds):
+        obj = bpy.data.objects[f"distractor_{k}"]
+        co = np.array([(obj.matrix_world @ v.co)[:] for v in obj.data.vertices])
+        lo, hi = co.min(axis=0), co.max(axis=0)
+        assert np.all(lo >= np.array([d.position[0] - 0.03, d.position[1] - 0.03, 0.0]) - 1e-6), d.shape
+        assert np.all(hi <= np.array([d.position[0] + 0.03, d.position[1] + 0.03, 0.09]) + 1e-6), d.shape
+        assert (hi - lo).max() > 0.05, d.shape  # and fills it
+    for name in ("floor", "wall_xmin", "wall_xmax", "wall_ymin", "wall_ymax"):
+        obj = bpy.data.objects[name]
+        assert obj.visible_camera and not obj.visible_diffuse and not obj.visible_shadow
+
+
+def test_room_and_everyday_shapes_keep_older_seeds():
+    """The room and the everyday shapes come from a spawned child generator: every other
+    value of a scene, and every later draw from the scene's generator, stay as before."""
+    from gen.config import load_config
+    from gen.dataset import scene_rng
+    from gen.randomize import sample_config
+
+    from conftest import DEFAULT_CONFIG
+
+    cfg = load_config(DEFAULT_CONFIG)
+    old = dataclasses.replace(cfg, randomize=dataclasses.replace(cfg.randomize, room=False, everyday_fraction=0.0))
+    shapes = set()
+    for i in range(12):
+        ra, rb = scene_rng(5, i), scene_rng(5, i)
+        a, pa, _ = sample_config(cfg, ra)
+        b, pb, _ = sample_config(old, rb)
+        assert b.room is None and a.room is not None and pa == pb
+        assert ra.random() == rb.random()  # the sequence's offset and noise draws follow unchanged
+        strip = dataclasses.replace(a, room=None, distractors=tuple(dataclasses.replace(d, shape=e.shape)
+                                                                    for d, e in zip(a.distractors, b.distractors)))
+        assert strip == b
+        shapes |= {d.shape for d in a.distractors}
+        x0, x1, y0, y1 = a.room.walls_m
+        assert x0 <= -1.1 and x1 >= 1.1 and y0 <= -0.8 and y1 >= 0.8
+    assert shapes & {"cone", "torus", "monkey", "cup", "rounded_box"}
