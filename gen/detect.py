@@ -269,9 +269,10 @@ def _metered_grays(image_rgb_u8: np.ndarray):
     yield "clahe", cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(g)
 
 
-def find_tag(image_rgb_u8: np.ndarray, family: str, tag_id: int, ecc: bool = True,
+def find_tag(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: bool = True,
              scales: tuple[float, ...] = (1.0, 2.0, 0.5)) -> np.ndarray | None:
-    """Corners (4, 2) px of tag ``tag_id`` in an sRGB uint8 frame, as a rig finds it; or None.
+    """Corners (4, 2) px of tag ``tag_id`` (None: the first tag found) in an sRGB uint8 frame,
+    as a rig finds it; or None.
 
     Tries :func:`detect_tags` on the frame as it is, then metered exposures of it
     (:func:`_metered_grays`), each at ``scales`` (2: small, far tags get cells of several
@@ -281,7 +282,7 @@ def find_tag(image_rgb_u8: np.ndarray, family: str, tag_id: int, ecc: bool = Tru
     """
     def hit(dets, s):
         for d in dets:
-            if d.tag_id == tag_id:
+            if tag_id is None or d.tag_id == tag_id:
                 return Detection(d.tag_id, (d.corners_px + 0.5) / s - 0.5)
         return None
 

@@ -47,7 +47,7 @@ class InputTransform:
         if self.corners == "detect":
             from gen.detect import find_tag
 
-            return find_tag(img, row.get("tag_family", "tag36h11"), row.get("tag_id", 0), ecc=False)
+            return find_tag(img, row.get("tag_family", "tag36h11"), row.get("tag_id"), ecc=False)
         c = np.asarray(row["tag_corners_px"], float)
         if self.jitter_px > 0 and rng is not None:
             c = c + rng.normal(0.0, self.jitter_px, c.shape)
