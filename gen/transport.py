@@ -51,8 +51,8 @@ BASES_FILE = "bases.exr"
 #: its filter table over ±filter_width for this filter (film.cpp doubles the width), and
 #: draws x and y offsets independently (a separable filter).
 FILTER_WIDTH_PX = 1.5
-#: Spacing of the footprint taps (camera px): 5 x 5 taps over ±1 px (the Blackman-Harris
-#: weight beyond is under 0.6 % of the centre's). A 1-D model of the test rig's edge (a
+#: Spacing of the footprint taps (camera px): 5 x 5 taps over ±1 px less the 4 corners (21;
+#: the Blackman-Harris weight beyond ±1 px is under 0.6 % of the centre's). A 1-D model of the test rig's edge (a
 #: bilinear-filtered projector step, 0.55 camera px per projector px) puts the tap
 #: approximation within 0.3 % RMS (2.7 % max) of the continuous filter; 0.25 px spacing
 #: (81 taps) gains 0.2 % and costs 3x.
@@ -72,14 +72,15 @@ def footprint_taps(width: float = FILTER_WIDTH_PX, step: float = TAP_STEP_PX) ->
     n = int(math.floor((width - 1e-9) / step))
     o = np.arange(-n, n + 1) * step
     w1 = blackman_harris(o, width)
-    keep = w1 > 1e-3 * w1.max()
-    o, w1 = o[keep], w1[keep]
     ox, oy = np.meshgrid(o, o)
-    w = np.outer(w1, w1)
-    return np.stack([ox.ravel(), oy.ravel()], axis=1).astype(np.float32), (w / w.sum()).ravel().astype(np.float32)
+    w = np.outer(w1, w1).ravel()
+    keep = w >= 5e-3 * w.max()  # the 4 corner taps of 5 x 5 (0.3 % of the weight together) go
+    offs = np.stack([ox.ravel(), oy.ravel()], axis=1)[keep]
+    return offs.astype(np.float32), (w[keep] / w[keep].sum()).astype(np.float32)
 
 
 FOOTPRINT_TAPS = footprint_taps()
+_TAPS_T = (np.ascontiguousarray(FOOTPRINT_TAPS[0].T), FOOTPRINT_TAPS[1])  # (2, K) offsets, (K,) weights
 
 
 @dataclass(frozen=True)
@@ -284,23 +285,23 @@ class Compositor:
         c = s.shape[2]
         g = s[..., 0] if c == 1 else cv2.transform(s, _DETECT_W[:, :c])
         grad = cv2.morphologyEx(g, cv2.MORPH_GRADIENT, _DETECT_K)
-        nz = cv2.findNonZero((grad > 0).astype(np.uint8))
-        if nz is None:
+        idx = np.flatnonzero(grad > 0)
+        if idx.size == 0:
             return
-        xs, ys = nz[:, 0, 0], nz[:, 0, 1]
+        ys, xs = np.divmod(idx, s.shape[1])
         gx, gy = xs + x0, ys + y0
-        offs, wts = FOOTPRINT_TAPS
+        offs_t, wts = _TAPS_T
         J = self.jacobian[gy, gx]  # (N, 4)
-        tu = self.map_u[gy, gx][:, None] + J[:, 0:1] * offs[None, :, 0] + J[:, 1:2] * offs[None, :, 1]
-        tv = self.map_v[gy, gx][:, None] + J[:, 2:3] * offs[None, :, 0] + J[:, 3:4] * offs[None, :, 1]
+        tu = self.map_u[gy, gx][:, None] + J[:, :2] @ offs_t  # (N, K) projector px
+        tv = self.map_v[gy, gx][:, None] + J[:, 2:] @ offs_t
         # cv2.remap wants maps under 32767 rows and columns: lay the taps out in rows of 2048
         total = tu.size
         pad = (-total) % 2048
-        mu = np.pad(tu.astype(np.float32).ravel(), (0, pad)).reshape(-1, 2048)
-        mv = np.pad(tv.astype(np.float32).ravel(), (0, pad)).reshape(-1, 2048)
+        mu = np.pad(tu.ravel(), (0, pad)).reshape(-1, 2048)
+        mv = np.pad(tv.ravel(), (0, pad)).reshape(-1, 2048)
         taps = cv2.remap(e, mu, mv, self._interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         taps = taps.reshape(-1, c)[:total].reshape(len(xs), len(wts), c)
-        s[ys, xs] = np.einsum("nkc,k->nc", taps, wts)
+        s[ys, xs] = wts @ taps
 
     def ambient(self, gains: dict | None = None, region=None) -> np.ndarray:
         """Ambient light (H, W, 3): the bases' own, or Σ_k gains[k] ⊙ group_k for a relit
