@@ -39,7 +39,7 @@ def test_geometric_baseline_is_submillimetre_at_full_size():
     cfg = cfg_at(700, 16)
     ecfg = EvalConfig(trials=8, policies=("geometric",))
     _, summary = evaluate(cfg, ecfg, progress=False)
-    assert summary[0]["median_final_error_m"] < 5e-4, summary
+    assert summary[0]["median_final_error_mm"] < 0.5, summary
 
 
 def test_cycles_trial_agrees_with_its_transport_twin():
