@@ -160,15 +160,17 @@ def speed(args):
                 c0 = time.perf_counter()
                 comp.composite(em)
                 times.append(time.perf_counter() - c0)
-        ms[name] = np.median(times) * 1e3
+        ms[name] = (np.median(times) * 1e3, np.min(times) * 1e3)
     per_frame_30 = (t_bases + 30 * (t_transport - t_bases / args.steps)) / 30
     print(f"Speed: {spec.camera.width}x{spec.camera.height}, {args.steps}-step sequence, 32 samples, CPU")
     print(f"  cycles:    {t_cycles:8.3f} s/frame (a full render per step)")
     print(f"  transport: {t_transport:8.3f} s/frame (bases render {t_bases:.2f} s, amortised over {args.steps})")
     print(f"  ratio cycles/transport, {args.steps} steps: {t_cycles / t_transport:.1f}x; 30 steps (estimated): "
           f"{t_cycles / per_frame_30:.1f}x")
-    print(f"  composite at {spec.camera.width}x{spec.camera.height}: {ms['footprint']:.2f} ms with the pixel filter, "
-          f"{ms['point']:.2f} ms without (baseline); ratio {ms['footprint'] / ms['point']:.2f}x")
+    (fm, fmin), (pm, pmin) = ms["footprint"], ms["point"]
+    print(f"  composite at {spec.camera.width}x{spec.camera.height} (median, min of 30): {fm:.2f}, {fmin:.2f} ms with "
+          f"the pixel filter; {pm:.2f}, {pmin:.2f} ms without (baseline); ratio {fm / pm:.2f}x (medians), "
+          f"{fmin / pmin:.2f}x (minima)")
 
 
 def main():

@@ -284,8 +284,11 @@ class Compositor:
         under half a camera pixel."""
         c = s.shape[2]
         g = s[..., 0] if c == 1 else cv2.transform(s, _DETECT_W[:, :c])
-        grad = cv2.morphologyEx(g, cv2.MORPH_GRADIENT, _DETECT_K)
-        idx = np.flatnonzero(grad > 0)
+        # 8-bit detection (a third of the float morphology's cost): changes under 1/510 of
+        # the pattern's full scale are not refined (their footprint mean differs from the
+        # centre sample by less than that)
+        g8 = cv2.convertScaleAbs(g, alpha=255.0 / float(_DETECT_W[0, :c].sum()))
+        idx = np.flatnonzero(cv2.morphologyEx(g8, cv2.MORPH_GRADIENT, _DETECT_K))
         if idx.size == 0:
             return
         ys, xs = np.divmod(idx, s.shape[1])
