@@ -136,7 +136,7 @@ def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool =
     :meth:`eval.rig.RigView.from_spec`); a policy with ``needs_truth = True`` (the oracle)
     is also handed the true extrinsic through ``set_truth``."""
     from gen.randomize import sample_config
-    from gen.render import FrameRenderer
+    from gen.render import FrameRenderer, lock_exposure
     from gen.transport import draw_offset
 
     from .rig import RigView, SimRig
@@ -146,6 +146,7 @@ def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool =
     seq = cfg.sequence
     o0 = draw_offset(rng, seq.dof, seq.offset_range_m, seq.rot_range_rad)
     noise_seed = int(rng.integers(0, 2**63 - 1))
+    pipe = lock_exposure(cfg, spec, pipe)  # the camera's auto-exposure, locked for the trial, as in datasets
     fr = FrameRenderer(spec, cfg.render, ecfg.renderer)
     T_true = spec.projector.T
     view = (rig_view or RigView.from_spec)(spec, seq.dof)

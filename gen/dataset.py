@@ -119,7 +119,7 @@ def generate_scene(cfg, out, seed: int, i: int) -> str:
     from .camera_pipeline import apply
     from .labels import frame_labels
     from .randomize import sample_config
-    from .render import FrameRenderer
+    from .render import FrameRenderer, lock_exposure
 
     out = Path(out)
     sid = scene_id(i)
@@ -131,10 +131,7 @@ def generate_scene(cfg, out, seed: int, i: int) -> str:
     spec, pipe, factors = sample_config(cfg, rng)
     o0 = _draw_initial(rng, seq)
     frame_rng = np.random.default_rng(rng.integers(0, 2**63 - 1))
-    if cfg.randomize.enabled and cfg.randomize.meter_target > 0:  # exposure locked per scene (no draws)
-        from .render import meter_scene
-
-        pipe = dataclasses.replace(pipe, meter_gain=meter_scene(spec, cfg.render, cfg.randomize.meter_target))
+    pipe = lock_exposure(cfg, spec, pipe)  # exposure locked per scene (no draws)
     write_text(sdir / "spec.json", spec.to_json() + "\n")
     fr = FrameRenderer(spec, cfg.render, cfg.dataset.renderer)
     if cfg.dataset.renderer == "transport":

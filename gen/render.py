@@ -104,6 +104,17 @@ def meter_scene(spec: SceneSpec, settings: RenderSettings, target: float) -> flo
     return meter(render_linear(small, emission, st)["Combined"][..., :3], target)
 
 
+def lock_exposure(cfg, spec: SceneSpec, pipe):
+    """``pipe`` with its auto-exposure locked for this scene (meter_scene at the config's
+    ``randomize.meter_target``), or unchanged when metering is off. Used by datasets and by
+    closed-loop trials alike, so both see frames exposed the same way. Draws nothing."""
+    import dataclasses
+
+    if cfg.randomize.enabled and cfg.randomize.meter_target > 0:
+        return dataclasses.replace(pipe, meter_gain=meter_scene(spec, cfg.render, cfg.randomize.meter_target))
+    return pipe
+
+
 def render_bases(spec: SceneSpec, settings: RenderSettings):
     """One Cycles render with the projector emitting white -> transport Bases (light groups
     per emitter, Position and Normal passes), at ``settings.bases()``: by default at most 16
