@@ -62,13 +62,28 @@ LUMA = (0.2126, 0.7152, 0.0722)
 METER_LIMITS = (1.0 / 64.0, 64.0)
 
 
-def meter(linear_rgb: np.ndarray, target: float = 0.18) -> float:
-    """Average metering: the linear gain that brings the frame's mean linear luma to
-    ``target`` (0.18: mid grey), within :data:`METER_LIMITS`."""
-    m = float(np.mean(np.asarray(linear_rgb, np.float64)[..., :3] @ np.asarray(LUMA)))
+#: Highlight protection of the meter: the brightest 0.1 % of the metering frame (the
+#: projected highlight on white paper) is kept at or below this fraction of full scale, so
+#: the +0.5 EV of randomized exposure compensation still leaves it unclipped (0.7 * 2**0.5
+#: = 0.99). Clipped highlights lose the edge profile the offset is read from.
+METER_HEADROOM = 0.7
+
+
+def meter(linear_rgb: np.ndarray, target: float = 0.18, headroom: float | None = METER_HEADROOM) -> float:
+    """Average metering with highlight protection: the linear gain that brings the frame's
+    mean linear luma to ``target`` (0.18: mid grey), lowered where needed so that the 99.9th
+    percentile of the brightest channel stays at ``headroom`` of full scale (None: no
+    protection), within :data:`METER_LIMITS`."""
+    x = np.asarray(linear_rgb, np.float64)[..., :3]
+    m = float(np.mean(x @ np.asarray(LUMA)))
     if not m > 0:
         return METER_LIMITS[1]
-    return float(np.clip(target / m, *METER_LIMITS))
+    g = target / m
+    if headroom is not None:
+        hi = float(np.percentile(x.max(axis=-1), 99.9))
+        if hi > 0:
+            g = min(g, headroom / hi)
+    return float(np.clip(g, *METER_LIMITS))
 
 
 def linear_to_srgb(x: np.ndarray) -> np.ndarray:

@@ -117,6 +117,10 @@ def test_camera_pipeline_meter_gain():
 
     img = np.full((8, 8, 3), 0.045, np.float32)
     assert np.isclose(meter(img, 0.18), 4.0)
+    spot = img.copy()
+    spot[0, 0] = (0.5, 0.0, 0.0)  # a bright red highlight: protected at 0.7 of full scale
+    hi = float(np.percentile(spot.max(axis=-1), 99.9))
+    assert np.isclose(meter(spot, 0.18), 0.7 / hi) and np.isclose(meter(spot, 0.18, headroom=None), 0.18 / float(np.mean(spot @ np.asarray((0.2126, 0.7152, 0.0722)))))
     assert meter(np.zeros((4, 4, 3), np.float32)) == 64.0  # black: capped at +6 stops
     a = apply(img, CameraPipeline(meter_gain=4.0), None)
     b = apply(img * 4.0, CameraPipeline(), None)
@@ -131,10 +135,17 @@ def test_scene_metering_exposes_for_mid_grey(small_spec):
     from gen.camera_pipeline import LUMA
     from gen.render import meter_scene
 
+    from gen.camera_pipeline import METER_HEADROOM
+
     g = meter_scene(small_spec, SETTINGS, 0.18)
     assert g == meter_scene(small_spec, SETTINGS, 0.18)
     lin = render_cycles_frame(small_spec, RenderSettings(samples=16), small_spec.projector.T)
-    assert abs(float(np.mean(lin @ np.asarray(LUMA))) * g / 0.18 - 1) < 0.03
+    mean_ok = abs(float(np.mean(lin @ np.asarray(LUMA))) * g / 0.18 - 1) < 0.03
+    # or the highlight protection set the gain: the brightest 0.1 % sits at the headroom
+    # (3 %: the small metering render's noise) and nothing of the highlight clips
+    hi = float(np.percentile(lin.max(axis=-1), 99.9)) * g
+    assert mean_ok or abs(hi / METER_HEADROOM - 1) < 0.03, (g, hi)
+    assert hi <= METER_HEADROOM * 1.03 and np.mean(lin.max(axis=-1) * g >= 1.0) < 1e-3
 
 
 def test_everyday_distractors_fit_their_boxes():
