@@ -65,10 +65,15 @@ def test_clean_scene_recovers_the_true_extrinsic(small_spec, fr):
 def test_decoded_pixels_land_where_geometry_says(small_spec, fr):
     """On the tag's paper (where the tag plane is the surface exactly), the decoded
     projector pixel of a camera pixel is the one containing geo.project(K_proj,
-    T_proj_from_cam X) for the plane point X: 90 % within 0.5 px (the pixel's own square;
-    camera noise flips stripe-edge pixels to the neighbouring code), all within 1.0 px
-    (measured: 95 % within 0.5, max 0.67). The local homographies' sub-pixel values:
-    median under 0.1 px, max under 0.25 px (measured 0.04 and 0.11)."""
+    T_proj_from_cam X) for the plane point X. A camera pixel here spans about 2.6 projector
+    pixels (1.6 mm against 0.6 mm on the table), and the compositor integrates its footprint
+    as Cycles' pixel filter does, so the finest bit (a 2 px period) is averaged to grey and
+    decodes by noise: the median lies within the pixel's own square (0.5 px), 99 % within
+    one flip of that bit (1.0 px), all within 2.0 px (the next bit near its own edges).
+    Measured: median 0.35, 99 % 0.83, max 1.62 (with point sampling, which no camera does:
+    95 % within 0.5, max 0.67). The local homographies' sub-pixel values average that
+    noise out: median under 0.1 px, max under 0.25 px (measured 0.04 and 0.11 before the
+    footprint filter)."""
     T = small_spec.T_cam_from_tag
     view, rig = rig_of(small_spec, fr, 1)
     cap = sl.capture(view, rig)
@@ -82,7 +87,8 @@ def test_decoded_pixels_land_where_geometry_says(small_spec, fr):
     uv, paper = truth(dec.cam_px)
     assert paper.sum() > 2000
     err = np.abs(dec.proj_px - uv).max(axis=1)[paper]
-    assert np.mean(err <= 0.5) > 0.9 and err.max() < 1.0, np.percentile(err, [50, 90, 99, 100])
+    assert np.median(err) <= 0.5 and np.percentile(err, 99) <= 1.0 and err.max() < 2.0, \
+        np.percentile(err, [50, 90, 99, 100])
     cam, proj = sl.local_homographies(dec, stride=4, half=4)
     uv, paper = truth(cam)
     assert paper.sum() > 200
@@ -94,9 +100,14 @@ def test_projector_gamma_breaks_the_uncompensated_decoder(small_spec, fr):
     """Projector gamma 2.2 and lens blur 1.2 px: thresholding each pattern at the mid-grey
     moves every stripe edge towards the bright side, so the threshold decoder's
     reprojection and extrinsic errors grow against (a) the same decoder with gamma 1 and
-    (b) the inverse-pattern decoder with gamma 2.2, which is gamma-invariant. The direction
-    is asserted; the numbers are printed (measured on 3 noise seeds: reprojection
-    0.39-0.41 px against 0.06 and 0.04, extrinsic 0.18-0.55 mm against <= 0.09 mm)."""
+    (b) the inverse-pattern decoder with gamma 2.2, which is gamma-invariant, and (c) the
+    threshold decoder told the gamma. Asserted on the reprojection error: more than twice
+    (a)'s and (b)'s, and (c) under half of it (measured with the pixel-footprint compositor:
+    0.43 px against 0.14, 0.07 and 0.17). The extrinsic errors are printed, not compared:
+    since the compositor integrates each camera pixel's footprint (about 2 projector pixels
+    here) as Cycles does, every decoder lands at 0.14-0.21 mm on this scene and the gamma
+    bias is no longer the larger part of it (with point sampling it was 0.18-0.55 mm against
+    <= 0.09 mm)."""
     T = small_spec.T_cam_from_tag
     runs = {
         "threshold, gamma 2.2": (with_projector(small_spec, gamma=2.2, blur_px=1.2), "threshold", None),
@@ -114,7 +125,10 @@ def test_projector_gamma_breaks_the_uncompensated_decoder(small_spec, fr):
               f"{np.degrees(np.linalg.norm(e[3:])):.4f} deg")
     bad = out["threshold, gamma 2.2"]
     for ref in ("threshold, gamma 1.0", "inverse, gamma 2.2"):
-        assert bad[0] > out[ref][0] and bad[1] > out[ref][1], (ref, out)
+        assert bad[0] > 2.0 * out[ref][0], (ref, out)
+    # knowing the gamma and thresholding at 0.5**gamma removes most of the bias
+    comp = out["threshold, gamma 2.2 compensated"]
+    assert comp[0] < 0.5 * bad[0] and comp[2] == 22, out
     assert out["threshold, gamma 1.0"][2] == 22 and out["inverse, gamma 2.2"][2] == 42
 
 
