@@ -252,21 +252,22 @@ def refine_corners_ecc(image_rgb_u8: np.ndarray, det: Detection, family: str = "
     return c1
 
 
-def _metered_grays(image_rgb_u8: np.ndarray):
+def _metered_grays(image_rgb_u8: np.ndarray) -> list[np.ndarray]:
     """Grey images (uint8) of one frame at the exposures a rig's auto-exposure could pick.
 
     The frame's linear luma is scaled so that a bright percentile (99.5, 97, 90) maps to
-    white: a dark frame then spreads its tag over the detector's thresholds instead of a
-    few grey levels; a final CLAHE pass evens out a light fall-off across the tag."""
+    white, each also encoded with the sRGB-like curve (more levels in the shadows): a dark
+    frame then spreads its tag over the detector's thresholds instead of a few grey levels;
+    a final CLAHE pass evens out a light fall-off across the tag."""
     lin = linear_luma(image_rgb_u8)
+    out = []
     for q in (99.5, 97.0, 90.0):
-        hi = max(float(np.percentile(lin, q)), 1e-4)
-        g = np.clip(lin * (255.0 / hi), 0, 255)
-        yield "linear", np.round(g).astype(np.uint8)
-        # the same exposure encoded like a camera (sRGB curve): more levels in the shadows
-        yield "srgb", np.round(255.0 * np.clip(g / 255.0, 0, 1) ** (1 / 2.2)).astype(np.uint8)
+        g = np.clip(lin * (255.0 / max(float(np.percentile(lin, q)), 1e-4)), 0, 255)
+        out.append(np.round(g).astype(np.uint8))
+        out.append(np.round(255.0 * (g / 255.0) ** (1 / 2.2)).astype(np.uint8))
     g = cv2.cvtColor(np.asarray(image_rgb_u8), cv2.COLOR_RGB2GRAY)
-    yield "clahe", cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(g)
+    out.append(cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(g))
+    return out
 
 
 def find_tag(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: bool = True,
@@ -275,10 +276,10 @@ def find_tag(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: boo
     as a rig finds it; or None.
 
     Tries :func:`detect_tags` on the frame as it is, then metered exposures of it
-    (:func:`_metered_grays`), each at ``scales`` (2: small, far tags get cells of several
-    pixels; 0.5: averaging beats noise in a dark room), and stops at the first that finds
-    the tag. Corners found at scale s map back by ``(x + 0.5) / s - 0.5`` (pixel centres
-    at integers). ``ecc``: refine at full resolution with :func:`refine_corners_ecc`.
+    (:func:`_metered_grays`, made once), each at ``scales`` (2: small, far tags get cells of
+    several pixels; 0.5: averaging beats noise in a dark room), and stops at the first that
+    finds the tag. Corners found at scale s map back by ``(x + 0.5) / s - 0.5`` (pixel
+    centres at integers). ``ecc``: refine at full resolution with :func:`refine_corners_ecc`.
     """
     def hit(dets, s):
         for d in dets:
@@ -288,13 +289,11 @@ def find_tag(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: boo
 
     det = hit(detect_tags(image_rgb_u8, family), 1.0)
     if det is None:
-        for s in scales:
-            for _, g in _metered_grays(image_rgb_u8):
-                if s != 1.0:
-                    g = cv2.resize(g, None, fx=s, fy=s, interpolation=cv2.INTER_CUBIC if s > 1 else cv2.INTER_AREA)
-                det = hit(_detect(g, family, "apriltag"), s)
-                if det is not None:
-                    break
+        grays = _metered_grays(image_rgb_u8)
+        for s, g in ((s, g) for s in scales for g in grays):
+            if s != 1.0:
+                g = cv2.resize(g, None, fx=s, fy=s, interpolation=cv2.INTER_CUBIC if s > 1 else cv2.INTER_AREA)
+            det = hit(_detect(g, family, "apriltag"), s)
             if det is not None:
                 break
     if det is None:
