@@ -7,7 +7,8 @@ from __future__ import annotations
 import numpy as np
 
 from gen import geometry as geo
-from gen.detect import highlight_corners, highlight_region, tag_pose_from_corners
+from gen.detect import (highlight_corners, highlight_displacement, highlight_region, tag_plane_points,
+                        tag_pose_from_corners)
 
 
 class OraclePolicy:
@@ -47,16 +48,11 @@ class GeometricPolicy:
         self.axes = geo.DOF_AXES[dof]
 
     def __call__(self, ctx) -> np.ndarray | None:
-        import cv2
-
         rig = ctx.rig
         tag_px = ctx.tag_corners_px
-        obj = geo.square_corners(rig.tag.size_m)[:, :2]
-        H = cv2.getPerspectiveTransform(tag_px.astype(np.float32), obj.astype(np.float32))
         hl = highlight_corners(ctx.image, tag_px, rig.highlight.color, ambient_rgb_u8=ctx.ambient)
         if hl is not None:
-            hl_tag = cv2.perspectiveTransform(hl.reshape(-1, 1, 2).astype(np.float64), H).reshape(-1, 2)
-            d_tag = hl_tag.mean(axis=0)  # highlight centre in the tag plane; the target is (0, 0)
+            d_tag = highlight_displacement(hl, tag_px, rig.tag.size_m)  # the target is (0, 0)
         else:
             # no clean quadrilateral (cut by the image's edge or an object): step towards the
             # centroid, in the tag plane, of the part that is in view; the next frames refine it
@@ -64,35 +60,59 @@ class GeometricPolicy:
             if seg is None:
                 return None  # nothing in view is lit by the highlight: lost
             ys, xs = np.nonzero(seg[1])
-            pts = np.stack([xs, ys], axis=1).astype(np.float64).reshape(-1, 1, 2)
-            d_tag = cv2.perspectiveTransform(pts, H).reshape(-1, 2).mean(axis=0)
-        T_cam_from_tag = ctx.T_cam_from_tag
-        if T_cam_from_tag is None:
-            T_cam_from_tag = tag_pose_from_corners(tag_px, rig.camera.K, rig.tag.size_m)
-        R = T_cam_from_tag[:3, :3]
-        delta = R @ np.array([d_tag[0], d_tag[1], 0.0])
-        n = R[:, 2]
-        p_b = geo.proj_center_in_cam(ctx.T_believed)
-        r = T_cam_from_tag[:3, 3] - p_b
-        r /= np.linalg.norm(r)
-        P = np.eye(3) - np.outer(r, n) / (n @ r)
-        cols = [k for k, a in enumerate("xyz") if a in self.axes]
-        c_sub, *_ = np.linalg.lstsq(P[:, cols], delta, rcond=None)
-        out = np.zeros(len(self.axes))
-        out[: len(cols)] = c_sub
-        return out
+            d_tag = tag_plane_points(np.stack([xs, ys], axis=1), tag_px, rig.tag.size_m).mean(axis=0)
+        return correction_from_displacement(d_tag, ctx, self.axes)
+
+
+def correction_from_displacement(d_tag_m: np.ndarray, ctx, axes: str) -> np.ndarray:
+    """The projector correction (len(axes),) (m; 0 for rotations) that moves the highlight by
+    ``-d_tag_m``, its displacement in the tag plane (2,) m (tag frame).
+
+    With the believed projector ray r towards the tag and the plane normal n (camera frame),
+    moving the projector centre by c moves the landing point by ``Δ = (I - r nᵀ / nᵀr) c``;
+    c is the least-squares (minimum-norm) solution over the dof's translation axes. One
+    function for every policy that measures a displacement (geometric, tag-plane model)."""
+    T_cam_from_tag = ctx.T_cam_from_tag
+    if T_cam_from_tag is None:
+        T_cam_from_tag = tag_pose_from_corners(ctx.tag_corners_px, ctx.rig.camera.K, ctx.rig.tag.size_m)
+    R = T_cam_from_tag[:3, :3]
+    delta = R @ np.array([d_tag_m[0], d_tag_m[1], 0.0])
+    n = R[:, 2]
+    r = T_cam_from_tag[:3, 3] - geo.proj_center_in_cam(ctx.T_believed)
+    r /= np.linalg.norm(r)
+    P = np.eye(3) - np.outer(r, n) / (n @ r)
+    cols = [k for k, a in enumerate("xyz") if a in axes]
+    c_sub, *_ = np.linalg.lstsq(P[:, cols], delta, rcond=None)
+    out = np.zeros(len(axes))
+    out[: len(cols)] = c_sub
+    return out
 
 
 class ModelPolicy:
-    """The trained network (train.predict.Predictor)."""
+    """The trained network (train.predict.Predictor), in either formulation.
+
+    Tag-plane models (docs/design.md#the-learned-corrector): the fine view's displacement,
+    through :func:`correction_from_displacement`; when the network says the highlight is
+    not in the fine view, one step from the coarse view; when it is in neither, lost (no
+    small prediction, so no false stop). Paper-formulation models (``full``/``roi``): the
+    predicted projector offset as it is."""
 
     name = "model"
 
-    def __init__(self, predictor):
+    def __init__(self, predictor, name: str = "model", p_visible: float = 0.5):
         self.predictor = predictor
+        self.name = name
+        self.p_visible = p_visible
+        self.axes = geo.DOF_AXES[predictor.dof]
 
     def __call__(self, ctx) -> np.ndarray | None:
         tag = ctx.rig.tag
+        if self.predictor.tagplane:
+            for coarse in (False, True):
+                d, p, _ = self.predictor.displacement(ctx.image, ctx.ambient, ctx.tag_corners_px, coarse=coarse)
+                if p >= self.p_visible:
+                    return correction_from_displacement(d * tag.size_m, ctx, self.axes)
+            return None  # the highlight is in neither view: lost
         try:
             return self.predictor(ctx.image, tag.size_m, tag_id=tag.tag_id, tag_corners_px=ctx.tag_corners_px)
         except Exception as e:  # no tag found for the ROI

@@ -76,7 +76,8 @@ _TRAIN_FLAGS = {  # flag -> TrainConfig field
     "data": "data", "out": "out", "backbone": "backbone", "weights": "weights", "input": "input",
     "epochs": "epochs", "batch_size": "batch_size", "device": "device", "source": "source", "lr": "lr",
     "workers": "workers", "frames_per_epoch": "frames_per_epoch", "max_steps": "max_steps", "seed": "seed",
-    "roi_size": "roi_size", "threads": "threads", "val_fraction": "val_fraction",
+    "roi_size": "roi_size", "threads": "threads", "val_fraction": "val_fraction", "tp_size": "tp_size",
+    "tp_span": "tp_span", "tp_coarse_span": "tp_coarse_span", "val_frames": "val_frames",
 }
 
 
@@ -310,9 +311,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="TOML with TrainConfig fields (top level or a [train] table)")
     p.add_argument("--data", help="dataset folder (procam gen)")
     p.add_argument("--out", help="run folder")
-    p.add_argument("--backbone", choices=["resnet50", "resnet34", "resnet18"])
-    p.add_argument("--weights", help="imagenet (default) | none | PATH")
-    p.add_argument("--input", choices=["full", "roi"])
+    p.add_argument("--backbone", choices=["auto", "resnet50", "resnet34", "resnet18"],
+                   help="auto (default): resnet50 on CUDA, resnet18 on CPU")
+    p.add_argument("--weights", help="auto (default: imagenet on CUDA, none on CPU) | imagenet | none | PATH")
+    p.add_argument("--input", choices=["tagplane", "full", "roi"],
+                   help="tagplane (default): tag-plane crop -> displacement; full: the paper's whole frame -> offset")
+    p.add_argument("--tp-size", type=int, help="tagplane crop side (px, default 160)")
+    p.add_argument("--tp-span", type=float, help="tagplane fine view in tag sides (default 2.0)")
+    p.add_argument("--tp-coarse-span", type=float, help="tagplane coarse view in tag sides (default 6.0)")
+    p.add_argument("--val-frames", type=int, help="tagplane validation items (default 128)")
     p.add_argument("--source", choices=["disk", "onthefly"], help="default onthefly: new offsets composited per epoch")
     p.add_argument("--epochs", type=int)
     p.add_argument("--batch-size", type=int)

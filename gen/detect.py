@@ -94,6 +94,24 @@ def tag_pose_from_corners(corners_px: np.ndarray, K: np.ndarray, size_m: float,
     return geo.make_T(cv2.Rodrigues(rvec)[0], tvec.ravel())
 
 
+def tag_plane_points(points_px: np.ndarray, tag_corners_px: np.ndarray, tag_size_m: float) -> np.ndarray:
+    """Image points (N, 2) px -> the tag plane (N, 2), metres in the tag's own frame (x right,
+    y up, origin at its centre; :func:`gen.geometry.square_corners`), through the homography
+    the tag's corners (4, 2, aruco order) give. Exact for points on the tag's plane."""
+    obj = geo.square_corners(tag_size_m)[:, :2]
+    H = cv2.getPerspectiveTransform(np.asarray(tag_corners_px, np.float32), obj.astype(np.float32))
+    pts = np.asarray(points_px, np.float64).reshape(-1, 1, 2)
+    return cv2.perspectiveTransform(pts, H.astype(np.float64)).reshape(-1, 2)
+
+
+def highlight_displacement(highlight_corners_px: np.ndarray, tag_corners_px: np.ndarray,
+                           tag_size_m: float) -> np.ndarray:
+    """The highlight's displacement from the tag's centre in the tag plane (2,), metres: the
+    mean of its corners mapped by :func:`tag_plane_points` (the target is (0, 0)). What the
+    geometric baseline measures and the tag-plane network learns."""
+    return tag_plane_points(highlight_corners_px, tag_corners_px, tag_size_m).mean(axis=0)
+
+
 def _order_like(quad: np.ndarray, reference: np.ndarray) -> np.ndarray:
     """Cyclically shift ``quad`` (4, 2) so that its corners best match ``reference``'s order."""
     def angles(q):

@@ -439,7 +439,7 @@ def draw_offset(rng: np.random.Generator, dof: str, offset_range_m: float, rot_r
 
 def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m: float, dof: str = "xy",
                rot_range_rad: float = 0.0, pipeline=None, T_cam_from_tag: np.ndarray | None = None,
-               region=None, relight=None):
+               region=None, relight=None, ambient: bool = False, offset=None):
     """An on-the-fly training frame: a new offset, composited (milliseconds).
 
     ``relight`` (a gen.randomize.RandomizeConfig, e.g. :func:`relight_ranges`) re-draws the
@@ -450,14 +450,18 @@ def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m:
     Returns (sRGB (H, W, 3) uint8, labels dict as :func:`gen.labels.frame_labels`).
     ``pipeline`` is a :class:`gen.camera_pipeline.CameraPipeline` (default: identity).
     ``region`` (x0, y0, x1, y1) renders only that window (pixel coordinates in the labels
-    stay those of the full frame).
+    stay those of the full frame). ``ambient``: also return the same scene's frame with the
+    projector showing black (same light and pipeline, its own noise, drawn after the
+    frame's), as ``(img, labels, ambient_img)``. ``offset`` (len(dof's axes),): use this
+    offset instead of drawing one.
     """
     from .camera_pipeline import CameraPipeline, apply
     from .labels import frame_labels
     from .pattern import highlight_emission
 
     spec = compositor.spec
-    offset = draw_offset(rng, dof, offset_range_m, rot_range_rad)
+    if offset is None:
+        offset = draw_offset(rng, dof, offset_range_m, rot_range_rad)
     gains = None if relight is None else draw_lighting(spec, rng, relight).gains(spec)
     pipeline = pipeline or CameraPipeline()
     if gains is not None and pipeline.meter_gain != 1.0:  # the camera meters the new light as a new scene
@@ -465,9 +469,16 @@ def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m:
     T_b = geo.apply_offset(spec.projector.T, offset)
     emission = highlight_emission(spec, T_b, T_cam_from_tag)
     origin = (0, 0) if region is None else region[:2]
-    img = apply(compositor.composite(emission, region, gains), pipeline, rng, origin=origin,
-                frame_size=(spec.camera.width, spec.camera.height))
-    return img, frame_labels(spec, T_b, T_cam_from_tag, dof=dof)
+    size = (spec.camera.width, spec.camera.height)
+    img = apply(compositor.composite(emission, region, gains), pipeline, rng, origin=origin, frame_size=size)
+    labels = frame_labels(spec, T_b, T_cam_from_tag, dof=dof)
+    if not ambient:
+        return img, labels
+    from .pattern import projector_emission
+
+    black = projector_emission(spec.projector, np.zeros((spec.projector.height, spec.projector.width, 1), np.float32))
+    amb = apply(compositor.composite(black, region, gains), pipeline, rng, origin=origin, frame_size=size)
+    return img, labels, amb
 
 
 # -- fidelity: where the highlight's edges are, and errors region by region --------------

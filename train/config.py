@@ -13,12 +13,29 @@ class TrainConfig:
     """Dataset folder made by ``procam gen``."""
     out: str = ""
     """Run folder: config.toml, metrics.csv, TensorBoard logs, last.pt, best.pt."""
-    backbone: Literal["resnet50", "resnet34", "resnet18"] = "resnet50"
-    """torchvision ResNet; the final fc is replaced by a regression head."""
-    weights: str = "imagenet"
-    """imagenet (torchvision's ImageNet-1k weights), none (random init) or a path to a state dict."""
-    input: Literal["full", "roi"] = "full"
-    """full: the whole frame; roi: a crop centred on the detected AprilTag."""
+    backbone: Literal["auto", "resnet50", "resnet34", "resnet18"] = "auto"
+    """torchvision ResNet; the final fc is replaced by a regression head. auto: resnet50 on
+    CUDA, resnet18 on CPU (the CPU recipe, docs/design.md#the-learned-corrector)."""
+    weights: str = "auto"
+    """imagenet (torchvision's ImageNet-1k weights), none (random init), a path to a state
+    dict, or auto: imagenet on CUDA, none on CPU."""
+    input: Literal["tagplane", "full", "roi"] = "tagplane"
+    """tagplane: frame and ambient frame rectified to the detected tag's plane, target the
+    highlight's displacement there (rig-invariant); full: the whole frame -> projector
+    offset (the paper's formulation); roi: a metric crop centred on the tag -> offset."""
+    tp_size: int = 160
+    """tagplane: side of the rectified crop (px)."""
+    tp_span: float = 2.0
+    """tagplane: fine view's side in tag sides (2.0 at 160 px = 80 px per tag side)."""
+    tp_coarse_span: float = 6.0
+    """tagplane: coarse view's side in tag sides (the recovery step's wider view)."""
+    tp_coarse_fraction: float = 0.2
+    """tagplane: fraction of training items drawn in the coarse view."""
+    tp_corner_noise_px: float = 0.5
+    """tagplane: largest std of the Gaussian noise on the true tag corners used to rectify
+    training items (px); each item draws its std in [0, this]."""
+    val_frames: int = 128
+    """tagplane: validation items (drawn once from the validation scenes, through the detector)."""
     full_size: int = 700
     """Side the whole frame is resized to for ``input = full`` (px)."""
     roi_size: int = 128
@@ -27,9 +44,9 @@ class TrainConfig:
     """Metric side of the ROI on the table (m), from the tag's known size and its image."""
     source: Literal["disk", "onthefly"] = "onthefly"
     """disk: the dataset's PNG frames; onthefly: new offsets composited from the scenes' bases."""
-    frames_per_epoch: int = 2048
+    frames_per_epoch: int = 4096
     """On-the-fly frames per epoch (disk: all training frames)."""
-    epochs: int = 10
+    epochs: int = 9
     """Training epochs."""
     batch_size: int = 32
     """Batch size per process."""
@@ -58,12 +75,20 @@ class TrainConfig:
 
     def check(self):
         out = []
-        for n in ("epochs", "batch_size", "roi_size", "full_size", "frames_per_epoch"):
+        for n in ("epochs", "batch_size", "roi_size", "full_size", "frames_per_epoch", "tp_size", "val_frames"):
             if getattr(self, n) < 1:
                 out.append((n, "must be >= 1", getattr(self, n)))
-        for n in ("lr", "label_scale", "roi_side_m"):
+        for n in ("lr", "label_scale", "roi_side_m", "tp_span", "tp_coarse_span"):
             if not getattr(self, n) > 0:
                 out.append((n, "must be positive", getattr(self, n)))
+        if not 0 <= self.tp_coarse_fraction < 1:
+            out.append(("tp_coarse_fraction", "must lie in [0, 1)", self.tp_coarse_fraction))
+        if not 0 <= self.tp_corner_noise_px <= 5:
+            out.append(("tp_corner_noise_px", "must lie in [0, 5] px", self.tp_corner_noise_px))
+        if self.tp_coarse_span < self.tp_span:
+            out.append(("tp_coarse_span", f"must be at least tp_span ({self.tp_span})", self.tp_coarse_span))
+        if self.input == "tagplane" and self.source != "onthefly":
+            out.append(("source", "input tagplane trains on the fly (it needs the ambient frame)", self.source))
         if not 0 <= self.val_fraction < 1:
             out.append(("val_fraction", "must lie in [0, 1)", self.val_fraction))
         for n in ("workers", "threads", "max_steps", "seed"):
@@ -80,3 +105,12 @@ def resolve_device(name: str):
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
     return torch.device(name)
+
+
+def resolve_recipe(cfg: TrainConfig, device) -> tuple[str, str]:
+    """(backbone, weights) with ``auto`` resolved: ResNet-50 + ImageNet on CUDA, ResNet-18 from
+    scratch on CPU."""
+    cuda = getattr(device, "type", str(device)) == "cuda"
+    backbone = cfg.backbone if cfg.backbone != "auto" else ("resnet50" if cuda else "resnet18")
+    weights = cfg.weights if cfg.weights != "auto" else ("imagenet" if cuda else "none")
+    return backbone, weights

@@ -15,9 +15,9 @@ from torch.utils.data import DataLoader
 from gen.errors import ProcamError
 from gen.serde import to_dict
 
-from .config import TrainConfig, resolve_device
+from .config import TrainConfig, resolve_device, resolve_recipe
 from .data import FrameDataset, InputTransform, OnTheFlyDataset, dataset_dof, manifest_hash, train_val_scenes
-from .model import OffsetRegressor, load_backbone_weights, load_checkpoint, save_checkpoint
+from .model import build_model, load_backbone_weights, load_checkpoint, save_checkpoint
 
 METRICS = "metrics.csv"
 
@@ -32,20 +32,28 @@ def input_transform(meta: dict, train: bool, corners: str | None = None) -> Inpu
                           corners=corners, jitter_px=0.5 if train else 0.0)
 
 
-def make_meta(cfg: TrainConfig) -> dict:
+def make_meta(cfg: TrainConfig, backbone: str | None = None, weights: str | None = None) -> dict:
+    """The checkpoint's meta; ``backbone``/``weights``: the recipe with ``auto`` resolved."""
     dof, axes = dataset_dof(cfg.data)
     from gen.versions import versions
 
     fit, val = train_val_scenes(cfg.data, cfg.val_fraction)
-
-    return {"backbone": cfg.backbone, "dof": dof, "axes": axes, "label_scale": cfg.label_scale,
+    tp = cfg.input == "tagplane"
+    meta = {"backbone": backbone or cfg.backbone, "weights": weights or cfg.weights, "dof": dof, "axes": axes,
+            "label_scale": cfg.label_scale,
             "label_units": "m * label_scale (x, y, z); rad * label_scale (rx, ry, rz); correction, camera frame",
             "input": cfg.input, "full_size": cfg.full_size, "roi_size": cfg.roi_size, "roi_side_m": cfg.roi_side_m,
             "normalization": "ImageNet mean/std inside the model; input RGB in [0, 1]",
             "manifest_hash": manifest_hash(cfg.data), "config": to_dict(cfg), "versions": versions(),
             "train_scenes": fit, "val_scenes": val,
-            "selection": "best.pt: lowest val_l2_mean_mm on val_scenes (held-out training scenes); "
-                         "the test split is never read in training"}
+            "selection": f"best.pt: lowest {'val_l2_mean_permille' if tp else 'val_l2_mean_mm'} on val_scenes "
+                         "(held-out training scenes); the test split is never read in training"}
+    if tp:
+        meta.update(tp_size=cfg.tp_size, tp_span=cfg.tp_span, tp_coarse_span=cfg.tp_coarse_span, in_channels=6,
+                    output="[dx, dy] displacement of the highlight from the tag centre in the tag plane, percent "
+                           "of the crop side (x right, y up); vis logit; log_sigma")
+    return meta
+
 
 
 def _loader(ds, cfg: TrainConfig, shuffle: bool, epoch: int, sampler=None):
@@ -112,7 +120,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
 
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
     out = Path(cfg.out)
-    meta = make_meta(cfg)
+    backbone, weights = resolve_recipe(cfg, device)
+    meta = make_meta(cfg, backbone, weights)
     start_epoch, step, best = 0, 0, math.inf
     ck = None
     if resume:
@@ -130,9 +139,9 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
     torch.manual_seed(cfg.seed)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    model = OffsetRegressor(cfg.backbone, len(meta["axes"]))
+    model = build_model(meta)
     if ck is None:
-        load_backbone_weights(model, cfg.backbone, cfg.weights)
+        load_backbone_weights(model, backbone, weights)
     else:
         model.load_state_dict(ck["model"])
     model.to(device)
@@ -143,22 +152,34 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
     if world > 1:
         net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if cuda else None)
 
-    tf_train, tf_val = input_transform(meta, True), input_transform(meta, False)
     fit_scenes, val_scenes = meta["train_scenes"], meta["val_scenes"]
     if not fit_scenes:
         raise ProcamError("--data", "has no training frames", cfg.data)
-    if cfg.source == "onthefly":
-        train_ds = OnTheFlyDataset(cfg.data, "train", cfg.frames_per_epoch, cfg.seed, tf_train, cfg.label_scale,
-                                   cfg.augment, scenes=fit_scenes)
+    tp = cfg.input == "tagplane"
+    if tp:
+        from .tagplane import TagPlaneDataset, TagPlaneInput, evaluate_tagplane, tagplane_loss
+
+        inp = TagPlaneInput.from_meta(meta)
+        train_ds = TagPlaneDataset(cfg.data, fit_scenes, cfg.frames_per_epoch, cfg.seed, inp, cfg.tp_coarse_fraction,
+                                   cfg.tp_corner_noise_px, cfg.augment)
+        # validation items: drawn once (epoch 0 of a seed of their own), tag found by the detector
+        val_ds = TagPlaneDataset(cfg.data, val_scenes, cfg.val_frames, cfg.seed + 7919, inp, cfg.tp_coarse_fraction,
+                                 do_augment=False, corners="detect") if val_scenes else None
     else:
-        train_ds = FrameDataset(cfg.data, "train", tf_train, cfg.label_scale, cfg.seed if cfg.augment else None,
-                                scenes=fit_scenes)
+        tf_train, tf_val = input_transform(meta, True), input_transform(meta, False)
+        if cfg.source == "onthefly":
+            train_ds = OnTheFlyDataset(cfg.data, "train", cfg.frames_per_epoch, cfg.seed, tf_train, cfg.label_scale,
+                                       cfg.augment, scenes=fit_scenes)
+        else:
+            train_ds = FrameDataset(cfg.data, "train", tf_train, cfg.label_scale, cfg.seed if cfg.augment else None,
+                                    scenes=fit_scenes)
     if len(train_ds) == 0:
         raise ProcamError("--data", "has no training frames", cfg.data)
-    # validation (and best.pt) on held-out training scenes, through the detector as at test time
-    val_ds = FrameDataset(cfg.data, "train", tf_val, cfg.label_scale, scenes=val_scenes, count_misses=True)
-    if len(val_ds) == 0:
-        val_ds = None
+    if not tp:
+        # validation (and best.pt) on held-out training scenes, through the detector as at test time
+        val_ds = FrameDataset(cfg.data, "train", tf_val, cfg.label_scale, scenes=val_scenes, count_misses=True)
+        if len(val_ds) == 0:
+            val_ds = None
 
     steps_per_epoch = max(1, len(train_ds) // (cfg.batch_size * world))
     total = cfg.epochs * steps_per_epoch
@@ -203,12 +224,17 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
         t0, seen, run = time.perf_counter(), 0, None
         bar = tqdm(_loader(train_ds, cfg, True, epoch, sampler), total=steps_per_epoch, desc=f"epoch {epoch}",
                    disable=not progress or rank != 0, unit="batch")
-        for x, y in bar:
-            x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
+        for batch in bar:
+            x, y = batch[0].to(device, non_blocking=True), batch[1].to(device, non_blocking=True)
             if cuda:
                 x = x.contiguous(memory_format=torch.channels_last)
             with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=cuda):
-                loss = loss_fn(net(x).float(), y)
+                o = net(x).float()
+            if tp:
+                loss, _ = tagplane_loss(o, y, batch[2].to(device), batch[3].to(device),
+                                        cfg.tp_coarse_span / cfg.tp_span)
+            else:
+                loss = loss_fn(o, y)
             opt.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             scaler.step(opt)
@@ -227,9 +253,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
         last = {"epoch": epoch, "step": step, "train_loss": run if run is not None else float("nan"),
                 "lr": sched.get_last_lr()[0], "train_img_per_s": seen * world / (time.perf_counter() - t0)}
         if rank == 0:
-            if val_ds is not None:
+            if val_ds is not None and tp:
+                last.update(evaluate_tagplane(model, _loader(val_ds, cfg, False, 0), device, inp))
+            elif val_ds is not None:
                 last.update(evaluate(model, _loader(val_ds, cfg, False, 0), device, cfg.label_scale, meta["axes"]))
-            score = last.get("val_l2_mean_mm", last["train_loss"])
+            score = last.get("val_l2_mean_permille" if tp else "val_l2_mean_mm", last["train_loss"])
             metrics.append(last)
             _write_metrics(out / METRICS, metrics)
             if writer:

@@ -47,7 +47,43 @@ class OffsetRegressor(nn.Module):
         return torch.flatten(n.avgpool(x), 1)
 
 
-def load_backbone_weights(model: OffsetRegressor, backbone: str, weights: str, field: str = "--weights") -> None:
+class TagPlaneNet(nn.Module):
+    """The rig-invariant network: a tag-plane crop (and its ambient twin) -> displacement.
+
+    Input (B, 6, S, S) float in [0, 1]: the frame and the ambient frame (projector black),
+    both rectified to the tag plane (train.roi.tag_plane_crop). Output (B, 4):
+    ``[dx, dy]`` the highlight's displacement from the tag's centre in crop units x 100
+    (percent of the crop's side; x right, y up), ``vis`` a logit that the highlight's
+    centre is in the crop, ``log_sigma`` the log of the expected absolute error of
+    ``[dx, dy]`` (same units). docs/design.md#the-learned-corrector.
+    """
+
+    OUT = 4
+
+    def __init__(self, backbone: str, in_channels: int = 6):
+        super().__init__()
+        net = getattr(torchvision.models, backbone)(weights=None)
+        net.conv1 = nn.Conv2d(in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False)
+        net.fc = nn.Linear(net.fc.in_features, self.OUT)
+        nn.init.zeros_(net.fc.bias)
+        nn.init.normal_(net.fc.weight, std=1e-3)
+        self.net = net
+        reps = in_channels // 3
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN * reps).view(1, -1, 1, 1))
+        self.register_buffer("std", torch.tensor(IMAGENET_STD * reps).view(1, -1, 1, 1))
+
+    def forward(self, x):
+        return self.net((x - self.mean) / self.std)
+
+
+def build_model(meta: dict) -> nn.Module:
+    """The (untrained) network a checkpoint's meta describes."""
+    if meta["input"] == "tagplane":
+        return TagPlaneNet(meta["backbone"], int(meta.get("in_channels", 6)))
+    return OffsetRegressor(meta["backbone"], len(meta["axes"]))
+
+
+def load_backbone_weights(model: nn.Module, backbone: str, weights: str, field: str = "--weights") -> None:
     """imagenet | none | PATH (a torchvision state dict, or a procam checkpoint); the fc stays new.
 
     PATH is read by :func:`load_plain` (tensors and plain values only, no code runs); errors
@@ -75,6 +111,11 @@ def load_backbone_weights(model: OffsetRegressor, backbone: str, weights: str, f
         elif not _is_state_dict(state):
             raise ProcamError(field, "not a state dict (names -> tensors) or a procam checkpoint", weights)
     state = {k: v for k, v in state.items() if not k.startswith("fc.")}
+    w1 = model.net.conv1.weight
+    if "conv1.weight" in state and state["conv1.weight"].shape[1] != w1.shape[1] and w1.shape[1] % 3 == 0 \
+            and state["conv1.weight"].shape[1] == 3:  # RGB filters onto (frame, ambient): halved on each
+        reps = w1.shape[1] // 3
+        state["conv1.weight"] = state["conv1.weight"].repeat(1, reps, 1, 1) / reps
     try:
         missing, unexpected = model.net.load_state_dict(state, strict=False)
     except RuntimeError:  # a key of the right name with the wrong shape
@@ -161,14 +202,20 @@ def check_checkpoint(ck, field: str, path) -> dict:
         if isinstance(meta.get(k), bool) or not isinstance(meta.get(k), t):
             raise bad(f"meta.{k} missing or of the wrong type")
     if meta["backbone"] not in _WEIGHTS or meta["dof"] not in DOF_AXES or list(DOF_AXES[meta["dof"]]) != meta["axes"] \
-            or meta["input"] not in ("full", "roi") or not meta["label_scale"] > 0:
+            or meta["input"] not in ("full", "roi", "tagplane") or not meta["label_scale"] > 0:
         raise bad(f"meta names backbone {meta['backbone']!r}, dof {meta['dof']!r}, input {meta['input']!r}")
     if not (isinstance(ck["epoch"], int) and isinstance(ck["step"], int) and isinstance(ck["best"], (int, float))):
         raise bad("epoch and step must be integers and best a number")
     if not _is_state_dict(ck["model"]) or not all(v is None or isinstance(v, dict) for v in (ck["optimizer"], ck["scheduler"])):
         raise bad("model must be a state dict, optimizer and scheduler dicts")
+    if meta["input"] == "tagplane":
+        for k in ("tp_span", "tp_coarse_span"):
+            if isinstance(meta.get(k), bool) or not isinstance(meta.get(k), num) or not meta[k] > 0:
+                raise bad(f"meta.{k} missing or not a positive number")
+        if meta.get("in_channels") not in (3, 6):
+            raise bad("meta.in_channels must be 3 or 6")
     with torch.device("meta"):
-        want = {k: v.shape for k, v in OffsetRegressor(meta["backbone"], len(meta["axes"])).state_dict().items()}
+        want = {k: v.shape for k, v in build_model(meta).state_dict().items()}
     got = {k: v.shape for k, v in ck["model"].items()}
     if got != want:
         diff = sorted(set(got) ^ set(want)) or [k for k in want if got[k] != want[k]]
@@ -184,9 +231,8 @@ def load_checkpoint(path, field: str = "--model") -> dict:
     return check_checkpoint(load_plain(p, field), field, path)
 
 
-def model_from_checkpoint(ck: dict) -> OffsetRegressor:
+def model_from_checkpoint(ck: dict) -> nn.Module:
     """The eval-mode model of a checked checkpoint (``load_checkpoint``)."""
-    meta = ck["meta"]
-    m = OffsetRegressor(meta["backbone"], len(meta["axes"]))
+    m = build_model(ck["meta"])
     m.load_state_dict(ck["model"])
     return m.eval()

@@ -18,15 +18,37 @@ class Predictor:
     """
 
     def __init__(self, path, device: str = "cpu"):
-        from .loop import input_transform
-
         ck = load_checkpoint(path)
         self.meta = ck["meta"]
         self.device = resolve_device(device)
         self.model = model_from_checkpoint(ck).to(self.device)
-        self.transform = input_transform(self.meta, train=False)
-        self.transform_given = input_transform(self.meta, train=False, corners="label")  # e.g. from an ambient frame
         self.axes = self.meta["axes"]
+        self.tagplane = self.meta["input"] == "tagplane"
+        if self.tagplane:
+            from .tagplane import TagPlaneInput
+
+            self.inp = TagPlaneInput.from_meta(self.meta)
+        else:
+            from .loop import input_transform
+
+            self.transform = input_transform(self.meta, train=False)
+            self.transform_given = input_transform(self.meta, train=False, corners="label")  # e.g. from an ambient frame
+
+    @torch.no_grad()
+    def displacement(self, img_rgb: np.ndarray, ambient_rgb: np.ndarray, tag_corners_px: np.ndarray,
+                     coarse: bool = False) -> tuple[np.ndarray, float, float]:
+        """Tag-plane models: ``(d (2,), p_visible, sigma)``: the highlight's displacement from
+        the tag's centre in the tag plane in tag sides (x right, y up), the probability that
+        its centre is in the view, and the expected absolute error of ``d`` (tag sides).
+        ``coarse``: the wider view (recovery step)."""
+        from .tagplane import to_tensor6
+
+        if not self.tagplane:
+            raise ProcamError("--model", "is not a tag-plane model (input tagplane)", self.meta["input"])
+        x = to_tensor6(self.inp.crop_pair(img_rgb, ambient_rgb, tag_corners_px, coarse))[None].to(self.device)
+        o = self.model(x)[0].float().cpu().numpy().astype(np.float64)
+        span = self.inp.coarse_span if coarse else self.inp.span
+        return o[:2] / 100.0 * span, float(1.0 / (1.0 + np.exp(-o[2]))), float(np.exp(o[3]) / 100.0 * self.inp.span)
 
     @property
     def dof(self) -> str:
@@ -35,6 +57,9 @@ class Predictor:
     @torch.no_grad()
     def __call__(self, img_rgb: np.ndarray, tag_size_m: float, tag_id: int | None = None,
                  tag_corners_px: np.ndarray | None = None) -> np.ndarray:
+        if self.tagplane:
+            raise ProcamError("--model", "a tag-plane model predicts a displacement (Predictor.displacement), "
+                                         "which needs the ambient frame and the rig's pose", "tagplane")
         row = {"tag_size_m": tag_size_m}
         if tag_id is not None:
             row["tag_id"] = tag_id

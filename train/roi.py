@@ -43,3 +43,59 @@ def augment(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     if sigma > 0:
         x = x + rng.standard_normal(x.shape, dtype=np.float32) * np.float32(sigma)
     return np.clip(x, 0, 255).astype(np.uint8)
+
+
+def tag_plane_crop_matrix(corners_px: np.ndarray, span: float, size: int) -> np.ndarray:
+    """M (3, 3): crop px (col, row, 1) -> image px, for a crop rectified to the tag plane.
+
+    The crop covers ``span`` tag sides on each axis, centred on the tag, upright (the tag's
+    +y up, as in :func:`gen.geometry.square_corners`); crop pixel centres are at integers
+    (OpenCV). Plane coordinates are in tag units (the tag's side = 1): crop pixel
+    (c, r) <-> ``x = ((c + 0.5) / size - 0.5) * span``, ``y = (0.5 - (r + 0.5) / size) * span``.
+    The homography comes from ``corners_px`` (4, 2), aruco order.
+    """
+    obj = (np.array([[-0.5, 0.5], [0.5, 0.5], [0.5, -0.5], [-0.5, -0.5]]))
+    H = cv2.getPerspectiveTransform(obj.astype(np.float32), np.asarray(corners_px, np.float32)).astype(np.float64)
+    k = span / size
+    A = np.array([[k, 0.0, (0.5 / size - 0.5) * span], [0.0, -k, (0.5 - 0.5 / size) * span], [0.0, 0.0, 1.0]])
+    return H @ A
+
+
+def tag_plane_crop(img: np.ndarray, corners_px: np.ndarray, span: float, size: int,
+                   origin=(0, 0)) -> np.ndarray:
+    """The frame rectified to the tag plane: (size, size, C), ``span`` tag sides across.
+
+    ``img`` may be a window of the frame whose pixel (0, 0) is the frame's ``origin``
+    (x, y); ``corners_px`` are in the frame's pixels. Where a crop pixel covers more than
+    1.4 image pixels the image is low-passed first (Gaussian, sigma 0.5 per image px per
+    crop px), so a coarse view does not alias. Outside the image is black.
+    """
+    M = tag_plane_crop_matrix(corners_px, span, size)
+    if origin != (0, 0):
+        M = np.array([[1.0, 0, -origin[0]], [0, 1.0, -origin[1]], [0, 0, 1.0]]) @ M
+    c = np.asarray(corners_px, float)
+    edge_px = float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+    ratio = edge_px * span / size  # image px per crop px (mean, near the tag)
+    if ratio > 1.4:
+        img = cv2.GaussianBlur(img, (0, 0), 0.5 * ratio)
+    return cv2.warpPerspective(img, M, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def tag_plane_window(corners_px: np.ndarray, span: float, size: int, width: int, height: int,
+                     margin: int = 8) -> tuple[int, int, int, int] | None:
+    """(x0, y0, x1, y1): the 8-aligned window of a ``width`` x ``height`` frame that the crop
+    reads (with ``margin`` px for the low-pass), or None when it misses the frame."""
+    M = tag_plane_crop_matrix(corners_px, span, size)
+    q = np.array([[-0.5, -0.5, 1], [size - 0.5, -0.5, 1], [size - 0.5, size - 0.5, 1], [-0.5, size - 0.5, 1]], float)
+    p = (M @ q.T).T
+    if np.any(p[:, 2] <= 0):  # the crop reaches past the horizon: read the whole frame
+        return 0, 0, width, height
+    p = p[:, :2] / p[:, 2:]
+    x0, y0 = (np.floor(p.min(axis=0)) - margin).astype(int)
+    x1, y1 = (np.ceil(p.max(axis=0)) + margin + 1).astype(int)
+    x0, y0 = max(x0 // 8 * 8, 0), max(y0 // 8 * 8, 0)
+    x1, y1 = min(x1, width), min(y1, height)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    return int(x0), int(y0), int(x1), int(y1)

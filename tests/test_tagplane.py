@@ -1,0 +1,120 @@
+"""The tag-plane formulation: rectification, targets, the shared Jacobian, the network and policy."""
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from gen import geometry as geo
+from gen.detect import highlight_displacement, tag_plane_points
+from gen.pattern import highlight_corners_px, tag_corners_px
+from train.roi import tag_plane_crop, tag_plane_crop_matrix, tag_plane_window
+from train.tagplane import TagPlaneInput, is_visible
+
+from conftest import DEFAULT_CONFIG, run_cli
+
+
+def _ctx(spec, T_b, dof="xy"):
+    from eval.closed_loop import Context
+    from eval.rig import RigView
+
+    return Context(RigView.from_spec(spec, dof), None, T_b, None, tag_corners_px(spec), spec.T_cam_from_tag)
+
+
+def test_crop_matrix_puts_the_tag_corners_where_the_span_says():
+    """Known answer: crop pixel centres are integers, the tag (side 1 in tag units) spans
+    ``size / span`` crop px about the crop's centre, upright. The homography is exact, so
+    the tolerance is float rounding (1e-6 px)."""
+    corners = np.array([[210.3, 180.7], [305.1, 190.2], [298.4, 286.9], [200.2, 270.5]])
+    size, span = 160, 2.0
+    M = tag_plane_crop_matrix(corners, span, size)
+    h = 0.5 * size / span  # tag half side in crop px
+    c = (size - 1) / 2.0
+    want = np.array([[c - h, c - h], [c + h, c - h], [c + h, c + h], [c - h, c + h]])  # TL, TR, BR, BL upright
+    q = np.c_[want, np.ones(4)] @ M.T
+    np.testing.assert_allclose(q[:, :2] / q[:, 2:], corners, atol=1e-6)
+    # the window it reads contains the crop's whole footprint in the image
+    x0, y0, x1, y1 = tag_plane_window(corners, span, size, 700, 700)
+    assert x0 % 8 == 0 and y0 % 8 == 0 and x0 <= corners[:, 0].min() - 40 and x1 >= corners[:, 0].max() + 40
+
+
+def test_tag_plane_points_invert_the_projection(small_spec):
+    """Points of the tag plane projected by the true camera come back to where they were
+    (metres, tag frame), within 1e-6 m: the homography of four exact corners is exact."""
+    X = np.array([[0.01, -0.02, 0.0], [0.07, 0.05, 0.0], [-0.12, 0.09, 0.0]])
+    px = geo.project(small_spec.camera.K, geo.transform_points(small_spec.T_cam_from_tag, X))
+    back = tag_plane_points(px, tag_corners_px(small_spec), small_spec.tag.size_m)
+    np.testing.assert_allclose(back, X[:, :2], atol=1e-6)
+
+
+@pytest.mark.parametrize("offset", [(0.004, 0.0), (0.0, -0.003), (0.0025, 0.002), (-0.02, 0.015)])
+def test_displacement_jacobian_recovers_the_correction(small_spec, offset):
+    """Sign convention: believed = true ⊕ offset puts the highlight off the tag by a
+    displacement d (geometry, no rendering); the shared Jacobian (believed ray, plane normal)
+    maps d back to the correction ``label = -offset``. First order in the offset: the error
+    is under 2% of |offset| + 2 µm (the ray's direction changes by |offset| / 1 m)."""
+    from eval.policies import correction_from_displacement
+
+    o = np.array(offset)
+    T_b = geo.apply_offset(small_spec.projector.T, o)
+    hl = highlight_corners_px(small_spec, T_b)
+    d = highlight_displacement(hl, tag_corners_px(small_spec), small_spec.tag.size_m)
+    assert np.linalg.norm(d) > 0.5 * np.linalg.norm(o)  # the offset moves the highlight on the table
+    c = correction_from_displacement(d, _ctx(small_spec, T_b), "xy")
+    assert np.linalg.norm(c + o) < 0.02 * np.linalg.norm(o) + 2e-6, (c, -o)
+    # applying the correction puts the highlight back on the tag
+    T_fixed = geo.apply_correction(T_b, c)
+    d2 = highlight_displacement(highlight_corners_px(small_spec, T_fixed), tag_corners_px(small_spec),
+                                small_spec.tag.size_m)
+    assert np.linalg.norm(d2) < 0.05 * np.linalg.norm(d) + 2e-6
+
+
+def test_visibility_label():
+    """The centre at least a quarter highlight inside the crop's edge (span 2 tag sides,
+    highlight = tag: |d| up to 0.75 tag sides is visible)."""
+    assert is_visible(np.array([0.74, 0.0]), 2.0, 1.0)
+    assert not is_visible(np.array([0.0, -0.76]), 2.0, 1.0)
+    assert is_visible(np.array([2.0, 2.0]), 6.0, 1.0) and not is_visible(np.array([2.8, 0.0]), 6.0, 1.0)
+
+
+@pytest.fixture(scope="module")
+def compositor(small_spec):
+    from gen.render import FrameRenderer
+    from gen.spec import RenderSettings
+
+    return FrameRenderer(small_spec, RenderSettings(samples=16), "transport").compositor
+
+
+@pytest.mark.parametrize("offset", [(0.006, 0.004), (-0.03, 0.02)])
+def test_highlight_lands_in_the_crop_where_the_target_says(small_spec, compositor, offset):
+    """Known answer on a rendered scene (320², tag about 65 px): the pattern as each camera
+    pixel sees it (the compositor's footprint-filtered sample, free of the surface's albedo),
+    rectified to the tag plane (160 px over 2 tag sides, 0.8 camera px per crop px),
+    its intensity-weighted centroid is the area centroid of the true highlight corners mapped
+    to the tag plane, within 0.15 crop px (a symmetric pixel filter moves no centroid; what
+    is left is the bilinear resampling of the edges and the pattern's projector pixels). The training target is the corners' mean, which is the
+    same point for a parallelogram: at (6, 4) mm the two differ by 0.01 crop px, at (-30, 20)
+    mm the perspective-distorted highlight puts them 0.4 px apart, so both are checked."""
+    from gen.pattern import highlight_emission
+
+    inp = TagPlaneInput()
+    T_b = geo.apply_offset(small_spec.projector.T, np.array(offset))
+    s = compositor.sample(highlight_emission(small_spec, T_b))[..., 0]
+    crop = tag_plane_crop(s, tag_corners_px(small_spec), inp.span, inp.size)
+    yy, xx = np.mgrid[: crop.shape[0], : crop.shape[1]]
+    size = small_spec.tag.size_m
+    hl = highlight_corners_px(small_spec, T_b)
+    q = tag_plane_points(hl, tag_corners_px(small_spec), size) / size
+    x, y = q[:, 0], q[:, 1]
+    cr = x * np.roll(y, -1) - np.roll(x, -1) * y  # shoelace: area centroid of the quadrilateral
+    area = cr.sum() / 2
+    cen = np.array([((x + np.roll(x, -1)) * cr).sum(), ((y + np.roll(y, -1)) * cr).sum()]) / (6 * area)
+    S = inp.size
+
+    def to_crop(p):
+        return np.array([(0.5 + p[0] / inp.span) * S - 0.5, (0.5 - p[1] / inp.span) * S - 0.5])
+
+    got = np.array([(crop * xx).sum(), (crop * yy).sum()]) / crop.sum()
+    assert np.linalg.norm(got - to_crop(cen)) < 0.15, (got, to_crop(cen))
+    d = highlight_displacement(hl, tag_corners_px(small_spec), size) / size  # the target
+    assert np.linalg.norm(to_crop(d) - to_crop(cen)) < (0.05 if abs(offset[0]) < 0.01 else 0.6)

@@ -1,0 +1,242 @@
+"""The tag-plane formulation: rectified crops, displacement targets, on-the-fly data, loss.
+
+What a camera observes is the highlight's displacement from the tag in the tag's plane.
+The network sees the frame and the ambient frame (projector black) rectified to that plane
+by the detected tag's homography, ``span`` tag sides across at ``size`` px, and predicts
+the displacement in crop units, whether the highlight's centre is in the crop, and its
+own expected error. The policy (eval.policies.ModelPolicy) turns the displacement into a
+projector correction through the Jacobian the geometric baseline uses, so camera pose,
+distance, focal length, baseline and tag size are not learned.
+docs/design.md#the-learned-corrector.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from gen.errors import ProcamError
+
+from .roi import augment, tag_plane_crop, tag_plane_window
+
+#: A highlight counts as visible in a crop when its centre lies at least this many
+#: highlight sides inside the crop's edge (a quarter: at least a quarter of it is in view).
+VIS_INSET = 0.25
+
+
+@dataclass(frozen=True)
+class TagPlaneInput:
+    """How a frame becomes the network's input (recorded in the checkpoint's meta)."""
+
+    size: int = 160
+    """Side of the rectified crop (px)."""
+    span: float = 2.0
+    """Fine view: side of the crop in tag sides (2.0 at 160 px = 80 px per tag side, the
+    default camera's own resolution at 1 m)."""
+    coarse_span: float = 6.0
+    """Coarse view, for the recovery step when the highlight is outside the fine view (tag sides)."""
+
+    @classmethod
+    def from_meta(cls, meta: dict) -> "TagPlaneInput":
+        """The input a tag-plane checkpoint's meta describes."""
+        return cls(int(meta["tp_size"]), float(meta["tp_span"]), float(meta["tp_coarse_span"]))
+
+    def crop_pair(self, img: np.ndarray, amb: np.ndarray, corners_px: np.ndarray, coarse: bool = False,
+                  origin=(0, 0)) -> np.ndarray:
+        """(size, size, 6) uint8: frame and ambient frame, rectified (train.roi.tag_plane_crop)."""
+        span = self.coarse_span if coarse else self.span
+        return np.concatenate([tag_plane_crop(img, corners_px, span, self.size, origin),
+                               tag_plane_crop(amb, corners_px, span, self.size, origin)], axis=2)
+
+
+def displacement_tag_units(row: dict) -> np.ndarray:
+    """The highlight's displacement from the tag's centre in the tag plane (2,), in tag sides,
+    from a labels row's ground-truth corners (x right, y up)."""
+    from gen.detect import highlight_displacement
+
+    return highlight_displacement(np.asarray(row["highlight_corners_px"]), np.asarray(row["tag_corners_px"]),
+                                  row["tag_size_m"]) / row["tag_size_m"]
+
+
+def is_visible(d_tag: np.ndarray, span: float, highlight_ratio: float) -> bool:
+    """Whether a highlight displaced by ``d_tag`` (tag sides) is in a crop of ``span`` tag sides:
+    its centre at least VIS_INSET highlight sides inside the crop's edge."""
+    return bool(np.max(np.abs(d_tag)) <= 0.5 * span - VIS_INSET * highlight_ratio)
+
+
+def to_tensor6(x: np.ndarray) -> torch.Tensor:
+    """(H, W, C) uint8 -> (C, H, W) float32 in [0, 1]."""
+    return torch.from_numpy(np.ascontiguousarray(x)).permute(2, 0, 1).float().div_(255.0)
+
+
+def augment_pair(x6: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """train.roi.augment with the same photometric draw on frame and ambient (one camera)."""
+    s = x6.shape[1]
+    both = augment(np.concatenate([x6[..., :3], x6[..., 3:]], axis=1), rng)
+    return np.concatenate([both[:, :s], both[:, s:]], axis=2)
+
+
+class TagPlaneDataset(Dataset):
+    """On-the-fly tag-plane items from stored scenes (transport bases); no bpy.
+
+    Item ``i`` of epoch ``e`` is drawn from ``default_rng([seed, e, i])``: a scene, the
+    fine view (or, with probability ``coarse_fraction``, the coarse one), an offset whose
+    size is drawn in tag sides (mostly the loop's endgame, some past the fine view so that
+    the visibility output learns both answers), re-lit lamps and world, the scene's camera
+    pipeline, then the frame and the ambient frame. ``corners``: ``"jitter"`` rectifies with
+    the true tag corners plus Gaussian noise of a std drawn in ``[0, corner_noise_px]``
+    (the detector's error, so the network learns to read the tag's own position in the
+    crop); ``"detect"`` finds the tag in the ambient frame as a rig does (validation).
+
+    Returns ``(x (6, S, S), target (2,) crop units x 100, visible (), coarse (), found ())``.
+    """
+
+    #: Offset sizes of fine items (tag sides, uniform per axis) and their probabilities.
+    FINE_RANGES = ((0.03, 0.35), (0.15, 0.35), (0.5, 0.2), (1.2, 0.1))
+    COARSE_RANGE = 1.6
+
+    def __init__(self, root, scenes, n: int, seed: int, inp: TagPlaneInput, coarse_fraction: float = 0.2,
+                 corner_noise_px: float = 0.5, do_augment: bool = True, corners: str = "jitter",
+                 relight: bool = True):
+        from gen.dataset import load_manifest, read_labels
+
+        self.root = Path(root)
+        man = load_manifest(self.root)
+        if man["renderer"] != "transport":
+            missing = [s for s in scenes if not (self.root / "scenes" / s / "bases.exr").is_file()]
+            if missing:
+                raise ProcamError("--input", "tagplane trains on the fly and needs transport bases (scenes/<id>/bases.exr)",
+                                  str(root), hint="generate with --renderer transport")
+        rows = {r["scene_id"]: r for r in read_labels(self.root, "train")}
+        self.scene_ids = [s for s in scenes if s in rows]
+        if not self.scene_ids:
+            raise ProcamError("--data", "has no training scenes for the tag-plane input", str(root))
+        self.pipelines = {s: rows[s]["camera_pipeline"] for s in self.scene_ids}
+        seq = man["config"]["sequence"]
+        self.dof, self.rot_rad = seq["dof"], seq["rot_range_rad"]
+        from gen.transport import relight_ranges
+
+        self.relight = relight_ranges(man["config"]) if relight else None
+        self.n, self.seed, self.inp = n, seed, inp
+        self.coarse_fraction, self.corner_noise_px = coarse_fraction, corner_noise_px
+        self.do_augment, self.corners = do_augment, corners
+        self.epoch = 0
+        self._cache: dict = {}
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.n
+
+    def _compositor(self, sid):
+        from gen.transport import load_compositor
+
+        if sid not in self._cache:
+            if len(self._cache) >= 64:
+                self._cache.pop(next(iter(self._cache)))
+            self._cache[sid] = load_compositor(self.root / "scenes" / sid)
+        return self._cache[sid]
+
+    def draw(self, i):
+        """(frame window, ambient window, window origin, labels row, coarse, rng) of item ``i``."""
+        from gen.camera_pipeline import CameraPipeline
+        from gen.pattern import tag_corners_px
+        from gen.transport import draw_frame
+
+        rng = np.random.default_rng([self.seed, self.epoch, i])
+        sid = self.scene_ids[int(rng.integers(len(self.scene_ids)))]
+        coarse = bool(rng.random() < self.coarse_fraction)
+        if coarse:
+            r_tag = self.COARSE_RANGE
+        else:
+            sizes, p = zip(*self.FINE_RANGES)
+            r_tag = sizes[int(rng.choice(len(sizes), p=np.asarray(p) / sum(p)))]
+        pipe = CameraPipeline(**{k: tuple(v) if isinstance(v, list) else v for k, v in self.pipelines[sid].items()})
+        comp = self._compositor(sid)
+        spec = comp.spec
+        span = self.inp.coarse_span if coarse else self.inp.span
+        region = tag_plane_window(tag_corners_px(spec), span * 1.05, self.inp.size, spec.camera.width,
+                                  spec.camera.height, margin=12) or (0, 0, spec.camera.width, spec.camera.height)
+        shrink = min(1.0, r_tag)
+        img, row, amb = draw_frame(comp, rng, r_tag * spec.tag.size_m, self.dof, self.rot_rad * shrink, pipeline=pipe,
+                                   region=region, relight=self.relight, ambient=True)
+        return img, amb, region[:2], row, coarse, rng
+
+    def __getitem__(self, i):
+        img, amb, origin, row, coarse, rng = self.draw(i)
+        inp = self.inp
+        c_true = np.asarray(row["tag_corners_px"], float)
+        found = True
+        if self.corners == "detect":
+            from gen.detect import find_tag
+
+            c = find_tag(amb, row["tag_family"], row["tag_id"], ecc=False)
+            if c is None:
+                found, c = False, c_true
+            else:
+                c = c + np.asarray(origin, float)
+        else:
+            sigma = rng.uniform(0.0, self.corner_noise_px)
+            c = c_true + rng.normal(0.0, 1.0, c_true.shape) * sigma
+        x = inp.crop_pair(img, amb, c, coarse, origin=tuple(int(v) for v in origin))
+        if self.do_augment:
+            x = augment_pair(x, rng)
+        d = displacement_tag_units(row)
+        span = inp.coarse_span if coarse else inp.span
+        vis = is_visible(d, span, row["highlight_size_m"] / row["tag_size_m"])
+        t = torch.tensor(d / span * 100.0, dtype=torch.float32)
+        return to_tensor6(x), t, torch.tensor(float(vis)), torch.tensor(float(coarse)), torch.tensor(found)
+
+
+def tagplane_loss(out: torch.Tensor, target: torch.Tensor, vis: torch.Tensor, coarse: torch.Tensor,
+                  span_ratio: float, coarse_weight: float = 0.2) -> tuple[torch.Tensor, dict]:
+    """Loss of a batch: SmoothL1 on the displacement of visible items, in fine-view percent
+    (coarse items' errors scaled by ``span_ratio`` = coarse_span / span and weighted by
+    ``coarse_weight``), BCE on visibility, and a Laplace NLL that fits ``log_sigma`` to the
+    (detached) displacement error."""
+    import torch.nn.functional as F
+
+    scale = 1.0 + coarse * (span_ratio - 1.0)
+    w = vis * (1.0 + coarse * (coarse_weight - 1.0))
+    e = (out[:, :2] - target) * scale[:, None]
+    reg = (F.smooth_l1_loss(e, torch.zeros_like(e), beta=0.5, reduction="none").sum(1) * w).sum() / w.sum().clamp(min=1)
+    bce = F.binary_cross_entropy_with_logits(out[:, 2], vis)
+    ls = out[:, 3]
+    err = e.detach().abs().sum(1)
+    nll = ((torch.exp(-ls) * err + ls) * w).sum() / w.sum().clamp(min=1)
+    loss = reg + 0.5 * bce + 0.05 * nll
+    return loss, {"reg": float(reg.detach()), "bce": float(bce.detach()), "nll": float(nll.detach())}
+
+
+@torch.no_grad()
+def evaluate_tagplane(model, loader, device, inp: TagPlaneInput, tag_size_m_nominal: float = 0.1) -> dict:
+    """Validation of a tag-plane model on items through the detector.
+
+    Reports, on fine-view items whose highlight is visible, the displacement error in tag
+    sides x 1000 ("per mille", = mm on a 0.10 m tag): mean, median and p95; the visibility
+    accuracy over all items; and the detector's misses (left out)."""
+    model.eval()
+    errs, vis_ok, n_vis, misses = [], 0, 0, 0
+    for x, t, vis, coarse, found in loader:
+        misses += int((~found).sum())
+        keep = found
+        if not keep.any():
+            continue
+        x, t, vis, coarse = x[keep], t[keep], vis[keep], coarse[keep]
+        o = model(x.to(device)).float().cpu()
+        vis_ok += int(((o[:, 2] > 0).float() == vis).sum())
+        n_vis += len(x)
+        fine = (vis > 0.5) & (coarse < 0.5)
+        if fine.any():
+            errs.append(torch.linalg.norm(o[fine, :2] - t[fine], dim=1) * inp.span * 10.0)  # percent of crop -> per mille of tag
+    out = {"val_frames": n_vis, "val_tag_misses": misses,
+           "val_visibility_acc": vis_ok / n_vis if n_vis else float("nan")}
+    if errs:
+        e = torch.cat(errs).numpy()
+        out.update(val_l2_mean_permille=float(e.mean()), val_l2_median_permille=float(np.median(e)),
+                   val_l2_p95_permille=float(np.percentile(e, 95)))
+    return out
