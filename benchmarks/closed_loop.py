@@ -1,11 +1,20 @@
-"""Closed-loop cost, transport against cycles side by side, and the final-error table.
+"""Closed-loop cost (transport against cycles), and the final-error table across domains.
 
-Part 1 (always): one trial at full size, geometric policy, run with --renderer transport
-and --renderer cycles: seconds per iteration and per trial, the ratio, and the estimated
+Part 1 (always, unless --skip-cost): one trial at full size, geometric policy, run with
+--renderer transport and --renderer cycles: seconds per trial, the ratio, and the estimated
 time of a 30-trial evaluation for each.
-Part 2 (--model RUN/best.pt): a --trials evaluation of model, geometric and oracle with
-the transport renderer, printed as the report's table.
-Usage: .venv/bin/python benchmarks/closed_loop.py [--model RUN/best.pt --trials 30]
+
+Part 2 (--model RUN/best.pt): every policy on the same trials of each domain (default,
+paper, degraded, the pseudo-real proxy's domain, a held-out rig), with the tag pose from
+the detector (and from truth with --tag-pose detector truth): the learned corrector (and,
+with --paper-model, the paper's formulation), geometric, structured light and oracle. The
+ratio printed per domain is the model's median final error over the geometric baseline's,
+measured on the same trials in the same run. Trials use --seed (default 100), a stream no
+choice of the model or its settings was made on. Per-trial records go to --out/<domain>.jsonl,
+so a killed run resumes where it stopped.
+
+Usage: .venv/bin/python benchmarks/closed_loop.py --model RUN/best.pt [--paper-model P.pt]
+       [--domains default paper ...] [--trials N] [--tag-pose detector truth] [--out DIR]
 """
 from __future__ import annotations
 
@@ -17,38 +26,121 @@ sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirna
 
 import argparse
 import dataclasses
+import json
 import time
+from pathlib import Path
 
-from eval.closed_loop import EvalConfig, evaluate, format_summary, make_policies, run_trial
-from gen.config import load_config
+#: (name, config, trials): issue 14's table (30 trials on paper.toml, 20 on each other).
+DOMAINS = (("default", "configs/default.toml", 20), ("paper", "configs/paper.toml", 30),
+           ("degraded", "configs/degraded.toml", 20), ("pseudo-real", "configs/pseudo_real.toml", 20),
+           ("held-out rig", "configs/heldout_rig.toml", 20))
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--config", default="configs/default.toml")
-    ap.add_argument("--model")
-    ap.add_argument("--trials", type=int, default=30)
-    args = ap.parse_args()
-    cfg = load_config(args.config)
+def cost(cfg):
+    from eval.closed_loop import EvalConfig, make_policies, run_trial
+
     per = {}
     for renderer in ("transport", "cycles"):
         ecfg = EvalConfig(trials=1, renderer=renderer, policies=("geometric",), max_iters=10)
         pol = make_policies(ecfg.policies, cfg.sequence.dof)
         t = time.perf_counter()
         r = run_trial(cfg, ecfg, 0, pol)[0]
-        dt = time.perf_counter() - t
-        per[renderer] = (dt, r.images, r.final_error_m)
+        per[renderer] = (time.perf_counter() - t, r.images, r.final_error_m)
     print(f"{cfg.camera.width}x{cfg.camera.height}, {cfg.render.samples} samples, CPU, one trial, geometric policy")
     for k, (dt, n, e) in per.items():
-        print(f"{k:>9}: {dt:7.1f} s/trial, {n} frames, {dt / n:6.2f} s/iteration (setup included), final error {e * 1e3:.3f} mm,"
-              f" 30 trials ~{30 * dt / 60:.1f} min")
+        print(f"{k:>9}: {dt:7.1f} s/trial, {n} frames, {dt / n:6.2f} s/iteration (setup included), final error "
+              f"{e * 1e3:.3f} mm, 30 trials ~{30 * dt / 60:.1f} min")
     print(f"ratio cycles/transport per trial: {per['cycles'][0] / per['transport'][0]:.1f}x")
-    if args.model:
-        ecfg = EvalConfig(trials=args.trials)
-        t = time.perf_counter()
-        _, summary = evaluate(cfg, ecfg, args.model)
-        print(f"{args.trials} trials in {(time.perf_counter() - t) / 60:.1f} min")
-        print(format_summary(summary))
+
+
+def _record(r) -> dict:
+    d = dataclasses.asdict(r)
+    d.pop("frames")
+    return d
+
+
+def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int):
+    from tqdm import tqdm
+
+    from eval.closed_loop import EvalConfig, TrialResult, run_trial, summarize
+    from gen.config import load_config
+
+    cfg = load_config(config)
+    ecfg = EvalConfig(trials=trials, seed=seed, policies=())
+    path = out / f"{name.replace(' ', '_')}.jsonl"
+    done = {}
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            if line.strip():
+                rec = json.loads(line)
+                done.setdefault(rec["trial"], []).append(TrialResult(**rec))
+    t0 = time.perf_counter()
+    with path.open("a") as f:
+        for i in tqdm(range(trials), desc=name, unit="trial"):
+            if i in done:
+                continue
+            rs = run_trial(cfg, ecfg, i, policies, tag_poses=tag_poses)
+            f.write("".join(json.dumps(_record(r)) + "\n" for r in rs))
+            f.flush()
+            done[i] = rs
+    results = [r for i in range(trials) for r in done[i]]
+    wall = time.perf_counter() - t0
+    tables = {}
+    for pose in tag_poses:
+        tables[pose] = summarize([r for r in results if r.tag_pose == pose], ecfg)
+    return tables, wall
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--config", default="configs/default.toml", help="config of part 1")
+    ap.add_argument("--model", help="the learned corrector (RUN/best.pt)")
+    ap.add_argument("--paper-model", help="a paper-formulation checkpoint (input full) for its own row")
+    ap.add_argument("--domains", nargs="+", default=[d[0] for d in DOMAINS])
+    ap.add_argument("--trials", type=int, help="trials per domain (default: 30 on paper, 20 elsewhere)")
+    ap.add_argument("--tag-pose", nargs="+", default=["detector"], choices=["detector", "truth"])
+    ap.add_argument("--policies", nargs="+", default=["geometric", "structured-light", "oracle"])
+    ap.add_argument("--seed", type=int, default=100)
+    ap.add_argument("--out", default="benchmarks/out/closed_loop")
+    ap.add_argument("--skip-cost", action="store_true")
+    args = ap.parse_args()
+    from gen.config import load_config
+
+    if not args.skip_cost:
+        cost(load_config(args.config))
+    if not args.model:
+        return
+    from eval.closed_loop import format_summary, make_policies
+    from eval.policies import ModelPolicy
+    from train.predict import Predictor
+
+    known = {d[0]: d for d in DOMAINS}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    report = {}
+    for name in args.domains:
+        if name not in known:
+            raise SystemExit(f"--domains: unknown domain {name!r}; known: {', '.join(known)}")
+        _, config, n = known[name]
+        dof = load_config(config).sequence.dof
+        policies = {"model": ModelPolicy(Predictor(args.model), "model")}
+        if args.paper_model:
+            policies["model (paper)"] = ModelPolicy(Predictor(args.paper_model), "model (paper)")
+        policies.update(make_policies(args.policies, dof))
+        tables, wall = domain_table(name, config, args.trials or n, policies, tuple(args.tag_pose), out, args.seed)
+        report[name] = tables
+        for pose, summary in tables.items():
+            by = {r["policy"]: r for r in summary}
+            print(f"\n### {name} ({config}), tag pose from {pose}, {args.trials or n} trials, seed {args.seed}, "
+                  f"{wall / 60:.1f} min")
+            print(format_summary(summary, paper=False))
+            if "geometric" in by and by["geometric"]["median_final_error_mm"] > 0:
+                for p in [k for k in by if k.startswith("model")]:
+                    ratio = by[p]["median_final_error_mm"] / by["geometric"]["median_final_error_mm"]
+                    print(f"ratio {p} / geometric median final error: {ratio:.2f}x "
+                          f"({by[p]['median_final_error_mm']:.3f} vs {by['geometric']['median_final_error_mm']:.3f} mm)")
+    (out / "summary.json").write_text(json.dumps(report, indent=1))
+    print(f"\nwrote {out / 'summary.json'}")
 
 
 if __name__ == "__main__":

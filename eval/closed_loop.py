@@ -101,6 +101,8 @@ class TrialResult:
     """The policy reported that it could not measure (no tag, no highlight, failed decode)."""
     tag_missed: bool = False
     """The tag was not found in the trial's ambient frame (so every policy is lost)."""
+    tag_pose: str = "detector"
+    """Where the tag pose came from: detector (OpenCV on the ambient frame) or truth."""
     wall_s: float = 0.0
     images: int = 0
     factors: dict = field(default_factory=dict)
@@ -129,12 +131,13 @@ def _err(T_b, T_true):
 
 
 def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool = False,
-              rig_view=None) -> list[TrialResult]:
-    """Run every policy on trial ``i``; returns one TrialResult per policy.
+              rig_view=None, tag_poses: tuple[str, ...] | None = None) -> list[TrialResult]:
+    """Run every policy on trial ``i``; returns one TrialResult per policy (and tag pose).
 
     Policies receive a :class:`Context` built from ``rig_view(spec, dof)`` (default
     :meth:`eval.rig.RigView.from_spec`); a policy with ``needs_truth = True`` (the oracle)
-    is also handed the true extrinsic through ``set_truth``."""
+    is also handed the true extrinsic through ``set_truth``. ``tag_poses``: run the policies
+    once per tag-pose source (default ``(ecfg.tag_pose,)``) on the same render."""
     from gen.randomize import sample_config
     from gen.render import FrameRenderer, lock_exposure
     from gen.transport import draw_offset
@@ -153,67 +156,75 @@ def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool =
     black = np.zeros((spec.projector.height, spec.projector.width, 3), np.float32)
     amb = SimRig(spec, fr, pipe, np.random.default_rng(noise_seed)).project_capture(black)
     # the tag is found once per trial, in the ambient frame (the highlight can hide its code)
-    tag_px = find_tag(amb, view.tag.family, view.tag.tag_id)
-    if ecfg.tag_pose == "truth":  # the policy's own error: tag pose and corners from truth
-        from gen.pattern import tag_corners_px
-
-        T_cam_from_tag, tag_px = spec.T_cam_from_tag, tag_corners_px(spec)
-    else:
-        T_cam_from_tag = None if tag_px is None else tag_pose_from_corners(tag_px, view.camera.K, view.tag.size_m)
+    tag_det = find_tag(amb, view.tag.family, view.tag.tag_id)
     results = []
-    for name, policy in policies.items():
-        res = TrialResult(i, name, factors=dict(factors, dof=seq.dof))
-        frame_rng = np.random.default_rng(noise_seed + 1)
-        T_b = geo.apply_offset(T_true, o0)
-        if getattr(policy, "needs_truth", False):
-            policy.set_truth(T_true)
-        t0 = time.perf_counter()
+    for pose in tag_poses or (ecfg.tag_pose,):
+        if pose == "truth":  # the policy's own error: tag pose and corners from truth
+            from gen.pattern import tag_corners_px
 
-        def record(T):
-            e, r = _err(T, T_true)
-            res.errors_m.append(e)
-            res.rot_errors_rad.append(r)
-
-        if T_cam_from_tag is None or tag_px is None:
-            res.lost = res.tag_missed = True
-            record(T_b)
+            T_cam_from_tag, tag_px = spec.T_cam_from_tag, tag_corners_px(spec)
+        else:
+            tag_px = tag_det
+            T_cam_from_tag = None if tag_px is None else tag_pose_from_corners(tag_px, view.camera.K, view.tag.size_m)
+        for name, policy in policies.items():
+            res = TrialResult(i, name, factors=dict(factors, dof=seq.dof), tag_pose=pose)
+            _run_policy(res, policy, ecfg, fr, pipe, spec, view, amb, tag_px, T_cam_from_tag,
+                        geo.apply_offset(T_true, o0), T_true, noise_seed, keep_frames)
             results.append(res)
-            continue
-        if hasattr(policy, "calibrate"):  # one-shot methods (structured light)
-            record(T_b)
-            T_new, res.images = policy.calibrate(view, SimRig(spec, fr, pipe, frame_rng), T_cam_from_tag)
-            if T_new is None:  # decoding failed: the method says it cannot measure
-                res.lost = True
-            else:
-                T_b = T_new
-                res.converged = True
-                res.iterations = 1
-            record(T_b)
-            res.wall_s = time.perf_counter() - t0
-            results.append(res)
-            continue
-        for it in range(ecfg.max_iters + 1):
-            record(T_b)
-            img = apply(fr.frame(T_b, T_cam_from_tag), pipe, frame_rng)
-            res.images += 1
-            if keep_frames:
-                res.frames.append(img)
-            pred = policy(Context(view, img, T_b.copy(), amb, tag_px.copy(), T_cam_from_tag.copy()))
-            if pred is None:
-                res.lost = True
-                break
-            pn = float(np.linalg.norm(np.asarray(pred)[:3]))
-            res.pred_norms_m.append(pn)
-            if pn < ecfg.eps_m:
-                res.converged = True
-                break
-            if it == ecfg.max_iters:
-                break
-            T_b = geo.apply_correction(T_b, ecfg.step * np.asarray(pred, float))
-            res.iterations += 1
-        res.wall_s = time.perf_counter() - t0
-        results.append(res)
     return results
+
+
+def _run_policy(res, policy, ecfg, fr, pipe, spec, view, amb, tag_px, T_cam_from_tag, T_b, T_true, noise_seed,
+                keep_frames):
+    """One policy's loop on one trial (fills ``res``)."""
+    from .rig import SimRig
+
+    frame_rng = np.random.default_rng(noise_seed + 1)
+    if getattr(policy, "needs_truth", False):
+        policy.set_truth(T_true)
+    t0 = time.perf_counter()
+
+    def record(T):
+        e, r = _err(T, T_true)
+        res.errors_m.append(e)
+        res.rot_errors_rad.append(r)
+
+    if T_cam_from_tag is None or tag_px is None:
+        res.lost = res.tag_missed = True
+        record(T_b)
+        return
+    if hasattr(policy, "calibrate"):  # one-shot methods (structured light)
+        record(T_b)
+        T_new, res.images = policy.calibrate(view, SimRig(spec, fr, pipe, frame_rng), T_cam_from_tag)
+        if T_new is None:  # decoding failed: the method says it cannot measure
+            res.lost = True
+        else:
+            T_b = T_new
+            res.converged = True
+            res.iterations = 1
+        record(T_b)
+        res.wall_s = time.perf_counter() - t0
+        return
+    for it in range(ecfg.max_iters + 1):
+        record(T_b)
+        img = apply(fr.frame(T_b, T_cam_from_tag), pipe, frame_rng)
+        res.images += 1
+        if keep_frames:
+            res.frames.append(img)
+        pred = policy(Context(view, img, T_b.copy(), amb, tag_px.copy(), T_cam_from_tag.copy()))
+        if pred is None:
+            res.lost = True
+            break
+        pn = float(np.linalg.norm(np.asarray(pred)[:3]))
+        res.pred_norms_m.append(pn)
+        if pn < ecfg.eps_m:
+            res.converged = True
+            break
+        if it == ecfg.max_iters:
+            break
+        T_b = geo.apply_correction(T_b, ecfg.step * np.asarray(pred, float))
+        res.iterations += 1
+    res.wall_s = time.perf_counter() - t0
 
 
 def make_policies(names, dof: str, model_path=None, device: str = "cpu") -> dict:

@@ -187,13 +187,20 @@ def test_policies_are_not_handed_the_truth(tmp_path):
     assert r.returncode == 0, r.stderr
     train(TrainConfig(data=str(tmp_path / "ds"), out=str(tmp_path / "run"), backbone="resnet18", weights="none",
                       input="roi", roi_size=32, source="disk", max_steps=1, batch_size=2, workers=0), progress=False)
+    # and the tag-plane formulation (the default)
+    train(TrainConfig(data=str(tmp_path / "ds"), out=str(tmp_path / "tp"), backbone="resnet18", weights="none",
+                      tp_size=48, max_steps=1, batch_size=2, frames_per_epoch=2, val_frames=2, workers=0), progress=False)
+    from eval.policies import ModelPolicy
+    from train.predict import Predictor
+
     cfg = cfg_at(200, 4)
     ecfg = EvalConfig(trials=1, max_iters=3, policies=("model", "geometric", "structured-light", "oracle"))
     runs = []
     for view in (None, lambda spec, dof: RigView.from_spec(_poisoned(spec), dof)):
         pols = make_policies(ecfg.policies, "xy", tmp_path / "run" / "best.pt")
+        pols["tagplane"] = ModelPolicy(Predictor(tmp_path / "tp" / "best.pt"), "tagplane")
         runs.append({r.policy: r for r in run_trial(cfg, ecfg, 0, pols, rig_view=view)})
-    for p in ecfg.policies:
+    for p in (*ecfg.policies, "tagplane"):
         a, b = runs[0][p], runs[1][p]
         assert a.errors_m == b.errors_m and a.rot_errors_rad == b.rot_errors_rad, p
         assert (a.lost, a.converged, a.iterations) == (b.lost, b.converged, b.iterations), p

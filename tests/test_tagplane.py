@@ -118,3 +118,44 @@ def test_highlight_lands_in_the_crop_where_the_target_says(small_spec, composito
     assert np.linalg.norm(got - to_crop(cen)) < 0.15, (got, to_crop(cen))
     d = highlight_displacement(hl, tag_corners_px(small_spec), size) / size  # the target
     assert np.linalg.norm(to_crop(d) - to_crop(cen)) < (0.05 if abs(offset[0]) < 0.01 else 0.6)
+
+
+def _constant_tagplane_checkpoint(path, bias, dof="xy"):
+    """A real TagPlaneNet whose head ignores the image: fc weights 0, fc bias = ``bias``."""
+    from train.model import TagPlaneNet, save_checkpoint
+
+    net = TagPlaneNet("resnet18")
+    with torch.no_grad():
+        net.net.fc.weight.zero_()
+        net.net.fc.bias.copy_(torch.tensor(bias, dtype=torch.float32))
+    axes = list(geo.DOF_AXES[dof])
+    meta = {"backbone": "resnet18", "dof": dof, "axes": axes, "label_scale": 1000.0, "input": "tagplane",
+            "full_size": 700, "roi_size": 128, "roi_side_m": 0.25, "tp_size": 64, "tp_span": 2.0,
+            "tp_coarse_span": 6.0, "in_channels": 6}
+    save_checkpoint(path, net, None, None, 0, 0, meta, 0.0)
+    return path
+
+
+def test_model_policy_units_coarse_step_and_lost(small_spec, tmp_path):
+    """Known answers through the real Predictor and policy, with a network whose outputs are
+    fixed by its bias: (dx, dy) = (5, -2.5) percent of the fine crop (2 tag sides) is a
+    displacement of (0.1, -0.05) tag sides, i.e. (10, -5) mm on the 0.10 m tag, which the
+    policy turns into the shared Jacobian's correction; a visibility logit of -9 in both views
+    makes the policy lost (None) instead of predicting a small correction."""
+    from eval.policies import ModelPolicy, correction_from_displacement
+    from train.predict import Predictor
+
+    img = np.zeros((small_spec.camera.height, small_spec.camera.width, 3), np.uint8)
+    ctx = _ctx(small_spec, small_spec.projector.T)
+    ctx = dataclasses.replace(ctx, image=img, ambient=img)
+    pol = ModelPolicy(Predictor(_constant_tagplane_checkpoint(tmp_path / "a.pt", [5.0, -2.5, 9.0, 0.0])))
+    d, p, sigma = pol.predictor.displacement(img, img, ctx.tag_corners_px)
+    np.testing.assert_allclose(d, [0.1, -0.05], atol=1e-6)
+    assert p > 0.99 and abs(sigma - 0.02) < 1e-6  # exp(0) percent of 2 tag sides
+    c = pol(ctx)
+    np.testing.assert_allclose(c, correction_from_displacement(np.array([0.010, -0.005]), ctx, "xy"), atol=1e-9)
+    # the coarse view (6 tag sides) reads the same output as three times the displacement
+    d_c, _, _ = pol.predictor.displacement(img, img, ctx.tag_corners_px, coarse=True)
+    np.testing.assert_allclose(d_c, [0.3, -0.15], atol=1e-6)
+    blind = ModelPolicy(Predictor(_constant_tagplane_checkpoint(tmp_path / "b.pt", [0.0, 0.0, -9.0, 0.0])))
+    assert blind(ctx) is None

@@ -46,7 +46,7 @@ class TrainConfig:
     """disk: the dataset's PNG frames; onthefly: new offsets composited from the scenes' bases."""
     frames_per_epoch: int = 4096
     """On-the-fly frames per epoch (disk: all training frames)."""
-    epochs: int = 9
+    epochs: int = 8
     """Training epochs."""
     batch_size: int = 32
     """Batch size per process."""
