@@ -123,7 +123,8 @@ def cmd_predict(args) -> int:
 
     from train.predict import predict_image
 
-    print(json.dumps(predict_image(args.model, args.image, tag_size_m=args.tag_size, device=args.device), indent=1))
+    print(json.dumps(predict_image(args.model, args.image, tag_size_m=args.tag_size, device=args.device,
+                                   ambient_path=args.ambient, rig_path=args.rig, tag_id=args.tag_id), indent=1))
     return 0
 
 
@@ -160,7 +161,7 @@ def cmd_eval(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    """The end-to-end job on the default config: gen -> train (CPU, ResNet-18, ROI) -> eval."""
+    """The end-to-end job on the default config: gen -> train (CPU recipe: ResNet-18, tag plane) -> eval."""
     import time
     from pathlib import Path
 
@@ -178,11 +179,11 @@ def cmd_demo(args) -> int:
     t0 = time.perf_counter()
     print(f"[1/3] generating {args.sequences} sequences -> {out / 'dataset'}", flush=True)
     generate(cfg, out / "dataset", seed=cfg.seed, sequences=args.sequences)
-    print(f"[2/3] training ResNet-18 (ROI, CPU) -> {out / 'run'}", flush=True)
+    print(f"[2/3] training ResNet-18 (tag plane, CPU) -> {out / 'run'}", flush=True)
     run = out / "run"
-    tcfg = TrainConfig(data=str(out / "dataset"), out=str(run), backbone="resnet18", weights="none", input="roi",
-                       source="onthefly", epochs=args.epochs, frames_per_epoch=args.frames_per_epoch,
-                       batch_size=32, lr=1e-3, workers=2, device="cpu", seed=cfg.seed)
+    # the CPU recipe (TrainConfig's defaults on CPU), shortened: fewer items, a smaller validation set
+    tcfg = TrainConfig(data=str(out / "dataset"), out=str(run), epochs=args.epochs,
+                       frames_per_epoch=args.frames_per_epoch, val_frames=32, device="cpu", seed=cfg.seed)
     train(tcfg, resume=(run / "last.pt").exists())
     policies = ["model", "geometric", "structured-light", "oracle"]
     print(f"[3/3] closed loop, {args.trials} trials x {len(policies)} policies -> {out / 'report'}", flush=True)
@@ -338,7 +339,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("predict", help="predict the extrinsic correction for one camera image")
     p.add_argument("--model", required=True, help="checkpoint (RUN/best.pt)")
     p.add_argument("--image", required=True, help="camera image (sRGB PNG/JPEG)")
-    p.add_argument("--tag-size", type=float, help="tag side (m), needed for roi models (default: training median)")
+    p.add_argument("--tag-size", type=float, help="tag side (m), needed for roi and tagplane models (default 0.10)")
+    p.add_argument("--ambient", help="tagplane models: the same view with the projector black")
+    p.add_argument("--rig", help="tagplane models: JSON with K_cam (3x3) and T_proj_from_cam_believed (4x4) -> correction")
+    p.add_argument("--tag-id", type=int, help="tag id to look for (default: any)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.set_defaults(func=cmd_predict)
 
@@ -363,10 +367,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="end to end on the default config: generate, train briefly, evaluate, report")
     p.add_argument("--config", default="configs/default.toml")
     p.add_argument("--out", default="out/demo")
-    p.add_argument("--sequences", type=int, default=12)
-    p.add_argument("--epochs", type=int, default=6)
-    p.add_argument("--frames-per-epoch", type=int, default=384)
-    p.add_argument("--trials", type=int, default=10)
+    p.add_argument("--sequences", type=int, default=8)
+    p.add_argument("--epochs", type=int, default=4)
+    p.add_argument("--frames-per-epoch", type=int, default=512)
+    p.add_argument("--trials", type=int, default=8)
     _add_size_overrides(p)
     p.set_defaults(func=cmd_demo)
 

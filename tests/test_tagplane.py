@@ -159,3 +159,43 @@ def test_model_policy_units_coarse_step_and_lost(small_spec, tmp_path):
     np.testing.assert_allclose(d_c, [0.3, -0.15], atol=1e-6)
     blind = ModelPolicy(Predictor(_constant_tagplane_checkpoint(tmp_path / "b.pt", [0.0, 0.0, -9.0, 0.0])))
     assert blind(ctx) is None
+
+
+def test_predict_cli_tagplane_known_answer(small_spec, compositor, tmp_path):
+    """`procam predict` with a tag-plane model: the tag found in --ambient, the displacement
+    read from the network (the fixed-output checkpoint above: (10, -5) mm on the 0.10 m tag),
+    and with --rig the correction through the shared Jacobian, for the believed extrinsic
+    the rig file gives; without --ambient it is a one-line error naming the flag (exit 2)."""
+    import json
+
+    import cv2
+
+    from eval.policies import correction_from_displacement
+    from gen.camera_pipeline import CameraPipeline, apply
+    from gen.detect import find_tag, tag_pose_from_corners
+    from gen.pattern import highlight_emission, projector_emission
+
+    T_b = geo.apply_offset(small_spec.projector.T, np.array([0.004, -0.002]))
+    black = projector_emission(small_spec.projector, np.zeros((small_spec.projector.height,
+                                                               small_spec.projector.width, 1), np.float32))
+    rng = np.random.default_rng(0)
+    amb = apply(compositor.composite(black), CameraPipeline(), rng)
+    img = apply(compositor.composite(highlight_emission(small_spec, T_b)), CameraPipeline(), rng)
+    for name, a in (("img.png", img), ("amb.png", amb)):
+        cv2.imwrite(str(tmp_path / name), cv2.cvtColor(a, cv2.COLOR_RGB2BGR))
+    (tmp_path / "rig.json").write_text(json.dumps({"K_cam": small_spec.camera.K.tolist(),
+                                                   "T_proj_from_cam_believed": T_b.tolist()}))
+    ck = _constant_tagplane_checkpoint(tmp_path / "m.pt", [5.0, -2.5, 9.0, 0.0])
+    r = run_cli("predict", "--model", ck, "--image", tmp_path / "img.png", "--ambient", tmp_path / "amb.png",
+                "--rig", tmp_path / "rig.json", "--tag-size", "0.1", "--device", "cpu")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["view_used"] == "fine"
+    np.testing.assert_allclose(out["fine"]["displacement_m"], [0.010, -0.005], atol=1e-7)
+    corners = find_tag(amb, "tag36h11", None)
+    ctx = dataclasses.replace(_ctx(small_spec, T_b), tag_corners_px=corners,
+                              T_cam_from_tag=tag_pose_from_corners(corners, small_spec.camera.K, 0.1))
+    want = correction_from_displacement(np.array([0.010, -0.005]), ctx, "xy")
+    np.testing.assert_allclose([out["correction"]["x"], out["correction"]["y"]], want, atol=1e-9)
+    r = run_cli("predict", "--model", ck, "--image", tmp_path / "img.png", "--device", "cpu")
+    assert r.returncode == 2 and "--ambient" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr

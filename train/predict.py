@@ -70,21 +70,87 @@ class Predictor:
         return self.model(x)[0].float().cpu().numpy().astype(np.float64) / self.meta["label_scale"]
 
 
-def predict_image(model_path, image_path, tag_size_m=None, device="auto") -> dict:
+def _read(path, field):
     from gen.io import read_image_rgb
 
-    pred = Predictor(model_path, device)
     try:
-        img = read_image_rgb(image_path)
-    except ValueError:
-        raise ProcamError("--image", "unreadable image", str(image_path)) from None
+        return read_image_rgb(path)
+    except (ValueError, FileNotFoundError, OSError):
+        raise ProcamError(field, "unreadable image", str(path)) from None
+
+
+def _rig_json(path) -> dict:
+    """--rig: JSON with K_cam (3x3, px) and T_proj_from_cam_believed (4x4, m)."""
+    import json
+    from pathlib import Path
+
+    try:
+        d = json.loads(Path(path).read_text())
+        K = np.asarray(d["K_cam"], float).reshape(3, 3)
+        T = np.asarray(d["T_proj_from_cam_believed"], float).reshape(4, 4)
+    except FileNotFoundError:
+        raise ProcamError("--rig", "no such file", str(path)) from None
+    except (ValueError, KeyError, TypeError):
+        raise ProcamError("--rig", "needs JSON with K_cam (3x3) and T_proj_from_cam_believed (4x4)", str(path)) from None
+    if not (np.all(np.isfinite(K)) and np.all(np.isfinite(T))):
+        raise ProcamError("--rig", "K_cam and T_proj_from_cam_believed must be finite", str(path))
+    return {"K": K, "T": T}
+
+
+def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambient_path=None, rig_path=None,
+                  tag_id=None, tag_family="tag36h11") -> dict:
+    """One image -> JSON-ready dict. Paper-formulation models: the correction. Tag-plane
+    models (need ``ambient_path``, the same view with the projector black): the highlight's
+    displacement in the tag plane (m), its visibility and the expected error; with
+    ``rig_path`` (K_cam, believed T_proj_from_cam) also the correction, through the
+    geometric Jacobian (eval.policies.correction_from_displacement)."""
+    pred = Predictor(model_path, device)
+    img = _read(image_path, "--image")
     if tag_size_m is None:
         tag_size_m = pred.meta.get("tag_size_m", 0.10)
-    c = pred(img, tag_size_m)
-    return {"correction": dict(zip(pred.axes, map(float, c))), "dof": pred.dof,
-            "units": "m for x, y, z; rad for rx, ry, rz; camera frame",
-            "convention": "believed ⊕ correction = true: move the believed projector centre by (x, y, z)",
-            "model": str(model_path), "image": str(image_path)}
+    if not pred.tagplane:
+        c = pred(img, tag_size_m)
+        return {"correction": dict(zip(pred.axes, map(float, c))), "dof": pred.dof,
+                "units": "m for x, y, z; rad for rx, ry, rz; camera frame",
+                "convention": "believed ⊕ correction = true: move the believed projector centre by (x, y, z)",
+                "model": str(model_path), "image": str(image_path)}
+    if ambient_path is None:
+        raise ProcamError("--ambient", "is required for a tag-plane model (the same view, projector black)")
+    amb = _read(ambient_path, "--ambient")
+    if amb.shape != img.shape:
+        raise ProcamError("--ambient", f"must have the image's size {img.shape[1]}x{img.shape[0]}",
+                          f"{amb.shape[1]}x{amb.shape[0]}")
+    from gen.detect import find_tag
 
+    corners = find_tag(amb, tag_family, tag_id)
+    if corners is None:
+        raise ProcamError("--ambient", "no AprilTag found in it", str(ambient_path))
+    out = {"model": str(model_path), "image": str(image_path), "ambient": str(ambient_path), "dof": pred.dof,
+           "tag_corners_px": corners.tolist()}
+    for view, coarse in (("fine", False), ("coarse", True)):
+        d, p, sigma = pred.displacement(img, amb, corners, coarse=coarse)
+        out[view] = {"displacement_m": [float(v) * tag_size_m for v in d], "p_visible": p,
+                     "expected_error_m": sigma * tag_size_m}
+    out["units"] = "displacement of the highlight from the tag centre in the tag plane, m (tag frame: x right, y up)"
+    use = "fine" if out["fine"]["p_visible"] >= 0.5 else "coarse" if out["coarse"]["p_visible"] >= 0.5 else None
+    out["view_used"] = use
+    if rig_path is not None and use is not None:
+        from dataclasses import dataclass
 
+        from eval.policies import correction_from_displacement
 
+        rig = _rig_json(rig_path)
+
+        @dataclass
+        class _Ctx:  # what correction_from_displacement reads
+            tag_corners_px: np.ndarray
+            T_believed: np.ndarray
+            T_cam_from_tag: np.ndarray
+
+        from gen.detect import tag_pose_from_corners
+
+        ctx = _Ctx(corners, rig["T"], tag_pose_from_corners(corners, rig["K"], tag_size_m))
+        c = correction_from_displacement(np.asarray(out[use]["displacement_m"]), ctx, pred.axes)
+        out["correction"] = dict(zip(pred.axes, map(float, c)))
+        out["convention"] = "believed ⊕ correction = true: move the believed projector centre by (x, y, z), camera frame, m"
+    return out
