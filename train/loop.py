@@ -211,6 +211,13 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
             writer = None
     metrics = _read_metrics(out / METRICS)[:start_epoch] if rank == 0 else []
     last = {}
+    persistent = None
+    if tp and world == 1 and cfg.workers > 0:  # workers keep their scene caches across epochs
+        from .tagplane import EpochSampler
+
+        ep_sampler = EpochSampler(len(train_ds), cfg.seed)
+        persistent = DataLoader(train_ds, batch_size=cfg.batch_size, sampler=ep_sampler, num_workers=cfg.workers,
+                                drop_last=True, persistent_workers=True, pin_memory=torch.cuda.is_available())
     for epoch in range(start_epoch, cfg.epochs):
         if cfg.max_steps and step >= total:
             break
@@ -222,7 +229,10 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
             sampler.set_epoch(epoch)
         net.train()
         t0, seen, run = time.perf_counter(), 0, None
-        bar = tqdm(_loader(train_ds, cfg, True, epoch, sampler), total=steps_per_epoch, desc=f"epoch {epoch}",
+        if persistent is not None:
+            ep_sampler.set_epoch(epoch)
+        loader = persistent if persistent is not None else _loader(train_ds, cfg, True, epoch, sampler)
+        bar = tqdm(loader, total=steps_per_epoch, desc=f"epoch {epoch}",
                    disable=not progress or rank != 0, unit="batch")
         for batch in bar:
             x, y = batch[0].to(device, non_blocking=True), batch[1].to(device, non_blocking=True)

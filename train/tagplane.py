@@ -167,6 +167,8 @@ class TagPlaneDataset(Dataset):
         return img, amb, region[:2], row, coarse, rng
 
     def __getitem__(self, i):
+        if i >= self.n:  # a global index (EpochSampler): epoch and item in one number
+            self.epoch, i = divmod(i, self.n)
         img, amb, origin, row, coarse, rng = self.draw(i)
         inp = self.inp
         c_true = np.asarray(row["tag_corners_px"], float)
@@ -190,6 +192,26 @@ class TagPlaneDataset(Dataset):
         vis = is_visible(d, span, row["highlight_size_m"] / row["tag_size_m"])
         t = torch.tensor(d / span * 100.0, dtype=torch.float32)
         return to_tensor6(x), t, torch.tensor(float(vis)), torch.tensor(float(coarse)), torch.tensor(found)
+
+
+class EpochSampler(torch.utils.data.Sampler):
+    """Shuffled item indices of one epoch as global indices ``epoch * n + i``, so persistent
+    DataLoader workers (which keep their scene caches) draw the epoch's items without being
+    told the epoch. The order is ``torch.randperm`` under ``seed * 1000003 + epoch``."""
+
+    def __init__(self, n: int, seed: int):
+        self.n, self.seed, self.epoch = n, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self):
+        g = torch.Generator()
+        g.manual_seed(self.seed * 1000003 + self.epoch)
+        return iter((torch.randperm(self.n, generator=g) + self.epoch * self.n).tolist())
 
 
 def tagplane_loss(out: torch.Tensor, target: torch.Tensor, vis: torch.Tensor, coarse: torch.Tensor,
