@@ -80,16 +80,12 @@ def test_validation_is_carved_from_training_scenes(tiny_ds, tmp_path):
     assert e.value.field == "val_fraction"
 
 
-def test_checkpoint_round_trip_and_exact_resume(tiny_ds, tmp_path):
-    """A run SIGKILLed after its first epochs and resumed ends with the same weights and
-    optimizer state as an uninterrupted run (on-the-fly data: epoch e, item i is drawn
-    from (seed, e, i), so nothing depends on when the process started)."""
+def _kill_and_resume(args, tmp_path):
+    """Run ``procam train ARGS`` whole (a) and SIGKILLed after its first epoch then resumed (b);
+    asserts b ends with a's weights and optimizer state; returns a's last checkpoint."""
     import signal
     import time
 
-    args = ["--data", tiny_ds, "--backbone", "resnet18", "--weights", "none", "--input", "roi", "--roi-size", "64",
-            "--source", "onthefly", "--frames-per-epoch", "64", "--epochs", "3", "--batch-size", "8", "--workers", "0",
-            "--threads", "2"]
     r = run_cli("train", *args, "--out", tmp_path / "a")
     assert r.returncode == 0, r.stderr
     p = subprocess.Popen([sys.executable, "-m", "gen.cli", "train", *map(str, args), "--out", str(tmp_path / "b")],
@@ -112,6 +108,28 @@ def test_checkpoint_round_trip_and_exact_resume(tiny_ds, tmp_path):
     sa, sc = ck_a["optimizer"]["state"], ck_c["optimizer"]["state"]
     assert sa.keys() == sc.keys()
     assert all(torch.allclose(sa[i]["exp_avg"], sc[i]["exp_avg"], atol=1e-6) for i in sa)
+    return ck_a
+
+
+def test_tagplane_kill_and_resume_with_persistent_workers(tiny_ds, tmp_path):
+    """The tag-plane path (the default input) with a persistent DataLoader worker: epoch e's
+    items are global indices e * n + i, so a SIGKILLed run resumed gives the uninterrupted
+    run's weights (the workers' scene caches change nothing drawn)."""
+    args = ["--data", tiny_ds, "--backbone", "resnet18", "--weights", "none", "--tp-size", "48",
+            "--frames-per-epoch", "64", "--epochs", "3", "--batch-size", "8", "--workers", "1", "--threads", "2",
+            "--val-frames", "4"]
+    ck = _kill_and_resume(args, tmp_path)
+    assert ck["meta"]["input"] == "tagplane" and ck["meta"]["tp_span"] == 2.0 and ck["meta"]["backbone"] == "resnet18"
+
+
+def test_checkpoint_round_trip_and_exact_resume(tiny_ds, tmp_path):
+    """A run SIGKILLed after its first epochs and resumed ends with the same weights and
+    optimizer state as an uninterrupted run (on-the-fly data: epoch e, item i is drawn
+    from (seed, e, i), so nothing depends on when the process started)."""
+    args = ["--data", tiny_ds, "--backbone", "resnet18", "--weights", "none", "--input", "roi", "--roi-size", "64",
+            "--source", "onthefly", "--frames-per-epoch", "64", "--epochs", "3", "--batch-size", "8", "--workers", "0",
+            "--threads", "2"]
+    ck_a = _kill_and_resume(args, tmp_path)
     # the metrics file has one row per epoch, resumed rows included
     assert len((tmp_path / "b" / "metrics.csv").read_text().splitlines()) == 4
     # saving and loading gives identical predictions
