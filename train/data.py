@@ -121,7 +121,32 @@ class FrameDataset(Dataset):
         return (to_tensor(x), y, True) if self.count_misses else (to_tensor(x), y)
 
 
-class OnTheFlyDataset(Dataset):
+class SceneItems(Dataset):
+    """Base of the on-the-fly datasets: ``n`` items per epoch (``set_epoch``) over stored
+    scenes, with a per-process cache of their compositors (at most 64 scenes)."""
+
+    root: Path
+    n: int
+    epoch: int = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.n
+
+    def _compositor(self, sid):
+        from gen.transport import load_compositor
+
+        cache = self.__dict__.setdefault("_cache", {})
+        if sid not in cache:
+            if len(cache) >= 64:
+                cache.pop(next(iter(cache)))
+            cache[sid] = load_compositor(self.root / "scenes" / sid)
+        return cache[sid]
+
+
+class OnTheFlyDataset(SceneItems):
     """Unlimited frames: each item draws a new offset for a stored scene and composites it.
 
     Item ``i`` of epoch ``e`` is drawn from ``default_rng([seed, e, i])``, so an epoch is
@@ -155,22 +180,6 @@ class OnTheFlyDataset(Dataset):
 
         self.relight = relight_ranges(man["config"]) if relight else None
         self.epoch = 0
-        self._cache: dict = {}
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
-
-    def __len__(self) -> int:
-        return self.n
-
-    def _compositor(self, sid):
-        from gen.transport import load_compositor
-
-        if sid not in self._cache:
-            if len(self._cache) >= 64:
-                self._cache.pop(next(iter(self._cache)))
-            self._cache[sid] = load_compositor(self.root / "scenes" / sid)
-        return self._cache[sid]
 
     def _region(self, comp):
         """For ROI input: the 8-aligned window of the frame that the crop can reach."""

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset
 
 from gen.errors import ProcamError
 
+from .data import SceneItems
 from .roi import augment, tag_plane_crop, tag_plane_window
 
 #: A highlight counts as visible in a crop when its centre lies at least this many
@@ -79,7 +79,7 @@ def augment_pair(x6: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.concatenate([both[:, :s], both[:, s:]], axis=2)
 
 
-class TagPlaneDataset(Dataset):
+class TagPlaneDataset(SceneItems):
     """On-the-fly tag-plane items from stored scenes (transport bases); no bpy.
 
     Item ``i`` of epoch ``e`` is drawn from ``default_rng([seed, e, i])``: a scene, the
@@ -124,22 +124,6 @@ class TagPlaneDataset(Dataset):
         self.coarse_fraction, self.corner_noise_px = coarse_fraction, corner_noise_px
         self.do_augment, self.corners = do_augment, corners
         self.epoch = 0
-        self._cache: dict = {}
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
-
-    def __len__(self) -> int:
-        return self.n
-
-    def _compositor(self, sid):
-        from gen.transport import load_compositor
-
-        if sid not in self._cache:
-            if len(self._cache) >= 64:
-                self._cache.pop(next(iter(self._cache)))
-            self._cache[sid] = load_compositor(self.root / "scenes" / sid)
-        return self._cache[sid]
 
     def draw(self, i):
         """(frame window, ambient window, window origin, labels row, coarse, rng) of item ``i``."""
