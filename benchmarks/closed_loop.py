@@ -68,12 +68,24 @@ def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int
     cfg = load_config(config)
     ecfg = EvalConfig(trials=trials, seed=seed, policies=())
     path = out / f"{name.replace(' ', '_')}.jsonl"
+    head = {"seed": seed, "tag_poses": list(tag_poses), "policies": list(policies), "config": str(config)}
     done = {}
     if path.is_file():
-        for line in path.read_text().splitlines():
-            if line.strip():
+        lines = path.read_text().splitlines()
+        if not lines or json.loads(lines[0]) != {"run": head}:
+            raise SystemExit(f"{path}: holds another run (seed, tag poses, policies or config differ); "
+                             "use another --out")
+        for line in lines[1:]:
+            try:
                 rec = json.loads(line)
-                done.setdefault(rec["trial"], []).append(TrialResult(**rec))
+            except json.JSONDecodeError:  # the line a kill cut short: that trial runs again
+                continue
+            done.setdefault(rec["trial"], []).append(TrialResult(**rec))
+        done = {i: rs for i, rs in done.items() if len(rs) == len(policies) * len(tag_poses)}
+        keep = [lines[0]] + [json.dumps(_record(r)) for i in sorted(done) for r in done[i]]
+        path.write_text("\n".join(keep) + "\n")
+    else:
+        path.write_text(json.dumps({"run": head}) + "\n")
     t0 = time.perf_counter()
     with path.open("a") as f:
         for i in tqdm(range(trials), desc=name, unit="trial"):

@@ -110,8 +110,8 @@ class ModelPolicy:
         if self.predictor.tagplane:
             for coarse in (False, True):
                 d, p, _ = self.predictor.displacement(ctx.image, ctx.ambient, ctx.tag_corners_px, coarse=coarse)
-                if p >= self.p_visible:
-                    return correction_from_displacement(d * tag.size_m, ctx, self.axes)
+                if p >= self.p_visible:  # rig-invariant: the trial's own dof
+                    return correction_from_displacement(d * tag.size_m, ctx, geo.DOF_AXES[ctx.rig.dof])
             return None  # the highlight is in neither view: lost
         try:
             return self.predictor(ctx.image, tag.size_m, tag_id=tag.tag_id, tag_corners_px=ctx.tag_corners_px)

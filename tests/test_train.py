@@ -120,6 +120,9 @@ def test_tagplane_kill_and_resume_with_persistent_workers(tiny_ds, tmp_path):
             "--val-frames", "4"]
     ck = _kill_and_resume(args, tmp_path)
     assert ck["meta"]["input"] == "tagplane" and ck["meta"]["tp_span"] == 2.0 and ck["meta"]["backbone"] == "resnet18"
+    # resuming with another crop would change the targets' units under the model: refused
+    r = run_cli("train", *args, "--tp-span", "3.0", "--epochs", "4", "--out", tmp_path / "b", "--resume")
+    assert r.returncode == 2 and "tp_span" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
 def test_checkpoint_round_trip_and_exact_resume(tiny_ds, tmp_path):

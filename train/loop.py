@@ -129,6 +129,10 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
         old = ck["meta"]
         if old["dof"] != meta["dof"]:
             raise ProcamError("--data", f"dof {meta['dof']!r} does not match the run's model ({old['dof']!r})", cfg.data)
+        for k in ("input", "backbone", "tp_size", "tp_span", "tp_coarse_span", "in_channels"):
+            if old.get(k) != meta.get(k):  # the model or its targets' units would change under it
+                raise ProcamError("--resume", f"the run was trained with {k} = {old.get(k)!r}, this command asks "
+                                              f"for {meta.get(k)!r}", str(out), hint="resume with the run's settings")
         if old["manifest_hash"] != meta["manifest_hash"]:
             raise ProcamError("--data", "is not the dataset this run was trained on", cfg.data,
                               hint="resume with the same --data, or start a new --out")
@@ -231,7 +235,16 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
         t0, seen, run = time.perf_counter(), 0, None
         if persistent is not None:
             ep_sampler.set_epoch(epoch)
-        loader = persistent if persistent is not None else _loader(train_ds, cfg, True, epoch, sampler)
+        if persistent is not None:
+            loader = persistent
+        elif tp and sampler is None:  # the persistent path's order, without persistent workers
+            from .tagplane import EpochSampler
+
+            es = EpochSampler(len(train_ds), cfg.seed)
+            es.set_epoch(epoch)
+            loader = _loader(train_ds, cfg, True, epoch, es)
+        else:
+            loader = _loader(train_ds, cfg, True, epoch, sampler)
         bar = tqdm(loader, total=steps_per_epoch, desc=f"epoch {epoch}",
                    disable=not progress or rank != 0, unit="batch")
         for batch in bar:

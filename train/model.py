@@ -212,8 +212,12 @@ def check_checkpoint(ck, field: str, path) -> dict:
         for k in ("tp_span", "tp_coarse_span"):
             if isinstance(meta.get(k), bool) or not isinstance(meta.get(k), num) or not meta[k] > 0:
                 raise bad(f"meta.{k} missing or not a positive number")
-        if meta.get("in_channels") not in (3, 6):
-            raise bad("meta.in_channels must be 3 or 6")
+        if isinstance(meta.get("tp_size"), bool) or not isinstance(meta.get("tp_size"), int) or meta["tp_size"] < 8:
+            raise bad("meta.tp_size missing or not an integer >= 8")
+        if meta["tp_coarse_span"] < meta["tp_span"]:
+            raise bad("meta.tp_coarse_span is smaller than meta.tp_span")
+        if meta.get("in_channels") != 6:
+            raise bad("meta.in_channels must be 6 (frame and ambient frame)")
     with torch.device("meta"):
         want = {k: v.shape for k, v in build_model(meta).state_dict().items()}
     got = {k: v.shape for k, v in ck["model"].items()}

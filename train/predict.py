@@ -106,6 +106,7 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
     geometric Jacobian (eval.policies.correction_from_displacement)."""
     pred = Predictor(model_path, device)
     img = _read(image_path, "--image")
+    tag_size_given = tag_size_m
     if tag_size_m is None:
         tag_size_m = pred.meta.get("tag_size_m", 0.10)
     if not pred.tagplane:
@@ -134,6 +135,8 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
     out["units"] = "displacement of the highlight from the tag centre in the tag plane, m (tag frame: x right, y up)"
     use = "fine" if out["fine"]["p_visible"] >= 0.5 else "coarse" if out["coarse"]["p_visible"] >= 0.5 else None
     out["view_used"] = use
+    if rig_path is not None and tag_size_given is None:
+        raise ProcamError("--tag-size", "is required with --rig (the correction scales with the tag's size)")
     if rig_path is not None and use is not None:
         from dataclasses import dataclass
 

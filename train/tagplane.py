@@ -125,13 +125,14 @@ class TagPlaneDataset(SceneItems):
         self.do_augment, self.corners = do_augment, corners
         self.epoch = 0
 
-    def draw(self, i):
-        """(frame window, ambient window, window origin, labels row, coarse, rng) of item ``i``."""
+    def draw(self, i, epoch: int | None = None):
+        """(frame window, ambient window, window origin, labels row, coarse, rng) of item ``i``
+        of ``epoch`` (default: the one set by :meth:`set_epoch`)."""
         from gen.camera_pipeline import CameraPipeline
         from gen.pattern import tag_corners_px
         from gen.transport import draw_frame
 
-        rng = np.random.default_rng([self.seed, self.epoch, i])
+        rng = np.random.default_rng([self.seed, self.epoch if epoch is None else epoch, i])
         sid = self.scene_ids[int(rng.integers(len(self.scene_ids)))]
         coarse = bool(rng.random() < self.coarse_fraction)
         if coarse:
@@ -151,9 +152,8 @@ class TagPlaneDataset(SceneItems):
         return img, amb, region[:2], row, coarse, rng
 
     def __getitem__(self, i):
-        if i >= self.n:  # a global index (EpochSampler): epoch and item in one number
-            self.epoch, i = divmod(i, self.n)
-        img, amb, origin, row, coarse, rng = self.draw(i)
+        e, i = divmod(i, self.n) if i >= self.n else (self.epoch, i)  # a global index (EpochSampler)
+        img, amb, origin, row, coarse, rng = self.draw(i, e)
         inp = self.inp
         c_true = np.asarray(row["tag_corners_px"], float)
         found = True
@@ -181,7 +181,8 @@ class TagPlaneDataset(SceneItems):
 class EpochSampler(torch.utils.data.Sampler):
     """Shuffled item indices of one epoch as global indices ``epoch * n + i``, so persistent
     DataLoader workers (which keep their scene caches) draw the epoch's items without being
-    told the epoch. The order is ``torch.randperm`` under ``seed * 1000003 + epoch``."""
+    told the epoch. The order is ``torch.randperm`` under ``seed * 1000003 + epoch``, with or
+    without workers."""
 
     def __init__(self, n: int, seed: int):
         self.n, self.seed, self.epoch = n, seed, 0
@@ -209,11 +210,11 @@ def tagplane_loss(out: torch.Tensor, target: torch.Tensor, vis: torch.Tensor, co
     scale = 1.0 + coarse * (span_ratio - 1.0)
     w = vis * (1.0 + coarse * (coarse_weight - 1.0))
     e = (out[:, :2] - target) * scale[:, None]
-    reg = (F.smooth_l1_loss(e, torch.zeros_like(e), beta=0.5, reduction="none").sum(1) * w).sum() / w.sum().clamp(min=1)
+    reg = (F.smooth_l1_loss(e, torch.zeros_like(e), beta=0.5, reduction="none").sum(1) * w).sum() / w.sum().clamp(min=1e-6)
     bce = F.binary_cross_entropy_with_logits(out[:, 2], vis)
     ls = out[:, 3]
     err = e.detach().abs().sum(1)
-    nll = ((torch.exp(-ls) * err + ls) * w).sum() / w.sum().clamp(min=1)
+    nll = ((torch.exp(-ls) * err + ls) * w).sum() / w.sum().clamp(min=1e-6)
     loss = reg + 0.5 * bce + 0.05 * nll
     return loss, {"reg": float(reg.detach()), "bce": float(bce.detach()), "nll": float(nll.detach())}
 
