@@ -367,10 +367,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="end to end on the default config: generate, train briefly, evaluate, report")
     p.add_argument("--config", default="configs/default.toml")
     p.add_argument("--out", default="out/demo")
-    p.add_argument("--sequences", type=int, default=8)
+    p.add_argument("--sequences", type=int, default=6)
     p.add_argument("--epochs", type=int, default=4)
     p.add_argument("--frames-per-epoch", type=int, default=512)
-    p.add_argument("--trials", type=int, default=8)
+    p.add_argument("--trials", type=int, default=6)
     _add_size_overrides(p)
     p.set_defaults(func=cmd_demo)
 
