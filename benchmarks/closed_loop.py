@@ -151,7 +151,9 @@ def main():
                     ratio = by[p]["median_final_error_mm"] / by["geometric"]["median_final_error_mm"]
                     print(f"ratio {p} / geometric median final error: {ratio:.2f}x "
                           f"({by[p]['median_final_error_mm']:.3f} vs {by['geometric']['median_final_error_mm']:.3f} mm)")
-    (out / "summary.json").write_text(json.dumps(report, indent=1))
+    merged = json.loads((out / "summary.json").read_text()) if (out / "summary.json").is_file() else {}
+    merged.update(report)  # runs over other domains into the same --out add to it
+    (out / "summary.json").write_text(json.dumps(merged, indent=1))
     print(f"\nwrote {out / 'summary.json'}")
 
 
