@@ -107,6 +107,68 @@ def _sim_domain(root, n: int, rng: np.random.Generator) -> Domain:
     return Domain("sim", imgs, kept, corners, tag_misses=misses)
 
 
+def _ambients(dom: Domain, root, rng: np.random.Generator) -> list:
+    """The ambient frame (projector black) of each frame of a domain, for tag-plane models:
+    a capture's ``ambient`` image, or for a transport dataset the scene's ambient light
+    composited from its bases through the frame's camera pipeline."""
+    from gen.io import read_image_rgb
+
+    out, cache = [], {}
+    for r in dom.rows:
+        if dom.name != "sim":
+            if not r.get("ambient"):
+                raise ProcamError(f"--{dom.name}", "a tag-plane model needs each sequence's ambient image (projector "
+                                                   "black; the capture format's ambient column)", str(root))
+            key = r["ambient"]
+            if key not in cache:
+                cache[key] = read_image_rgb(Path(root) / key)
+            out.append(cache[key])
+            continue
+        from gen.camera_pipeline import CameraPipeline, apply
+        from gen.pattern import projector_emission
+        from gen.transport import load_compositor
+
+        sdir = Path(root) / "scenes" / r["scene_id"]
+        if not (sdir / "bases.exr").is_file():
+            raise ProcamError("--sim", "a tag-plane model needs the dataset's transport bases for ambient frames", str(root))
+        if r["scene_id"] not in cache:
+            comp = load_compositor(sdir)
+            p = comp.spec.projector
+            cache[r["scene_id"]] = comp.composite(projector_emission(p, np.zeros((p.height, p.width, 1), np.float32)))
+        pipe = CameraPipeline(**{k: tuple(v) if isinstance(v, list) else v for k, v in r["camera_pipeline"].items()})
+        out.append(apply(cache[r["scene_id"]], pipe, rng))
+    return out
+
+
+def _tagplane_preds(predictor, dom: Domain, ambients: list) -> tuple[np.ndarray, list]:
+    """Corrections (N, n) m of a tag-plane model (fine view, the coarse one where the fine
+    says it cannot see), through the shared Jacobian with each row's believed extrinsic,
+    and the network inputs (for the feature statistics)."""
+    from dataclasses import dataclass
+
+    from eval.policies import correction_from_displacement
+    from gen.detect import tag_pose_from_corners
+    from train.tagplane import to_tensor6
+
+    @dataclass
+    class _Ctx:  # what correction_from_displacement reads
+        tag_corners_px: np.ndarray
+        T_believed: np.ndarray
+        T_cam_from_tag: np.ndarray
+
+    preds, xs = [], []
+    for img, amb, r, c in zip(dom.images, ambients, dom.rows, dom.corners):
+        d, p, _ = predictor.displacement(img, amb, c)
+        if p < 0.5:
+            d, _, _ = predictor.displacement(img, amb, c, coarse=True)
+        size = r["tag_size_m"]
+        ctx = _Ctx(c, np.asarray(r["T_proj_from_cam_believed"], float),
+                   tag_pose_from_corners(c, np.asarray(r["K_cam"], float), size))
+        preds.append(correction_from_displacement(d * size, ctx, predictor.axes))
+        xs.append(to_tensor6(predictor.inp.crop_pair(img, amb, c)))
+    return np.array(preds), xs
+
+
 def _inputs(predictor, dom: Domain):
     from train.data import to_tensor
 
@@ -277,12 +339,16 @@ def gap_report(model_path, real_root, out, sim_root=None, twin_root=None, cfg: G
     for d in doms:
         if not d.rows:
             raise ProcamError(f"--{d.name}", f"the detector found the tag in none of its {d.tag_misses} frames")
+    roots = {"real": real_root, "sim": sim_root, "twin": twin_root}
     for d in tqdm(doms, desc="domains", unit="set", disable=not progress):
-        xs = _inputs(pred, d)
-        d.preds_m = _run(pred.model, xs, cfg.batch_size) / scale
+        if pred.tagplane:  # displacement -> correction with each frame's believed extrinsic
+            d.preds_m, xs = _tagplane_preds(pred, d, _ambients(d, roots[d.name], rng))
+        else:
+            xs = _inputs(pred, d)
+            d.preds_m = _run(pred.model, xs, cfg.batch_size) / scale
         d.feats = _run(pred.model.features, xs, cfg.batch_size)
-        if inet is not None:
-            d.feats_imagenet = _run(inet, xs, cfg.batch_size, resize=224)
+        if inet is not None:  # ImageNet features of the frame's own channels
+            d.feats_imagenet = _run(lambda x: inet(x[:, :3]), xs, cfg.batch_size, resize=224)
     by = {d.name: d for d in doms}
     res = {"format": "procam-gap/1", "proxy": real.proxy,
            "model": str(model_path), "real": str(real_root), "sim": None if sim_root is None else str(sim_root),

@@ -315,3 +315,39 @@ def test_killed_twin_resumes_to_the_same_twin(world, tmp_path):
     imgs = {k for k in b if k.endswith(".png")}
     assert len(imgs) == 24 and all(a[k] == b[k] for k in imgs)
     assert not (tmp_path / ".twin.partial").exists()
+
+
+def test_gap_with_a_tag_plane_model_known_answer(world, tmp_path):
+    """`procam gap` with a tag-plane model: each frame's displacement (from its ambient image:
+    the capture's, or for the synthetic set the scene's bases through its camera pipeline)
+    becomes a correction through the shared Jacobian with the frame's believed extrinsic.
+    With the fixed-output network of tests/test_tagplane.py (10 mm, -5 mm on the tag) the
+    reported open-loop mean absolute error on the real set equals the one recomputed here."""
+    from test_tagplane import _constant_tagplane_checkpoint
+
+    from eval.policies import correction_from_displacement
+    from gen.capture import load_real
+    from gen.detect import tag_pose_from_corners
+
+    ck = _constant_tagplane_checkpoint(tmp_path / "tp.pt", [5.0, -2.5, 9.0, 0.0])
+    out = tmp_path / "gap"
+    r = run_cli("gap", "--model", ck, "--real", world["real"], "--sim", world["ds"], "--out", out, "--device", "cpu")
+    assert r.returncode == 0, r.stderr
+    res = json.loads((out / "gap.json").read_text())
+    _, rows = load_real(world["real"], "--real")
+
+    class Ctx:
+        pass
+
+    errs = []
+    for row in rows:
+        c = np.asarray(row["tag_corners_px"], float)
+        ctx = Ctx()
+        ctx.tag_corners_px, ctx.T_believed = c, np.asarray(row["T_proj_from_cam_believed"], float)
+        ctx.T_cam_from_tag = tag_pose_from_corners(c, np.asarray(row["K_cam"], float), row["tag_size_m"])
+        d = np.array([0.1, -0.05]) * row["tag_size_m"]
+        errs.append(np.abs(correction_from_displacement(d, ctx, "xy") - np.asarray(row["label"])))
+    want = np.mean(errs, axis=0) * 1e3
+    got = [res["open_loop"]["real"][a]["mae"] for a in ("x", "y")]
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    assert res["open_loop"]["sim"]["frames"] > 0

@@ -18,6 +18,15 @@ _KEYS = {"model", "optimizer", "scheduler", "epoch", "step", "meta", "best"}  # 
 _WEIGHTS = {"resnet18": "ResNet18_Weights", "resnet34": "ResNet34_Weights", "resnet50": "ResNet50_Weights"}
 
 
+def _pooled_features(model, x):
+    """Pooled backbone features (B, C) before the head (both networks)."""
+    n = model.net
+    x = (x - model.mean) / model.std
+    x = n.maxpool(n.relu(n.bn1(n.conv1(x))))
+    x = n.layer4(n.layer3(n.layer2(n.layer1(x))))
+    return torch.flatten(n.avgpool(x), 1)
+
+
 class OffsetRegressor(nn.Module):
     """torchvision ResNet with its fc replaced by ``Linear(features, n_out)``.
 
@@ -39,12 +48,7 @@ class OffsetRegressor(nn.Module):
         return self.net((x - self.mean) / self.std)
 
     def features(self, x):
-        """Pooled backbone features (B, C) before the head."""
-        n = self.net
-        x = (x - self.mean) / self.std
-        x = n.maxpool(n.relu(n.bn1(n.conv1(x))))
-        x = n.layer4(n.layer3(n.layer2(n.layer1(x))))
-        return torch.flatten(n.avgpool(x), 1)
+        return _pooled_features(self, x)
 
 
 class TagPlaneNet(nn.Module):
@@ -74,6 +78,9 @@ class TagPlaneNet(nn.Module):
 
     def forward(self, x):
         return self.net((x - self.mean) / self.std)
+
+    def features(self, x):
+        return _pooled_features(self, x)
 
 
 def build_model(meta: dict) -> nn.Module:
