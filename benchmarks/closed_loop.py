@@ -107,7 +107,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--config", default="configs/default.toml", help="config of part 1")
     ap.add_argument("--model", help="the learned corrector (RUN/best.pt)")
-    ap.add_argument("--paper-model", help="a paper-formulation checkpoint (input full) for its own row")
+    ap.add_argument("--paper-model", help="an offset-regression checkpoint (input full, the paper's formulation, or roi) for its own row, \"model (offset)\"")
     ap.add_argument("--domains", nargs="+", default=[d[0] for d in DOMAINS])
     ap.add_argument("--trials", type=int, help="trials per domain (default: 30 on paper, 20 elsewhere)")
     ap.add_argument("--tag-pose", nargs="+", default=["detector"], choices=["detector", "truth"])
@@ -137,7 +137,7 @@ def main():
         dof = load_config(config).sequence.dof
         policies = {"model": ModelPolicy(Predictor(args.model), "model")}
         if args.paper_model:
-            policies["model (paper)"] = ModelPolicy(Predictor(args.paper_model), "model (paper)")
+            policies["model (offset)"] = ModelPolicy(Predictor(args.paper_model), "model (offset)")
         policies.update(make_policies(args.policies, dof))
         tables, wall = domain_table(name, config, args.trials or n, policies, tuple(args.tag_pose), out, args.seed)
         report[name] = tables
