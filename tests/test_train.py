@@ -204,7 +204,7 @@ def test_train_bad_input(tiny_ds, tmp_path):
     env = dict(os.environ, TORCH_HOME=str(tmp_path / "torch_home"), HTTPS_PROXY="http://127.0.0.1:9",
                HTTP_PROXY="http://127.0.0.1:9", https_proxy="http://127.0.0.1:9", http_proxy="http://127.0.0.1:9")
     r = subprocess.run([sys.executable, "-m", "gen.cli", "train", "--data", str(tiny_ds), "--out", str(tmp_path / "r5"),
-                        "--backbone", "resnet18", "--max-steps", "1", "--workers", "0"],
+                        "--backbone", "resnet18", "--weights", "imagenet", "--max-steps", "1", "--workers", "0"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 2, r.stderr
     assert "--weights none" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
