@@ -144,17 +144,9 @@ def _tagplane_preds(predictor, dom: Domain, ambients: list) -> tuple[np.ndarray,
     """Corrections (N, n) m of a tag-plane model (fine view, the coarse one where the fine
     says it cannot see), through the shared Jacobian with each row's believed extrinsic,
     and the network inputs (for the feature statistics)."""
-    from dataclasses import dataclass
-
     from eval.policies import correction_from_displacement
     from gen.detect import tag_pose_from_corners
     from train.tagplane import to_tensor6
-
-    @dataclass
-    class _Ctx:  # what correction_from_displacement reads
-        tag_corners_px: np.ndarray
-        T_believed: np.ndarray
-        T_cam_from_tag: np.ndarray
 
     preds, xs = [], []
     for img, amb, r, c in zip(dom.images, ambients, dom.rows, dom.corners):
@@ -162,9 +154,9 @@ def _tagplane_preds(predictor, dom: Domain, ambients: list) -> tuple[np.ndarray,
         if p < 0.5:
             d, _, _ = predictor.displacement(img, amb, c, coarse=True)
         size = r["tag_size_m"]
-        ctx = _Ctx(c, np.asarray(r["T_proj_from_cam_believed"], float),
-                   tag_pose_from_corners(c, np.asarray(r["K_cam"], float), size))
-        preds.append(correction_from_displacement(d * size, ctx, predictor.axes))
+        T_cam_from_tag = tag_pose_from_corners(c, np.asarray(r["K_cam"], float), size)
+        preds.append(correction_from_displacement(d * size, T_cam_from_tag, np.asarray(r["T_proj_from_cam_believed"],
+                                                                                       float), predictor.axes))
         xs.append(to_tensor6(predictor.inp.crop_pair(img, amb, c)))
     return np.array(preds), xs
 

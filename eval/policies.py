@@ -61,10 +61,18 @@ class GeometricPolicy:
                 return None  # nothing in view is lit by the highlight: lost
             ys, xs = np.nonzero(seg[1])
             d_tag = tag_plane_points(np.stack([xs, ys], axis=1), tag_px, rig.tag.size_m).mean(axis=0)
-        return correction_from_displacement(d_tag, ctx, self.axes)
+        return correction_from_displacement(d_tag, _tag_pose(ctx), ctx.T_believed, self.axes)
 
 
-def correction_from_displacement(d_tag_m: np.ndarray, ctx, axes: str) -> np.ndarray:
+def _tag_pose(ctx) -> np.ndarray:
+    """The Context's tag pose, or (when it has none) the pose of its detected corners."""
+    if ctx.T_cam_from_tag is not None:
+        return ctx.T_cam_from_tag
+    return tag_pose_from_corners(ctx.tag_corners_px, ctx.rig.camera.K, ctx.rig.tag.size_m)
+
+
+def correction_from_displacement(d_tag_m: np.ndarray, T_cam_from_tag: np.ndarray, T_believed: np.ndarray,
+                                 axes: str) -> np.ndarray:
     """The projector correction (len(axes),) (m; 0 for rotations) that moves the highlight by
     ``-d_tag_m``, its displacement in the tag plane (2,) m (tag frame).
 
@@ -72,13 +80,10 @@ def correction_from_displacement(d_tag_m: np.ndarray, ctx, axes: str) -> np.ndar
     moving the projector centre by c moves the landing point by ``Δ = (I - r nᵀ / nᵀr) c``;
     c is the least-squares (minimum-norm) solution over the dof's translation axes. One
     function for every policy that measures a displacement (geometric, tag-plane model)."""
-    T_cam_from_tag = ctx.T_cam_from_tag
-    if T_cam_from_tag is None:
-        T_cam_from_tag = tag_pose_from_corners(ctx.tag_corners_px, ctx.rig.camera.K, ctx.rig.tag.size_m)
     R = T_cam_from_tag[:3, :3]
     delta = R @ np.array([d_tag_m[0], d_tag_m[1], 0.0])
     n = R[:, 2]
-    r = T_cam_from_tag[:3, 3] - geo.proj_center_in_cam(ctx.T_believed)
+    r = T_cam_from_tag[:3, 3] - geo.proj_center_in_cam(T_believed)
     r /= np.linalg.norm(r)
     P = np.eye(3) - np.outer(r, n) / (n @ r)
     cols = [k for k, a in enumerate("xyz") if a in axes]
@@ -111,7 +116,8 @@ class ModelPolicy:
             for coarse in (False, True):
                 d, p, _ = self.predictor.displacement(ctx.image, ctx.ambient, ctx.tag_corners_px, coarse=coarse)
                 if p >= self.p_visible:  # rig-invariant: the trial's own dof
-                    return correction_from_displacement(d * tag.size_m, ctx, geo.DOF_AXES[ctx.rig.dof])
+                    return correction_from_displacement(d * tag.size_m, _tag_pose(ctx), ctx.T_believed,
+                                                        geo.DOF_AXES[ctx.rig.dof])
             return None  # the highlight is in neither view: lost
         try:
             return self.predictor(ctx.image, tag.size_m, tag_id=tag.tag_id, tag_corners_px=ctx.tag_corners_px)

@@ -336,17 +336,13 @@ def test_gap_with_a_tag_plane_model_known_answer(world, tmp_path):
     res = json.loads((out / "gap.json").read_text())
     _, rows = load_real(world["real"], "--real")
 
-    class Ctx:
-        pass
-
     errs = []
     for row in rows:
         c = np.asarray(row["tag_corners_px"], float)
-        ctx = Ctx()
-        ctx.tag_corners_px, ctx.T_believed = c, np.asarray(row["T_proj_from_cam_believed"], float)
-        ctx.T_cam_from_tag = tag_pose_from_corners(c, np.asarray(row["K_cam"], float), row["tag_size_m"])
+        T_cam_from_tag = tag_pose_from_corners(c, np.asarray(row["K_cam"], float), row["tag_size_m"])
         d = np.array([0.1, -0.05]) * row["tag_size_m"]
-        errs.append(np.abs(correction_from_displacement(d, ctx, "xy") - np.asarray(row["label"])))
+        c_pred = correction_from_displacement(d, T_cam_from_tag, np.asarray(row["T_proj_from_cam_believed"], float), "xy")
+        errs.append(np.abs(c_pred - np.asarray(row["label"])))
     want = np.mean(errs, axis=0) * 1e3
     got = [res["open_loop"]["real"][a]["mae"] for a in ("x", "y")]
     np.testing.assert_allclose(got, want, rtol=1e-6)

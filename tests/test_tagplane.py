@@ -60,7 +60,7 @@ def test_displacement_jacobian_recovers_the_correction(small_spec, offset):
     hl = highlight_corners_px(small_spec, T_b)
     d = highlight_displacement(hl, tag_corners_px(small_spec), small_spec.tag.size_m)
     assert np.linalg.norm(d) > 0.5 * np.linalg.norm(o)  # the offset moves the highlight on the table
-    c = correction_from_displacement(d, _ctx(small_spec, T_b), "xy")
+    c = correction_from_displacement(d, small_spec.T_cam_from_tag, T_b, "xy")
     assert np.linalg.norm(c + o) < 0.02 * np.linalg.norm(o) + 2e-6, (c, -o)
     # applying the correction puts the highlight back on the tag
     T_fixed = geo.apply_correction(T_b, c)
@@ -153,7 +153,8 @@ def test_model_policy_units_coarse_step_and_lost(small_spec, tmp_path):
     np.testing.assert_allclose(d, [0.1, -0.05], atol=1e-6)
     assert p > 0.99 and abs(sigma - 0.02) < 1e-6  # exp(0) percent of 2 tag sides
     c = pol(ctx)
-    np.testing.assert_allclose(c, correction_from_displacement(np.array([0.010, -0.005]), ctx, "xy"), atol=1e-9)
+    np.testing.assert_allclose(c, correction_from_displacement(np.array([0.010, -0.005]), ctx.T_cam_from_tag,
+                                                            ctx.T_believed, "xy"), atol=1e-9)
     # the coarse view (6 tag sides) reads the same output as three times the displacement
     d_c, _, _ = pol.predictor.displacement(img, img, ctx.tag_corners_px, coarse=True)
     np.testing.assert_allclose(d_c, [0.3, -0.15], atol=1e-6)
@@ -193,9 +194,8 @@ def test_predict_cli_tagplane_known_answer(small_spec, compositor, tmp_path):
     assert out["view_used"] == "fine"
     np.testing.assert_allclose(out["fine"]["displacement_m"], [0.010, -0.005], atol=1e-7)
     corners = find_tag(amb, "tag36h11", None)
-    ctx = dataclasses.replace(_ctx(small_spec, T_b), tag_corners_px=corners,
-                              T_cam_from_tag=tag_pose_from_corners(corners, small_spec.camera.K, 0.1))
-    want = correction_from_displacement(np.array([0.010, -0.005]), ctx, "xy")
+    want = correction_from_displacement(np.array([0.010, -0.005]),
+                                        tag_pose_from_corners(corners, small_spec.camera.K, 0.1), T_b, "xy")
     np.testing.assert_allclose([out["correction"]["x"], out["correction"]["y"]], want, atol=1e-9)
     r = run_cli("predict", "--model", ck, "--image", tmp_path / "img.png", "--device", "cpu")
     assert r.returncode == 2 and "--ambient" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr

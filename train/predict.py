@@ -138,22 +138,12 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
     if rig_path is not None and tag_size_given is None:
         raise ProcamError("--tag-size", "is required with --rig (the correction scales with the tag's size)")
     if rig_path is not None and use is not None:
-        from dataclasses import dataclass
-
         from eval.policies import correction_from_displacement
-
-        rig = _rig_json(rig_path)
-
-        @dataclass
-        class _Ctx:  # what correction_from_displacement reads
-            tag_corners_px: np.ndarray
-            T_believed: np.ndarray
-            T_cam_from_tag: np.ndarray
-
         from gen.detect import tag_pose_from_corners
 
-        ctx = _Ctx(corners, rig["T"], tag_pose_from_corners(corners, rig["K"], tag_size_m))
-        c = correction_from_displacement(np.asarray(out[use]["displacement_m"]), ctx, pred.axes)
+        rig = _rig_json(rig_path)
+        c = correction_from_displacement(np.asarray(out[use]["displacement_m"]),
+                                         tag_pose_from_corners(corners, rig["K"], tag_size_m), rig["T"], pred.axes)
         out["correction"] = dict(zip(pred.axes, map(float, c)))
         out["convention"] = "believed ⊕ correction = true: move the believed projector centre by (x, y, z), camera frame, m"
     return out
