@@ -32,8 +32,8 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int) -> None:
     from eval.closed_loop import trial_rng
     from eval.rig import SimRig
     from gen.config import load_config, override
-    from gen.detect import detect_tags, find_tag
-    from gen.pattern import tag_corners_px
+    from gen.core.detect import detect_tags, find_tag
+    from gen.core.pattern import tag_corners_px
     from gen.randomize import sample_config
     from gen.render import FrameRenderer
 

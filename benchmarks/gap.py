@@ -36,12 +36,12 @@ def main():
     import numpy as np
 
     from eval.gap import GapConfig, gap_report
-    from gen.capture import import_real, load_real
+    from gen.sim2real.capture import import_real, load_real
     from gen.config import load_config, override
-    from gen.pseudo_real import PseudoRealSettings, make_pseudo_real
+    from gen.sim2real.pseudo_real import PseudoRealSettings, make_pseudo_real
     from gen.render import render_cycles_frame
-    from gen.spec import RenderSettings, SceneSpec
-    from gen.twin import make_twin
+    from gen.core.spec import RenderSettings, SceneSpec
+    from gen.sim2real.twin import make_twin
 
     work = Path(args.work or tempfile.mkdtemp(prefix="procam_gap_"))
     for p in ("src", "real", "twin", "gap"):

@@ -32,10 +32,10 @@ import time
 
 import numpy as np
 
-from gen import geometry as geo
+from gen.core import geometry as geo
 from gen.config import load_config, override, scene_from_config
 from gen.render import FrameRenderer, render_linear
-from gen.transport import (Compositor, draw_lighting, expected_bright, highlight_regions, projector_lit_mask,
+from gen.core.transport import (Compositor, draw_lighting, expected_bright, highlight_regions, projector_lit_mask,
                            region_errors, stripe_contrast)
 
 
@@ -112,7 +112,7 @@ def fidelity(args):
           f"transport {c_t:.3f} ({c_t / c_c:.2f}x), baseline {c_p:.3f} ({c_p / c_c:.2f}x); bits correct "
           f"cycles {bits(*g):.3f}, transport {bits(*gt):.3f}, baseline {bits(*gp):.3f}")
 
-    from gen.randomize import RandomizeConfig
+    from gen.config import RandomizeConfig
 
     light = draw_lighting(spec, np.random.default_rng(3), RandomizeConfig())
     relit = light.apply(spec)

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from gen import geometry as geo
+from gen.core import geometry as geo
 from gen.config import load_config, scene_from_config
 from gen.render import render_cycles_frame
 

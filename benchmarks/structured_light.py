@@ -25,7 +25,7 @@ import numpy as np
 
 from eval.closed_loop import EvalConfig, make_policies, run_trial, summarize, trial_rng
 from eval.structured_light import StructuredLightPolicy
-from gen import geometry as geo
+from gen.core import geometry as geo
 from gen.config import load_config, override
 from gen.randomize import sample_config
 

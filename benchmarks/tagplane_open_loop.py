@@ -36,7 +36,7 @@ def main():
     data = meta["config"]["data"]
     inp = TagPlaneInput.from_meta(meta)
     ds = TagPlaneDataset(data, meta["val_scenes"], args.items, args.seed, inp, coarse_fraction=0.0, do_augment=False)
-    from gen.detect import find_tag
+    from gen.core.detect import find_tag
 
     rows = []
     t_pred = 0.0

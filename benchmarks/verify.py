@@ -4,7 +4,7 @@ A paper-preset dataset (configs/paper.toml: 100 sequences x 5 frames at 700x700)
 500 PNG frames and 100 bases.exr files. This builds a folder of that shape from one real
 scene (``--like DATASET``, its first scene's frames and bases copied 100 times under new
 names: hashing cost depends only on the bytes), writes its manifest, and times
-``gen.io.verify_checksums`` (what ``load_manifest`` runs before train or eval read it):
+``gen.core.io.verify_checksums`` (what ``load_manifest`` runs before train or eval read it):
 - cold: every file evicted from the page cache first (posix_fadvise DONTNEED; a freshly
   copied or downloaded dataset on a real disk is nearer this), then warm (in the cache);
 - repeated: the same folder again in the same process (the stat-keyed memo).
@@ -47,8 +47,8 @@ def main():
     ap.add_argument("--work", help="folder for the synthetic dataset (default: a temp folder, removed)")
     args = ap.parse_args()
 
-    from gen.dataset import load_manifest, read_labels
-    from gen.io import _VERIFIED, checksums, read_exr, read_image_rgb, verify_checksums, write_json
+    from gen.core.dataset_format import load_manifest, read_labels
+    from gen.core.io import _VERIFIED, checksums, read_exr, read_image_rgb, verify_checksums, write_json
 
     src = Path(args.like)
     man = load_manifest(src)

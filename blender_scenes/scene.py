@@ -1,6 +1,6 @@
 """Build a SceneSpec in Blender and render it with Cycles (headless).
 
-Conventions (gen.geometry): the spec uses OpenCV camera frames; Blender's cameras and
+Conventions (gen.core.geometry): the spec uses OpenCV camera frames; Blender's cameras and
 lights look down their local -Z with +Y up. The single conversion is
 ``matrix_world = T_world_from_cv @ T_BLENDER_FROM_CV``.
 """
@@ -16,13 +16,13 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
-from gen import geometry as geo
-from gen.spec import RenderSettings, SceneSpec
-from gen.tagimage import tag_texture
+from gen.core import geometry as geo
+from gen.core.spec import RenderSettings, SceneSpec
+from gen.core.tagimage import tag_texture
 
 #: Light groups: the projector, the world, and one per lamp (``lamp_<i>``, spec.lights order),
 #: so the ambient light is their sum and each can be re-weighted at composite time
-#: (gen.transport.Bases, docs/design.md#render-once-relight-many).
+#: (gen.core.transport.Bases, docs/design.md#render-once-relight-many).
 PROJECTOR, WORLD = "projector", "world"
 
 
@@ -428,7 +428,7 @@ def _world(spec: SceneSpec):
 def build_scene(spec: SceneSpec, emission: np.ndarray, settings: RenderSettings):
     """Build ``spec`` in a fresh Blender scene with the projector emitting ``emission``.
 
-    ``emission`` is (H_p, W_p, 3) linear emitted fraction (gen.pattern.projector_emission).
+    ``emission`` is (H_p, W_p, 3) linear emitted fraction (gen.core.pattern.projector_emission).
     """
     _reset()
     scene = bpy.context.scene

@@ -3,7 +3,7 @@
 Trial i draws its scene from ``SeedSequence(seed, spawn_key=(1, i))``: dataset scenes use
 ``spawn_key=(i,)``, so no trial scene is one that training saw. Per trial:
 believed = true ⊕ offset0; loop: pattern from the believed extrinsic and the tag pose ->
-re-render -> policy predicts c -> believed ← believed ⊕ step·c; stop when |c| (its
+re-render -> policy predicts c -> believed ← believed ⊕ alpha·c; stop when |c| (its
 translation part) < eps, or after max_iters updates. Every policy runs on the same trials,
 the same frames' noise and the same tag pose.
 """
@@ -12,58 +12,20 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
 
-from gen import geometry as geo
-from gen.camera_pipeline import apply
-from gen.detect import find_tag, tag_pose_from_corners
-from gen.errors import ProcamError
+from gen.core import geometry as geo
+from gen.core.camera_pipeline import apply
+from gen.core.detect import find_tag, tag_pose_from_corners
+from gen.core.errors import ProcamError
+
+from eval.config import POLICIES, EvalConfig
 
 #: The reference row of the report.
 PAPER_ROW = {"policy": "paper: ResNet-50, 100 real sequences", "median_final_error_mm": 0.5}
 
 
-@dataclass(frozen=True)
-class EvalConfig:
-    trials: int = 30
-    """Number of trials (scenes)."""
-    step: float = 0.5
-    """ALPHA: fraction of each prediction applied, in (0, 1]."""
-    eps_m: float = 2e-4
-    """Stop when the predicted translation correction is below this (m)."""
-    max_iters: int = 20
-    """At most this many updates per trial."""
-    seed: int = 0
-    """Root seed of the trials (disjoint from the dataset's scene streams)."""
-    renderer: Literal["transport", "cycles"] = "transport"
-    """transport: one Cycles render per trial, composites per iteration; cycles: full renders."""
-    policies: tuple[str, ...] = ("model", "geometric", "oracle")
-    """Policies to compare on the same trials."""
-    success_m: float = 1e-3
-    """A trial succeeds when its final error is below this (m)."""
-    tag_pose: Literal["detector", "truth"] = "detector"
-    """Tag pose (and corners) for the pattern and policies: OpenCV's detector on an ambient
-    frame (as a rig), or ground truth (isolates the policy's own error)."""
-
-    def check(self):
-        out = []
-        if not 0 < self.step <= 1:
-            out.append(("step", "ALPHA must lie in (0, 1]", self.step))
-        if self.trials < 1:
-            out.append(("trials", "must be >= 1", self.trials))
-        if self.max_iters < 1:
-            out.append(("max_iters", "must be >= 1", self.max_iters))
-        if not self.eps_m > 0:
-            out.append(("eps_m", "must be positive", self.eps_m))
-        for p in self.policies:
-            if p not in POLICIES:
-                out.append(("policies", f"unknown policy; known: {', '.join(POLICIES)}", p))
-        return out
-
-
-POLICIES = ("model", "geometric", "oracle", "structured-light")
 
 
 @dataclass
@@ -140,7 +102,7 @@ def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool =
     once per tag-pose source (default ``(ecfg.tag_pose,)``) on the same render."""
     from gen.randomize import sample_config
     from gen.render import FrameRenderer, lock_exposure
-    from gen.transport import draw_offset
+    from gen.core.draws import draw_offset
 
     from .rig import RigView, SimRig
 
@@ -160,7 +122,7 @@ def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool =
     results = []
     for pose in tag_poses or (ecfg.tag_pose,):
         if pose == "truth":  # the policy's own error: tag pose and corners from truth
-            from gen.pattern import tag_corners_px
+            from gen.core.pattern import tag_corners_px
 
             T_cam_from_tag, tag_px = spec.T_cam_from_tag, tag_corners_px(spec)
         else:
@@ -222,7 +184,7 @@ def _run_policy(res, policy, ecfg, fr, pipe, spec, view, amb, tag_px, T_cam_from
             break
         if it == ecfg.max_iters:
             break
-        T_b = geo.apply_correction(T_b, ecfg.step * np.asarray(pred, float))
+        T_b = geo.apply_correction(T_b, ecfg.alpha * np.asarray(pred, float))
         res.iterations += 1
     res.wall_s = time.perf_counter() - t0
 

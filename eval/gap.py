@@ -1,7 +1,7 @@
 """The sim-to-real gap of a trained model: open-loop errors, feature distances, twin pairs.
 
-Inputs: a checkpoint, an imported real capture (gen.capture), optionally a synthetic
-dataset (``--sim``) and the capture's digital twin (``--twin``, gen.twin). Outputs in
+Inputs: a checkpoint, an imported real capture (gen.sim2real.capture), optionally a synthetic
+dataset (``--sim``) and the capture's digital twin (``--twin``, gen.sim2real.twin). Outputs in
 ``GAPREPORT``: ``gap.json`` and a self-contained ``gap.html`` with the worst pairs.
 
 - Open loop: the model's prediction on every frame against its label (``-offset``), per
@@ -24,40 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from gen.errors import ProcamError
+from gen.core.errors import ProcamError
 
-
-@dataclass(frozen=True)
-class GapConfig:
-    max_sim: int = 300
-    """At most this many synthetic frames (drawn from the dataset's test split, else all)."""
-    seed: int = 0
-    """Seed of every draw here: the synthetic subset, the halves, KID subsets, classifier folds."""
-    batch_size: int = 16
-    """Frames per forward pass."""
-    kid_subsets: int = 100
-    """KID: number of random subset pairs."""
-    kid_subset_size: int = 1000
-    """KID: rows per subset (capped by the smaller set)."""
-    folds: int = 5
-    """Domain classifier: cross-validation folds (capped by the smaller set)."""
-    tag_margin: float = 0.35
-    """Tag region for PSNR/SSIM: the tag corners' box grown by this fraction on each side."""
-    worst: int = 4
-    """Number of worst twin pairs shown side by side."""
-    imagenet_weights: str = "imagenet"
-    """ImageNet ResNet-50 features: imagenet (torchvision's, if cached), none, or a state-dict PATH."""
-
-    def check(self):
-        out = []
-        for n in ("max_sim", "batch_size", "kid_subsets", "worst"):
-            if getattr(self, n) < 1:
-                out.append((f"--{n.replace('_', '-')}", "must be >= 1", getattr(self, n)))
-        if self.folds < 2:
-            out.append(("--folds", "must be >= 2", self.folds))
-        if self.tag_margin < 0:
-            out.append(("--tag-margin", "must be >= 0", self.tag_margin))
-        return out
+from eval.config import GapConfig
 
 
 @dataclass
@@ -75,8 +44,8 @@ class Domain:
 
 
 def _real_domain(root, name: str) -> Domain:
-    from gen.capture import load_real
-    from gen.io import read_image_rgb
+    from gen.sim2real.capture import load_real
+    from gen.core.io import read_image_rgb
 
     cap, rows = load_real(root, "--real" if name == "real" else "--twin")
     imgs = [read_image_rgb(Path(root) / r["frame"]) for r in rows]
@@ -84,9 +53,9 @@ def _real_domain(root, name: str) -> Domain:
 
 
 def _sim_domain(root, n: int, rng: np.random.Generator) -> Domain:
-    from gen.dataset import load_manifest, read_labels
-    from gen.detect import find_tag
-    from gen.io import read_image_rgb
+    from gen.core.dataset_format import load_manifest, read_labels
+    from gen.core.detect import find_tag
+    from gen.core.io import read_image_rgb
 
     load_manifest(root)
     rows = read_labels(root, "test") or read_labels(root)
@@ -111,7 +80,7 @@ def _ambients(dom: Domain, root, rng: np.random.Generator) -> list:
     """The ambient frame (projector black) of each frame of a domain, for tag-plane models:
     a capture's ``ambient`` image, or for a transport dataset the scene's ambient light
     composited from its bases through the frame's camera pipeline."""
-    from gen.io import read_image_rgb
+    from gen.core.io import read_image_rgb
 
     out, cache = [], {}
     for r in dom.rows:
@@ -124,9 +93,9 @@ def _ambients(dom: Domain, root, rng: np.random.Generator) -> list:
                 cache[key] = read_image_rgb(Path(root) / key)
             out.append(cache[key])
             continue
-        from gen.camera_pipeline import CameraPipeline, apply
-        from gen.pattern import projector_emission
-        from gen.transport import load_compositor
+        from gen.core.camera_pipeline import CameraPipeline, apply
+        from gen.core.pattern import projector_emission
+        from gen.core.transport import load_compositor
 
         sdir = Path(root) / "scenes" / r["scene_id"]
         if not (sdir / "bases.exr").is_file():
@@ -144,8 +113,8 @@ def _tagplane_preds(predictor, dom: Domain, ambients: list) -> tuple[np.ndarray,
     """Corrections (N, n) m of a tag-plane model (fine view, the coarse one where the fine
     says it cannot see), through the shared Jacobian with each row's believed extrinsic,
     and the network inputs (for the feature statistics)."""
-    from eval.policies import correction_from_displacement
-    from gen.detect import tag_pose_from_corners
+    from gen.core.geometry import correction_from_displacement
+    from gen.core.detect import tag_pose_from_corners
     from train.tagplane import to_tensor6
 
     preds, xs = [], []
@@ -246,8 +215,8 @@ def _imagenet_net(spec: str):
 
 def twin_pairs(real: Domain, twin: Domain, real_root, twin_root, cfg: GapConfig) -> list[dict]:
     """Per pair: PSNR, SSIM (tag region), detected highlight corners in both and their distance."""
-    from gen.detect import highlight_corners
-    from gen.io import read_image_rgb
+    from gen.core.detect import highlight_corners
+    from gen.core.io import read_image_rgb
 
     from .gap_metrics import psnr, region_box, ssim
 
@@ -304,9 +273,9 @@ def gap_report(model_path, real_root, out, sim_root=None, twin_root=None, cfg: G
     """Compute every metric and write gap.json, gap.html and the worst pairs; returns gap.json's dict."""
     from tqdm import tqdm
 
-    from gen.io import write_json, write_png
-    from gen.serde import raise_on_check
-    from gen.versions import versions
+    from gen.core.io import write_json, write_png
+    from gen.core.serde import raise_on_check
+    from gen.core.versions import versions
     from train.predict import Predictor
 
     raise_on_check(cfg)
@@ -405,9 +374,9 @@ def _f(v, nd=3):
 
 
 def write_html(res: dict, out: Path, worst_imgs) -> Path:
-    from gen.io import write_text
+    from gen.core.io import write_text
 
-    from .report import _b64
+    from .report import data_uri
 
     axes = res["axes"]
     ol = res["open_loop"]
@@ -434,7 +403,7 @@ def write_html(res: dict, out: Path, worst_imgs) -> Path:
                           for k in ("psnr_db", "ssim", "highlight_corner_disagreement_px"))
                 + f"</table><p>highlight not found: real {t['highlight_missed']['real']}, "
                   f"twin {t['highlight_missed']['twin']}</p><h3>Worst pairs (lowest SSIM): real | twin | 4×|difference|</h3>"
-                + "".join(f"<figure><img alt='{html.escape(p['frame'])}' src='{_b64(out / rel, 'image/png')}'>"
+                + "".join(f"<figure><img alt='{html.escape(p['frame'])}' src='{data_uri(out / rel, 'image/png')}'>"
                           f"<figcaption>{html.escape(p['frame'])}: SSIM {_f(p['ssim'])}, PSNR {_f(p['psnr_db'])} dB, "
                           f"corners {_f(p['highlight_corner_disagreement_px'])} px</figcaption></figure>"
                           for rel, p in worst_imgs))

@@ -13,7 +13,7 @@ Image metrics compare two aligned images (H, W) or (H, W, C) on the 0–255 scal
 around a quadrilateral (e.g. a tag's detected corners).
 
 Every random draw comes from the ``np.random.Generator`` passed in. Bad input raises
-:class:`gen.errors.ProcamError` naming the argument.
+:class:`gen.core.errors.ProcamError` naming the argument.
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from gen.errors import ProcamError
+from gen.core.errors import ProcamError
 
 # ----------------------------------------------------------------------------- validation
 

@@ -6,8 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from gen import geometry as geo
-from gen.detect import (highlight_corners, highlight_displacement, highlight_region, tag_plane_points,
+from gen.core import geometry as geo
+from gen.core.geometry import correction_from_displacement
+from gen.core.detect import (highlight_corners, highlight_displacement, highlight_region, tag_plane_points,
                         tag_pose_from_corners)
 
 
@@ -71,28 +72,6 @@ def _tag_pose(ctx) -> np.ndarray:
     return tag_pose_from_corners(ctx.tag_corners_px, ctx.rig.camera.K, ctx.rig.tag.size_m)
 
 
-def correction_from_displacement(d_tag_m: np.ndarray, T_cam_from_tag: np.ndarray, T_believed: np.ndarray,
-                                 axes: str) -> np.ndarray:
-    """The projector correction (len(axes),) (m; 0 for rotations) that moves the highlight by
-    ``-d_tag_m``, its displacement in the tag plane (2,) m (tag frame).
-
-    With the believed projector ray r towards the tag and the plane normal n (camera frame),
-    moving the projector centre by c moves the landing point by ``Δ = (I - r nᵀ / nᵀr) c``;
-    c is the least-squares (minimum-norm) solution over the dof's translation axes. One
-    function for every policy that measures a displacement (geometric, tag-plane model)."""
-    R = T_cam_from_tag[:3, :3]
-    delta = R @ np.array([d_tag_m[0], d_tag_m[1], 0.0])
-    n = R[:, 2]
-    r = T_cam_from_tag[:3, 3] - geo.proj_center_in_cam(T_believed)
-    r /= np.linalg.norm(r)
-    P = np.eye(3) - np.outer(r, n) / (n @ r)
-    cols = [k for k, a in enumerate("xyz") if a in axes]
-    c_sub, *_ = np.linalg.lstsq(P[:, cols], delta, rcond=None)
-    out = np.zeros(len(axes))
-    out[: len(cols)] = c_sub
-    return out
-
-
 class ModelPolicy:
     """The trained network (train.predict.Predictor), in either formulation.
 
@@ -122,7 +101,7 @@ class ModelPolicy:
         try:
             return self.predictor(ctx.image, tag.size_m, tag_id=tag.tag_id, tag_corners_px=ctx.tag_corners_px)
         except Exception as e:  # no tag found for the ROI
-            from gen.errors import ProcamError
+            from gen.core.errors import ProcamError
 
             if isinstance(e, ProcamError):
                 return None

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gen.io import atomic_path, write_json, write_text
+from gen.core.io import atomic_path, write_json, write_text
 
 from .closed_loop import PAPER_ROW, breakdown
 
@@ -88,7 +88,7 @@ def _gif(results, out: Path) -> Path | None:
     return path
 
 
-def _b64(path: Path, mime: str) -> str:
+def data_uri(path: Path, mime: str) -> str:
     return f"data:{mime};base64," + base64.b64encode(path.read_bytes()).decode()
 
 
@@ -139,10 +139,10 @@ def write_report(results, summary: list[dict], out, meta: dict) -> Path:
             for p in pols) + "</tr>" for b, v in table.items())
         bd_html += (f"<h3>{html.escape(f)}</h3><table><tr><th>bin</th>"
                     + "".join(f"<th>{html.escape(p)}</th>" for p in pols) + f"</tr>{rows}</table>")
-    imgs = "".join(f"<figure><img alt='{k}' src='{_b64(p, 'image/png')}'><figcaption>{k}</figcaption></figure>"
+    imgs = "".join(f"<figure><img alt='{k}' src='{data_uri(p, 'image/png')}'><figcaption>{k}</figcaption></figure>"
                    for k, p in plots.items())
     if gif:
-        imgs += f"<figure><img alt='trial animation' src='{_b64(gif, 'image/gif')}'><figcaption>one trial</figcaption></figure>"
+        imgs += f"<figure><img alt='trial animation' src='{data_uri(gif, 'image/gif')}'><figcaption>one trial</figcaption></figure>"
     ev = meta.get("eval", {})
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>procam closed-loop report</title>
 <style>body{{font-family:sans-serif;margin:24px auto;max-width:1150px;color:#222}}
@@ -150,7 +150,7 @@ table{{border-collapse:collapse;margin:8px 0 18px}} td,th{{border:1px solid #bbb
 th{{background:#eee}} td:first-child{{text-align:left}} tr.paper td{{background:#f4f8ff;font-style:italic}}
 figure{{margin:8px 0}} img{{max-width:100%;height:auto}}</style>
 </head><body><h1>procam closed-loop evaluation</h1>
-<p>{len({r.trial for r in results})} trials, renderer <b>{html.escape(str(ev.get('renderer')))}</b>, step α = {ev.get('step')},
+<p>{len({r.trial for r in results})} trials, renderer <b>{html.escape(str(ev.get('renderer')))}</b>, step α = {ev.get('alpha')},
 ε = {_fmt(1e3 * ev['eps_m']) if 'eps_m' in ev else '–'} mm, at most {ev.get('max_iters')} iterations, tag pose from
 {html.escape(str(ev.get('tag_pose')))}. Final error: |p_believed − p_true| of the projector centre in the camera frame
 (the paper's L2), in mm; rot: the rotation error (mrad). <b>success</b>: final error below

@@ -87,8 +87,8 @@ class SimRig:
         """Show ``pattern`` ((Hp, Wp) or (Hp, Wp, 3), uint8 or float in [0, 1]) -> sRGB uint8 frame (H, W, 3).
 
         The projector's own response (black level, gamma, blur) is applied, as a real one does."""
-        from gen.camera_pipeline import apply
-        from gen.pattern import projector_emission
+        from gen.core.camera_pipeline import apply
+        from gen.core.pattern import projector_emission
 
         x = np.asarray(pattern)
         x = x.astype(np.float32) * np.float32(1 / 255) if x.dtype == np.uint8 else x.astype(np.float32)

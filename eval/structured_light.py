@@ -8,7 +8,7 @@ see the same scenes, noise and degradations:
    projector's resolution: for 1024 x 768, 10 column and 10 row bits, each as a pattern and
    its inverse (40 images, in OpenCV's order pattern, inverse, pattern, inverse, ...), plus
    the white and black images of ``getImagesForShadowMasks``: 42 images. Each is
-   pattern -> :func:`gen.pattern.projector_emission` (black level, response, blur) ->
+   pattern -> :func:`gen.core.pattern.projector_emission` (black level, response, blur) ->
    ``FrameRenderer.frame_emission`` (a composite of the transport bases, milliseconds) ->
    the trial's camera pipeline (exposure, vignetting, blur, noise, JPEG), with the trial's
    noise generator. The ``threshold`` decoder needs only the 20 non-inverse patterns and
@@ -75,8 +75,8 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from gen import geometry as geo
-from gen.detect import linear_luma
+from gen.core import geometry as geo
+from gen.core.detect import linear_luma
 
 DecodeMode = Literal["inverse", "threshold"]
 DECODE_MODES = ("inverse", "threshold")

@@ -1,2 +1,11 @@
-"""procam generation: the pure core (spec, config, geometry, pattern, compositor, camera
-pipeline, dataset I/O; numpy/OpenCV only) and the generation pipeline and CLI."""
+"""procam generation.
+
+- :mod:`gen.core`: the pure core every layer shares (geometry, specs, patterns, the
+  transport compositor, detection, the dataset format, I/O; numpy/OpenCV only).
+- :mod:`gen.config`, :mod:`gen.randomize`, :mod:`gen.render`, :mod:`gen.dataset`,
+  :mod:`gen.distributed`: the generation pipeline (TOML -> seeded scenes -> Cycles -> dataset).
+- :mod:`gen.sim2real`: real captures, their digital twins and the pseudo-real proxy.
+- :mod:`gen.commands`: the ``procam`` subcommands of this package.
+
+Layers and their map: docs/design.md, "Layers".
+"""

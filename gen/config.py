@@ -14,14 +14,172 @@ from typing import Literal
 
 import numpy as np
 
-from . import geometry as geo
-from .errors import ProcamError
-from .randomize import RandomizeConfig
-from .serde import from_dict
-from .spec import (
-    CameraSpec, DistractorSpec, HighlightSpec, LightSpec, ProjectorSpec, RenderSettings,
-    SceneSpec, TableSpec, TagSpec, WorldSpec, mat4, Vec3, _positive,
+from gen.core import geometry as geo
+from gen.core.errors import ProcamError
+from gen.core.serde import from_dict
+from gen.core.spec import (
+    DISTRACTOR_SHAPES, CameraSpec, DistractorSpec, HighlightSpec, LightSpec, ProjectorSpec, RenderSettings,
+    SceneSpec, TableSpec, TagSpec, WorldSpec, mat4, Vec3, positive_fields,
 )
+
+
+Range = tuple[float, float]
+IntRange = tuple[int, int]
+
+
+@dataclass(frozen=True)
+class RandomizeConfig:
+    enabled: bool = True
+    """Randomize scenes; false reproduces the base config for every sequence."""
+    camera_distance_m: Range = (0.85, 1.15)
+    """Camera distance to the tag (m)."""
+    camera_elevation_deg: Range = (50.0, 70.0)
+    """Camera elevation above the table plane (degrees)."""
+    camera_azimuth_deg: Range = (-20.0, 20.0)
+    """Camera azimuth about world z; 0 puts the camera on the -y side (degrees)."""
+    camera_f_scale: Range = (0.9, 1.1)
+    """Multiplier of the config's fx, fy."""
+    camera_target_jitter_m: float = 0.03
+    """Aim point of the camera: the tag position ± this, in x and y (m)."""
+    projector_baseline_m: Range = (0.2, 0.4)
+    """Projector offset from the camera along the camera's x axis (m)."""
+    projector_jitter_m: float = 0.05
+    """Extra projector position jitter in each world axis (m)."""
+    projector_power_scale: Range = (0.7, 1.3)
+    """Multiplier of the projector's power (brightness)."""
+    tag_position_m: Range = (-0.15, 0.15)
+    """Tag centre on the table, world x and y each (m)."""
+    tag_yaw_rad: Range = (-0.6, 0.6)
+    """Tag rotation about world z (rad)."""
+    tag_id: IntRange = (0, 586)
+    """Tag id range (inclusive)."""
+    tag_size_m: Range = (0.08, 0.12)
+    """Side of the tag's black square (m)."""
+    tag_roughness: Range = (0.15, 1.0)
+    """Paper roughness: glossy (low) to matte (1)."""
+    tag_specular: Range = (0.2, 0.6)
+    """Paper specular level."""
+    table_textures: tuple[str, ...] = ("plain", "wood", "noise", "voronoi")
+    """Procedural table patterns to choose from."""
+    table_albedo: Range = (0.06, 0.6)
+    """Mean linear albedo of the table (dark to light)."""
+    table_tint: Range = (0.75, 1.25)
+    """Per-channel multiplier of the table albedo (colour cast), clipped to [0, 1]."""
+    table_roughness: Range = (0.2, 0.9)
+    """Table roughness."""
+    table_specular: Range = (0.2, 0.7)
+    """Table specular level."""
+    table_texture_scale: Range = (3.0, 20.0)
+    """Table texture frequency (1/m)."""
+    table_texture_contrast: Range = (0.0, 0.5)
+    """Table texture contrast."""
+    world_strength: Range = (0.02, 0.12)
+    """World background strength."""
+    world_color: Range = (0.7, 1.0)
+    """Each channel of the world colour."""
+    n_lights: IntRange = (0, 2)
+    """Number of extra lights (inclusive range)."""
+    light_kinds: tuple[str, ...] = ("area", "point", "spot")
+    """Light types to choose from."""
+    light_power_w: Range = (1.0, 8.0)
+    """Extra light power (W)."""
+    light_temperature_k: Range = (2700.0, 6500.0)
+    """Extra light colour temperature (K)."""
+    light_level: Range = (0.6, 1.6)
+    """Overall multiplier of the ambient light (world and lamps)."""
+    n_distractors: IntRange = (0, 3)
+    """Number of distractor objects on the table."""
+    distractor_size_m: Range = (0.03, 0.08)
+    """Distractor width (m)."""
+    distractor_height_m: Range = (0.02, 0.12)
+    """Distractor height (m)."""
+    highlight_size_scale: Range = (1.0, 1.0)
+    """Highlight side as a multiple of the tag size."""
+    highlight_colors: tuple[Vec3, ...] = ((1.0, 0.0, 0.0),)
+    """Highlight colours to choose from (projector RGB)."""
+    exposure_ev: Range = (-0.5, 0.5)
+    """Camera exposure compensation (stops)."""
+    white_balance: Range = (0.9, 1.1)
+    """Per-channel white-balance gain."""
+    shot_noise: Range = (0.0, 0.002)
+    """Shot-noise factor (linear, full scale 1)."""
+    read_noise: Range = (0.0, 0.004)
+    """Read-noise std (linear)."""
+    blur_px: Range = (0.0, 0.7)
+    """Optical blur sigma (px)."""
+    vignetting: Range = (0.0, 0.3)
+    """Vignetting strength."""
+    jpeg_quality: IntRange = (75, 100)
+    """JPEG quality (100 still encodes JPEG); set [0, 0] for lossless."""
+    meter_target: float = 0.18
+    """Auto-exposure target: each scene is metered once (gen.render.meter_scene: mean linear
+    luma of the scene with the projector on) and its frames scaled to this mean before the
+    exposure compensation; 0 = no metering (the rendered level)."""
+    room: bool = True
+    """Stand the table in a room (gen.core.spec.RoomSpec: floor, walls, sky gradient)."""
+    room_wall_distance_m: Range = (1.3, 3.0)
+    """Distance of each wall from the table's centre (m), drawn per wall."""
+    room_table_height_m: Range = (0.7, 0.8)
+    """Height of the table top above the floor (m)."""
+    room_wall_albedo: Range = (0.15, 0.85)
+    """Mean linear albedo of the walls."""
+    room_floor_albedo: Range = (0.05, 0.5)
+    """Mean linear albedo of the floor."""
+    room_tint: Range = (0.8, 1.2)
+    """Per-channel multiplier of the wall and floor albedo (colour cast), clipped to [0, 1]."""
+    room_roughness: Range = (0.3, 1.0)
+    """Wall and floor roughness."""
+    room_texture_contrast: Range = (0.0, 0.5)
+    """Contrast of the noise on walls and floor."""
+    sky_color: Range = (0.3, 1.0)
+    """Each channel of the world's zenith colour (the horizon keeps world_color)."""
+    everyday_shapes: tuple[str, ...] = ("cone", "torus", "monkey", "cup", "rounded_box")
+    """Everyday distractor shapes (gen.core.spec.DISTRACTOR_SHAPES) that replace a drawn primitive."""
+    everyday_fraction: float = 0.5
+    """Chance that a distractor is one of everyday_shapes instead of a cube, cylinder or sphere.
+    The room and these shapes come from a child generator spawned after every other draw,
+    so older seeds keep their scenes, offsets and noise."""
+    projector_black_level: Range | None = None
+    """Projector black level: emitted fraction at pattern value 0, in [0, 1).
+    Unset (default): keep [projector] black_level."""
+    projector_gamma: Range | None = None
+    """Projector response exponent (emitted = black + (1 - black) * v**gamma), > 0; real
+    projectors are about 1.8-2.4 unless linearised. Unset (default): keep [projector] gamma."""
+    projector_blur_px: Range | None = None
+    """Projector blur, Gaussian sigma (projector px) on the pattern values before the
+    response (gen.core.pattern.projector_emission), >= 0. Unset (default): keep [projector] blur_px. The three are drawn after every other value, so leaving them
+    unset keeps older seeds' scenes, offsets and noise exactly."""
+
+    def check(self):
+        out = []
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.type in ("Range", "IntRange") and v[0] > v[1]:
+                out.append((f.name, "min > max", list(v)))
+            elif f.type in ("Range", "IntRange") and f.name.startswith("n_") and v[0] < 0:
+                out.append((f.name, "counts must be >= 0", list(v)))
+        response_limits = {"projector_black_level": (lambda r: 0.0 <= r[0] and r[1] < 1.0, "must lie in [0, 1)"),
+                           "projector_gamma": (lambda r: r[0] > 0, "must be positive"),
+                           "projector_blur_px": (lambda r: r[0] >= 0, "must be >= 0")}
+        for name, (ok, message) in response_limits.items():
+            v = getattr(self, name)
+            if v is not None and v[0] > v[1]:
+                out.append((name, "min > max", list(v)))
+            elif v is not None and not ok(v):
+                out.append((name, message, list(v)))
+        if self.meter_target < 0:
+            out.append(("meter_target", "must be >= 0 (0 = no metering)", self.meter_target))
+        bad = [x for x in self.everyday_shapes if x not in DISTRACTOR_SHAPES]
+        if bad:
+            out.append(("everyday_shapes", f"unknown shapes; known: {', '.join(DISTRACTOR_SHAPES)}", bad))
+        if not 0.0 <= self.everyday_fraction <= 1.0:
+            out.append(("everyday_fraction", "must lie in [0, 1]", self.everyday_fraction))
+        if self.room_wall_distance_m[0] <= 1.0:
+            out.append(("room_wall_distance_m", "walls must stand more than 1 m from the table's centre",
+                        list(self.room_wall_distance_m)))
+        if not self.table_textures:
+            out.append(("table_textures", "needs at least one", []))
+        return out
 
 
 @dataclass(frozen=True)
@@ -44,7 +202,7 @@ class CameraConfig:
     """World point on the optical axis (m)."""
 
     def check(self):
-        return _positive(self, ["width", "height", "fx", "fy"])
+        return positive_fields(self, ["width", "height", "fx", "fy"])
 
 
 @dataclass(frozen=True)

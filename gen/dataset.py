@@ -1,57 +1,23 @@
 """Dataset generation: seeded offset sequences written atomically, resumable.
 
-Layout (DESIGN.md)::
-
-    DATASET/manifest.json           config, seed, versions, counts, split, checksums
-    DATASET/scenes/<id>/spec.json   the exact scene; bases.exr (transport renderer)
-    DATASET/scenes/<id>/labels.jsonl  that scene's rows, written last (= scene done)
-    DATASET/frames/<id>_<step>.png  sRGB frames (and .exr when asked)
-    DATASET/labels.jsonl            all rows, in scene order, written at the end
-
-Scene i draws from ``SeedSequence(seed).spawn(n)[i]``, so any scene can be regenerated
-alone, and a resumed run writes the same labels as an uninterrupted one.
+The files and rows are :mod:`gen.core.dataset_format`'s; one scene's work is
+:func:`gen.sequence.generate_scene`. Scene i draws from ``SeedSequence(seed).spawn(n)[i]``,
+so any scene can be regenerated alone, and a resumed run writes the same labels as an
+uninterrupted one.
 """
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 from pathlib import Path
 
 import numpy as np
 
-from . import geometry as geo
-from .errors import ProcamError
-from .io import (checksums, mismatched, read_image_rgb, read_jsonl, verify_checksums, write_exr, write_json,
-                 write_png, write_text)
-from .serde import to_dict
-
-MANIFEST = "manifest.json"
-FORMAT = "procam-dataset/1"
-
-
-def config_hash(cfg) -> str:
-    """Hash of the whole validated config (the count too: it sets the split).
-
-    Optional randomize ranges left unset (None) are left out, so adding such a field to
-    RandomizeConfig keeps the hash of every existing dataset (and its --resume)."""
-    d = to_dict(cfg)
-    d["randomize"] = {k: v for k, v in d["randomize"].items() if v is not None}
-    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
-
-
-def scene_rng(seed: int, index: int) -> np.random.Generator:
-    """The generator of scene ``index`` of a run with ``seed`` (independent of the count)."""
-    return np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(index,)))
-
-
-def scene_id(index: int) -> str:
-    return f"{index:06d}"
-
-
-def _split(index: int, n: int, test_fraction: float) -> str:
-    n_train = int(round(n * (1.0 - test_fraction)))
-    return "train" if index < n_train else "test"
+from gen.core.dataset_format import FORMAT, MANIFEST, config_hash, read_labels, scene_id
+from gen.core.errors import ProcamError
+from gen.core.io import checksums, read_image_rgb, write_json, write_png, write_text
+from gen.core.serde import to_dict
+from gen.sequence import generate_scene, scene_done
 
 
 def check_out_dir(out: Path, cfg, seed: int) -> dict | None:
@@ -76,8 +42,8 @@ def check_out_dir(out: Path, cfg, seed: int) -> dict | None:
 def prepare(cfg, out, seed: int, sequences: int | None = None, renderer: str | None = None,
             render_device: str | None = None, threads: int | None = None):
     """Validate the run and write its in-progress manifest; returns (cfg, manifest)."""
-    from .config import config_from_dict
-    from .versions import versions
+    from gen.config import config_from_dict
+    from gen.core.versions import versions
 
     d = {}
     if sequences is not None:
@@ -95,7 +61,7 @@ def prepare(cfg, out, seed: int, sequences: int | None = None, renderer: str | N
         raise ProcamError("--seed", "must be >= 0", seed)
     out = Path(out)
     check_out_dir(out, cfg, seed)
-    from .render import check_render_device
+    from gen.render import check_render_device
 
     check_render_device(cfg.render.device)
     manifest = {
@@ -104,53 +70,6 @@ def prepare(cfg, out, seed: int, sequences: int | None = None, renderer: str | N
     }
     write_json(out / MANIFEST, manifest)
     return cfg, manifest
-
-
-def scene_done(out, i: int) -> bool:
-    return (Path(out) / "scenes" / scene_id(i) / "labels.jsonl").exists()
-
-
-def generate_scene(cfg, out, seed: int, i: int) -> str:
-    """Render and write scene ``i`` of a run (idempotent: a finished scene is skipped).
-
-    Everything is drawn from :func:`scene_rng` (seed, i), so the result does not depend on
-    which process or machine makes it.
-    """
-    from .camera_pipeline import apply
-    from .labels import frame_labels
-    from .randomize import sample_config
-    from .render import FrameRenderer, lock_exposure
-
-    out = Path(out)
-    sid = scene_id(i)
-    sdir = out / "scenes" / sid
-    if scene_done(out, i):
-        return sid
-    n, seq = cfg.dataset.sequences, cfg.sequence
-    rng = scene_rng(seed, i)
-    spec, pipe, factors = sample_config(cfg, rng)
-    o0 = _draw_initial(rng, seq)
-    frame_rng = np.random.default_rng(rng.integers(0, 2**63 - 1))
-    pipe = lock_exposure(cfg, spec, pipe)  # exposure locked per scene (no draws)
-    write_text(sdir / "spec.json", spec.to_json() + "\n")
-    fr = FrameRenderer(spec, cfg.render, cfg.dataset.renderer)
-    if cfg.dataset.renderer == "transport":
-        fr.compositor.bases.save(sdir / "bases.exr")
-    rows = []
-    for k, off in enumerate(seq.offsets(o0)):
-        T_b = geo.apply_offset(spec.projector.T, off)
-        linear = fr.frame(T_b)
-        name = f"frames/{sid}_{k:02d}.png"
-        write_png(out / name, apply(linear, pipe, frame_rng))
-        if cfg.dataset.write_exr:
-            write_exr(out / name.replace(".png", ".exr"), {"": linear})
-        row = {"scene_id": sid, "step": k, "split": _split(i, n, cfg.dataset.test_fraction), "frame": name}
-        row.update(frame_labels(spec, T_b, dof=seq.dof))
-        row["camera_pipeline"] = to_dict(pipe)
-        row["factors"] = factors
-        rows.append(row)
-    write_text(sdir / "labels.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
-    return sid
 
 
 def generate(cfg, out, seed: int, sequences: int | None = None, renderer: str | None = None,
@@ -170,7 +89,7 @@ def generate(cfg, out, seed: int, sequences: int | None = None, renderer: str | 
     todo = [i for i in range(n) if not scene_done(out, i)]
     rss = None
     if executor == "ray":
-        from .distributed import run_ray
+        from gen.distributed import run_ray
 
         rss = run_ray(cfg, out, seed, todo, address=address, workers=workers, recycle_every=recycle_every,
                       progress=progress)
@@ -181,12 +100,6 @@ def generate(cfg, out, seed: int, sequences: int | None = None, renderer: str | 
         raise ProcamError("--executor", "must be local or ray", executor)
     man = _finish(Path(out), manifest, n, cfg)
     return man if rss is None else dict(man, ray_worker_peak_rss_mb=rss)  # returned, not written
-
-
-def _draw_initial(rng, seq) -> np.ndarray:
-    from .transport import draw_offset
-
-    return draw_offset(rng, seq.dof, seq.offset_range_m, seq.rot_range_rad)
 
 
 def _finish(out: Path, manifest: dict, n: int, cfg) -> dict:
@@ -207,33 +120,6 @@ def _finish(out: Path, manifest: dict, n: int, cfg) -> dict:
     )
     write_json(out / MANIFEST, manifest)
     return manifest
-
-
-def load_manifest(root) -> dict:
-    """The manifest of a complete dataset; ProcamError if missing, corrupt or incomplete."""
-    m = Path(root) / MANIFEST
-    if not m.is_file():
-        raise ProcamError("--data", "no procam dataset here (manifest.json missing)", str(root))
-    try:
-        man = json.loads(m.read_text())
-    except json.JSONDecodeError as e:
-        raise ProcamError("--data", f"corrupt manifest.json: {e}", str(root)) from None
-    if man.get("format") != FORMAT or not man.get("complete"):
-        raise ProcamError("--data", "dataset is incomplete or of another format; rerun procam gen", str(root))
-    verify_checksums(root, man.get("checksums"), "--data", required=("labels.jsonl",))  # docs/design.md#loading-shared-files-safely
-    return man
-
-
-def read_labels(root, split: str | None = None) -> list[dict]:
-    """Label rows of ``split`` (None/all: every row); frame and scene_id must stay inside ``root``."""
-    rows = read_jsonl(Path(root) / "labels.jsonl", root, ("frame", "scene_id"))
-    return [r for r in rows if split in (None, "all") or r["split"] == split]
-
-
-def verify(root) -> list[str]:
-    """Files whose checksum does not match the manifest (empty when all verify)."""
-    man = json.loads((Path(root) / MANIFEST).read_text())
-    return mismatched(root, man["checksums"])
 
 
 def contact_sheet(root, out, n: int = 16, cols: int = 4, tile: int = 256) -> Path:

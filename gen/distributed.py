@@ -9,7 +9,7 @@ With no ``--address`` a local Ray is started on loopback.
 """
 from __future__ import annotations
 
-from gen.errors import ProcamError
+from gen.core.errors import ProcamError
 
 
 def _scene_task(cfg_dict: dict, out: str, seed: int, i: int) -> tuple[str, int, float]:
@@ -18,7 +18,7 @@ def _scene_task(cfg_dict: dict, out: str, seed: int, i: int) -> tuple[str, int, 
     import resource
 
     from gen.config import config_from_dict
-    from gen.dataset import generate_scene
+    from gen.sequence import generate_scene
 
     sid = generate_scene(config_from_dict(cfg_dict), out, seed, i)
     return sid, os.getpid(), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -36,7 +36,7 @@ def run_ray(cfg, out, seed: int, todo: list[int], address: str | None, workers: 
         raise ProcamError("--executor", "ray is not installed", "ray", hint="pip install 'ray==2.61.0'") from None
     from tqdm import tqdm
 
-    from gen.serde import to_dict
+    from gen.core.serde import to_dict
 
     if workers < 1:
         raise ProcamError("--workers", "must be >= 1", workers)
@@ -70,12 +70,6 @@ def run_ray(cfg, out, seed: int, todo: list[int], address: str | None, workers: 
             ray.shutdown()
 
 
-def _local_gpus(cfg) -> int:
-    if cfg.render.device == "cpu":
-        return 0
-    try:
-        import torch
-
-        return torch.cuda.device_count()
-    except Exception:
-        return 0
+def _local_gpus(cfg) -> int | None:
+    """GPUs a local Ray offers: 0 for a CPU render, else None (Ray detects them itself)."""
+    return 0 if cfg.render.device == "cpu" else None

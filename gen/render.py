@@ -11,11 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import geometry as geo
-from . import pattern as pat
-from .io import read_exr
-from .labels import frame_labels  # noqa: F401  (re-exported)
-from .spec import RenderSettings, SceneSpec
+from gen.core import geometry as geo
+from gen.core import pattern as pat
+from gen.core.io import read_exr
+from gen.core.dataset_format import frame_labels  # noqa: F401  (re-exported)
+from gen.core.spec import RenderSettings, SceneSpec
 
 
 def render_exr(spec: SceneSpec, emission: np.ndarray, settings: RenderSettings, exr_path,
@@ -39,7 +39,7 @@ def _device_errors(device: str):
     try:
         yield
     except blender_scenes.RenderDeviceError as e:
-        from .errors import ProcamError
+        from gen.core.errors import ProcamError
 
         raise ProcamError("--render-device", str(e), device, hint="use --render-device cpu") from None
 
@@ -91,12 +91,12 @@ def scaled_camera_spec(spec: SceneSpec, width: int) -> SceneSpec:
 
 def meter_scene(spec: SceneSpec, settings: RenderSettings, target: float) -> float:
     """A rig camera's auto-exposure, locked for a scene or trial: the gain
-    (gen.camera_pipeline.meter) that brings the mean luma of the scene, lit by its ambient
+    (gen.core.camera_pipeline.meter) that brings the mean luma of the scene, lit by its ambient
     light and the projector showing the highlight on the tag (true extrinsic), to ``target``.
     One small Cycles render (METER_SCALE, METER_SAMPLES); deterministic for a spec."""
     import dataclasses
 
-    from .camera_pipeline import meter
+    from gen.core.camera_pipeline import meter
 
     small = scaled_camera_spec(spec, max(METER_MIN_PX, int(round(spec.camera.width * METER_SCALE))))
     st = dataclasses.replace(settings, samples=METER_SAMPLES, denoise=False)
@@ -119,7 +119,7 @@ def render_bases(spec: SceneSpec, settings: RenderSettings):
     """One Cycles render with the projector emitting white -> transport Bases (light groups
     per emitter, Position and Normal passes), at ``settings.bases()``: by default at most 16
     samples with the light groups denoised (benchmarks/relight.py measures the fidelity)."""
-    from .transport import Bases
+    from gen.core.transport import Bases
 
     white = np.ones((spec.projector.height, spec.projector.width, 3), np.float32)
     return Bases.from_render(render_linear(spec, white, settings.bases(), data_passes=True))
@@ -134,20 +134,20 @@ class FrameRenderer:
 
     def __init__(self, spec: SceneSpec, settings: RenderSettings, renderer: str = "transport", bases=None):
         if renderer not in ("transport", "cycles"):
-            from .errors import ProcamError
+            from gen.core.errors import ProcamError
 
             raise ProcamError("--renderer", "must be transport or cycles", renderer)
         self.spec, self.settings, self.renderer = spec, settings, renderer
         self._compositor = None
         if bases is not None:
-            from .transport import Compositor
+            from gen.core.transport import Compositor
 
             self._compositor = Compositor(spec, bases)
 
     @property
     def compositor(self):
         if self._compositor is None:
-            from .transport import Compositor
+            from gen.core.transport import Compositor
 
             self._compositor = Compositor(self.spec, render_bases(self.spec, self.settings))
         return self._compositor

@@ -38,5 +38,5 @@ def run_cli(*args, cwd=ROOT):
     import subprocess
     import sys
 
-    return subprocess.run([sys.executable, "-m", "gen.cli", *map(str, args)], cwd=cwd,
+    return subprocess.run([sys.executable, "-m", "procam", *map(str, args)], cwd=cwd,
                           capture_output=True, text=True, timeout=600)

@@ -5,8 +5,8 @@ import sys
 
 from conftest import ROOT
 
-PURE = ["gen", "gen.geometry", "gen.spec", "gen.config", "gen.pattern", "gen.camera_pipeline",
-        "gen.io", "gen.detect", "gen.tagimage", "gen.render", "gen.cli", "train", "eval"]
+PURE = ["gen", "gen.core.geometry", "gen.core.spec", "gen.config", "gen.core.pattern", "gen.core.camera_pipeline",
+        "gen.core.io", "gen.core.detect", "gen.core.tagimage", "gen.render", "gen.cli", "train", "eval"]
 
 
 def test_pure_core_and_train_do_not_import_bpy():

@@ -1,11 +1,11 @@
-"""Tag detection a rig would get (gen.detect.find_tag) and refused scene geometry."""
+"""Tag detection a rig would get (gen.core.detect.find_tag) and refused scene geometry."""
 import dataclasses
 
 import numpy as np
 import pytest
 
 from gen.config import load_config, override, scene_from_config
-from gen.errors import ProcamError
+from gen.core.errors import ProcamError
 
 from conftest import DEFAULT_CONFIG, ROOT, run_cli
 
@@ -21,8 +21,8 @@ def test_find_tag_in_dim_far_rooms_with_small_tags():
     a 0.06 m tag at 1.47 m, light level 0.37): such a trial is a tag miss."""
     from eval.closed_loop import trial_rng
     from eval.rig import SimRig
-    from gen.detect import detect_tags, find_tag
-    from gen.pattern import tag_corners_px
+    from gen.core.detect import detect_tags, find_tag
+    from gen.core.pattern import tag_corners_px
     from gen.randomize import sample_config
     from gen.render import FrameRenderer
 
@@ -47,8 +47,8 @@ def test_find_tag_maps_scaled_corners_back_to_pixel_centres():
     synthetic tag the scaled search and the direct one agree within 0.1 px."""
     import cv2
 
-    from gen.detect import _detect, find_tag
-    from gen.tagimage import aruco_dictionary
+    from gen.core.detect import _detect, find_tag
+    from gen.core.tagimage import aruco_dictionary
 
     marker = cv2.aruco.generateImageMarker(aruco_dictionary("tag36h11"), 5, 80, borderBits=1)
     img = np.full((200, 200), 255, np.uint8)
@@ -70,7 +70,7 @@ def test_devices_below_the_table_or_occluded_are_refused(tmp_path):
     with pytest.raises(ProcamError) as e:
         scene_from_config(dataclasses.replace(cfg, projector=dataclasses.replace(cfg.projector, position=(0.3, -0.5, -0.02))))
     assert e.value.field == "projector.position"
-    from gen.spec import DistractorSpec
+    from gen.core.spec import DistractorSpec
 
     # a 0.2 m box halfway along the camera's line of sight to the tag
     mid = np.asarray(cfg.camera.position) * 0.5

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from gen.dataset import verify
+from gen.core.dataset_format import verify
 
 from conftest import DEFAULT_CONFIG, ROOT
 
@@ -32,11 +32,11 @@ def _ray_task_pids():
 
 def test_ray_two_workers_match_local_and_survive_a_killed_worker(tmp_path):
     local = tmp_path / "local"
-    r = subprocess.run([sys.executable, "-m", "gen.cli", "gen", *ARGS, "--out", str(local)], cwd=ROOT,
+    r = subprocess.run([sys.executable, "-m", "procam", "gen", *ARGS, "--out", str(local)], cwd=ROOT,
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     dist = tmp_path / "ray"
-    p = subprocess.Popen([sys.executable, "-m", "gen.cli", "gen", *ARGS, "--out", str(dist), "--executor", "ray",
+    p = subprocess.Popen([sys.executable, "-m", "procam", "gen", *ARGS, "--out", str(dist), "--executor", "ray",
                           "--workers", "2", "--recycle-every", "2"], cwd=ROOT,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     killed = None

@@ -23,7 +23,7 @@ def test_oracle_converges_in_the_steps_alpha_and_eps_imply():
     e_k < ε: k = ceil(log(ε / e_0) / log(1 - α)) updates, on every trial."""
     cfg = cfg_at(128, 4)
     for alpha, eps in [(0.5, 2e-4), (0.3, 1e-4)]:
-        ecfg = EvalConfig(trials=3, step=alpha, eps_m=eps, max_iters=50, policies=("oracle",), tag_pose="truth")
+        ecfg = EvalConfig(trials=3, alpha=alpha, eps_m=eps, max_iters=50, policies=("oracle",), tag_pose="truth")
         results, summary = evaluate(cfg, ecfg, progress=False)
         for r in results:
             assert r.converged and not r.lost
@@ -100,7 +100,7 @@ def test_report_files(report):
 
 @pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian's chromium is installed by .ci/run")
 def test_report_renders_in_headless_chromium(report, tmp_path):
-    from gen.io import read_image_rgb
+    from gen.core.io import read_image_rgb
 
     shot = tmp_path / "shot.png"
     base = ["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars"]
@@ -139,8 +139,8 @@ def test_eval_bad_input(tmp_path):
         assert len(r.stderr.strip().splitlines()) == 1
         return r.stderr
 
-    assert "step" in fails("--step", "1.5", "--policy", "oracle")
-    assert "step" in fails("--step", "0", "--policy", "oracle")
+    assert "alpha" in fails("--step", "1.5", "--policy", "oracle")  # the old flag name still works
+    assert "alpha" in fails("--alpha", "0", "--policy", "oracle")
     assert "trials" in fails("--trials", "0", "--policy", "oracle")
     assert "--model" in fails("--policy", "model")
     assert not (tmp_path / "o").exists()
@@ -260,9 +260,9 @@ def test_geometric_steps_towards_a_highlight_cut_by_an_object():
     from eval.closed_loop import Context
     from eval.policies import GeometricPolicy
     from eval.rig import RigView, SimRig
-    from gen import geometry as geo
-    from gen.camera_pipeline import CameraPipeline, apply
-    from gen.detect import find_tag, highlight_corners, highlight_region
+    from gen.core import geometry as geo
+    from gen.core.camera_pipeline import CameraPipeline, apply
+    from gen.core.detect import find_tag, highlight_corners, highlight_region
     from gen.render import FrameRenderer
 
     cfg = cfg_at(256, 8)

@@ -8,7 +8,7 @@ from eval.gap_metrics import (
     ClassifierConfig, domain_classifier_accuracy, fid, frechet_distance, kid, mmd2_unbiased,
     psnr, region_box, ssim, ssim_map,
 )
-from gen.errors import ProcamError
+from gen.core.errors import ProcamError
 
 
 def _k(x, y):

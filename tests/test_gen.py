@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from gen.config import load_config
-from gen.dataset import config_hash, load_manifest, read_labels, scene_rng, verify
+from gen.core.dataset_format import config_hash, load_manifest, read_labels, verify
+from gen.sequence import scene_rng
 from gen.randomize import sample_config
 
 from conftest import DEFAULT_CONFIG, ROOT, run_cli
@@ -19,7 +20,7 @@ TINY = ["--width", "96", "--height", "96", "--samples", "4"]
 
 
 def gen_cmd(out, n, *extra):
-    return [sys.executable, "-m", "gen.cli", "gen", "--config", str(DEFAULT_CONFIG), "--out", str(out),
+    return [sys.executable, "-m", "procam", "gen", "--config", str(DEFAULT_CONFIG), "--out", str(out),
             "--sequences", str(n), "--seed", "7", *TINY, *extra]
 
 
@@ -142,7 +143,7 @@ def test_transport_and_cycles_datasets_have_identical_labels(tmp_path, clean_run
 
 
 def test_preview_contact_sheet(tmp_path, clean_run):
-    from gen.io import read_image_rgb
+    from gen.core.io import read_image_rgb
 
     r = run_cli("preview", clean_run, "--out", tmp_path / "sheet.png")
     assert r.returncode == 0, r.stderr

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from gen import geometry as geo
-from gen import pattern as pat
+from gen.core import geometry as geo
+from gen.core import pattern as pat
 
 
 def test_look_at_is_a_right_handed_opencv_frame():
@@ -63,7 +63,7 @@ def test_pattern_is_antialiased_with_exact_area():
 
 
 def test_projector_response():
-    from gen.spec import ProjectorSpec
+    from gen.core.spec import ProjectorSpec
 
     p = ProjectorSpec(black_level=0.1, gamma=2.0)
     e = pat.projector_emission(p, np.array([[[0.0, 0.5, 1.0]]]))

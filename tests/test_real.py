@@ -67,7 +67,7 @@ def test_import_accepts_the_pseudo_real_set(world):
     on the proxy's glossy paper a specular gradient across the ink biases them (measured
     up to 1.0 px on one sequence, 0.05-0.45 px on the others), and strong noise, JPEG 60-70
     and the undistortion's resampling add a little."""
-    from gen.capture import load_real
+    from gen.sim2real.capture import load_real
 
     cap, rows = load_real(world["real"])
     assert cap.proxy and len(rows) == 20 and not np.any(cap.dist_cam)
@@ -87,18 +87,18 @@ def test_import_accepts_the_pseudo_real_set(world):
           f"the lens had moved them {moved.min():.2f}-{moved.max():.2f} px")
     assert np.median(errs) < 0.5 and errs.max() < 1.5
     man = json.loads((world["real"] / "manifest.json").read_text())
-    from gen.io import sha256_file
+    from gen.core.io import sha256_file
 
     assert all(sha256_file(world["real"] / f) == h for f, h in man["checksums"].items())
     assert "procam" in man["versions"]
 
 
 def test_distortion_round_trip_lands_on_the_lens_model():
-    """A dot drawn at pinhole pixel p appears, after :func:`gen.capture.distort`, where
+    """A dot drawn at pinhole pixel p appears, after :func:`gen.sim2real.capture.distort`, where
     cv2.projectPoints with the same K and distortion puts it; undistort brings it back to p.
     Bounds 0.05 px / 0.1 px: centroid of a bilinearly resampled Gaussian dot (sigma 2 px)."""
-    from gen.capture import distort, undistort
-    from gen.pseudo_real import DEFAULT_DIST
+    from gen.sim2real.capture import distort, undistort
+    from gen.sim2real.pseudo_real import DEFAULT_DIST
 
     K = np.array([[640.0, 0, 159.5], [0, 640.0, 159.5], [0, 0, 1]])
     dist = np.array(DEFAULT_DIST)
@@ -190,9 +190,9 @@ def test_twin_highlight_corners_within_1px_of_the_pseudo_real(world):
     a specular gradient across the tag, 0.1-0.4 px elsewhere). The corners detected in the
     twin's render agree with its geometry within 1 px (test_render's bound for a highlight
     edge on the ink/paper edge, at the same 64 samples)."""
-    from gen.capture import load_real
-    from gen.detect import highlight_corners
-    from gen.io import read_image_rgb
+    from gen.sim2real.capture import load_real
+    from gen.core.detect import highlight_corners
+    from gen.core.io import read_image_rgb
 
     _, rows = load_real(world["twin"])
     truth = _truth(world["src"])
@@ -218,8 +218,8 @@ def test_twin_appearance_is_fitted(world):
     exposure; only a twin with the tag, paper and highlight in place can beat it) by at least
     3 dB, and a mid-grey image by more. Measured here: twin 24-30 dB, constant 10-14 dB."""
     from eval.gap_metrics import psnr, region_box
-    from gen.capture import load_real
-    from gen.io import read_image_rgb
+    from gen.sim2real.capture import load_real
+    from gen.core.io import read_image_rgb
 
     _, real_rows = load_real(world["real"])
     _, rows = load_real(world["twin"])
@@ -298,7 +298,7 @@ def test_killed_twin_resumes_to_the_same_twin(world, tmp_path):
     import time
 
     out = tmp_path / "twin"
-    cmd = [sys.executable, "-m", "gen.cli", "twin", "--real", str(world["real"]), "--out", str(out), "--samples", "64"]
+    cmd = [sys.executable, "-m", "procam", "twin", "--real", str(world["real"]), "--out", str(out), "--samples", "64"]
     p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     marker = tmp_path / ".twin.partial" / "sequences" / "000.jsonl"
     deadline = time.time() + 300
@@ -325,9 +325,9 @@ def test_gap_with_a_tag_plane_model_known_answer(world, tmp_path):
     reported open-loop mean absolute error on the real set equals the one recomputed here."""
     from test_tagplane import _constant_tagplane_checkpoint
 
-    from eval.policies import correction_from_displacement
-    from gen.capture import load_real
-    from gen.detect import tag_pose_from_corners
+    from gen.core.geometry import correction_from_displacement
+    from gen.sim2real.capture import load_real
+    from gen.core.detect import tag_pose_from_corners
 
     ck = _constant_tagplane_checkpoint(tmp_path / "tp.pt", [5.0, -2.5, 9.0, 0.0])
     out = tmp_path / "gap"

@@ -4,11 +4,15 @@ import dataclasses
 import numpy as np
 import pytest
 
-from gen import detect, geometry as geo, pattern as pat
-from gen.camera_pipeline import CameraPipeline, apply
+from gen.core import detect
+
+from gen.core import geometry as geo
+
+from gen.core import pattern as pat
+from gen.core.camera_pipeline import CameraPipeline, apply
 from gen.config import scene_from_config
 from gen.render import render_cycles_frame, render_linear
-from gen.spec import RenderSettings
+from gen.core.spec import RenderSettings
 
 from conftest import SAMPLES, small_config
 
@@ -113,7 +117,7 @@ def test_red_region_with_offset_matches_highlight_corners(small_spec, frames, of
 
 def test_camera_pipeline_meter_gain():
     """meter(): mean linear luma to the target; the pipeline applies it before exposure."""
-    from gen.camera_pipeline import meter
+    from gen.core.camera_pipeline import meter
 
     img = np.full((8, 8, 3), 0.045, np.float32)
     assert np.isclose(meter(img, 0.18), 4.0)
@@ -132,10 +136,10 @@ def test_camera_pipeline_meter_gain():
 def test_scene_metering_exposes_for_mid_grey(small_spec):
     """The small metering render (1/4 size, 16 samples) sets the full frame's mean linear
     luma to the target within 3 % (measured 0.3 %), the same gain on every call."""
-    from gen.camera_pipeline import LUMA
+    from gen.core.camera_pipeline import LUMA
     from gen.render import meter_scene
 
-    from gen.camera_pipeline import METER_HEADROOM
+    from gen.core.camera_pipeline import METER_HEADROOM
 
     g = meter_scene(small_spec, SETTINGS, 0.18)
     assert g == meter_scene(small_spec, SETTINGS, 0.18)
@@ -154,7 +158,7 @@ def test_everyday_distractors_fit_their_boxes():
     import bpy
 
     from blender_scenes.scene import build_scene
-    from gen.spec import DISTRACTOR_SHAPES, DistractorSpec, RoomSpec
+    from gen.core.spec import DISTRACTOR_SHAPES, DistractorSpec, RoomSpec
 
     shapes = [s for s in DISTRACTOR_SHAPES if s not in ("cube", "cylinder", "sphere")]
     ds = tuple(DistractorSpec(shape=s, position=(0.3, -0.3 + 0.15 * k, 0.0), size_m=0.06, height_m=0.09, yaw=0.0)
@@ -177,7 +181,7 @@ def test_room_and_everyday_shapes_keep_older_seeds():
     """The room and the everyday shapes come from a spawned child generator: every other
     value of a scene, and every later draw from the scene's generator, stay as before."""
     from gen.config import load_config
-    from gen.dataset import scene_rng
+    from gen.sequence import scene_rng
     from gen.randomize import sample_config
 
     from conftest import DEFAULT_CONFIG

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import torch
 
-from gen.errors import ProcamError
+from gen.core.errors import ProcamError
 
 from conftest import DEFAULT_CONFIG, ROOT, run_cli
 
@@ -35,7 +35,7 @@ class Payload:
 
 def _rewrite_checksums(root: Path) -> None:
     """Recompute a manifest's checksums, as someone crafting a consistent folder would."""
-    from gen.io import checksums, write_json
+    from gen.core.io import checksums, write_json
 
     man = json.loads((root / "manifest.json").read_text())
     man["checksums"] = checksums(root)
@@ -83,12 +83,12 @@ def test_the_payload_runs_under_an_unsafe_load(crafted, tmp_path):
     assert not crafted["marker"].exists()
 
 
-#: Runs ``gen.cli.main(argv)`` (what the ``procam`` script calls) for each command in one
+#: Runs ``procam.cli.main(argv)`` (what the ``procam`` script calls) for each command in one
 #: fresh interpreter, so torch is imported once: the exit code it returns and everything
 #: written to stderr (warnings included; a traceback counts as one) per command, as JSON.
 _DRIVER = """
 import contextlib, io, json, sys, traceback
-from gen.cli import main
+from procam.cli import main
 out = {}
 for name, argv in json.loads(sys.argv[1]).items():
     err = io.StringIO()
@@ -132,7 +132,7 @@ def cli_runs(tiny_ds, crafted):
     }
     cmds = {k: [str(a) for a in v] for k, v in cmds.items()}
     run = dict(cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    predict = subprocess.Popen([sys.executable, "-m", "gen.cli", "predict", "--model", str(ck), "--image",
+    predict = subprocess.Popen([sys.executable, "-m", "procam", "predict", "--model", str(ck), "--image",
                                 str(tiny_ds / "frames" / "000000_00.png"), "--device", "cpu"], **run)
     driver = subprocess.Popen([sys.executable, "-c", _DRIVER, json.dumps(cmds)], **run)
     out_d, err_d = driver.communicate(timeout=300)
@@ -174,7 +174,7 @@ def test_a_flipped_byte_in_a_frame_is_caught(cli_runs, crafted):
 
 def test_a_change_after_a_first_load_is_still_caught(tiny_ds, tmp_path):
     """The per-process memo of verified folders keys on file stats: a later change is re-hashed."""
-    from gen.dataset import load_manifest
+    from gen.core.dataset_format import load_manifest
 
     ds = tmp_path / "ds"
     shutil.copytree(tiny_ds, ds)
@@ -254,7 +254,7 @@ def test_foreign_plain_files_get_one_line_errors(tmp_path):
     ("frames\\..\\..\\x.png", False), ("", False), (None, False), (3, False),
 ])
 def test_safe_join_known_answers(tmp_path, rel, ok):
-    from gen.io import safe_join
+    from gen.core.io import safe_join
 
     if ok:
         assert safe_join(tmp_path, rel, "row") == tmp_path / rel
@@ -264,7 +264,7 @@ def test_safe_join_known_answers(tmp_path, rel, ok):
 
 
 def test_safe_join_refuses_a_symlink_out(tmp_path):
-    from gen.io import safe_join
+    from gen.core.io import safe_join
 
     root = tmp_path / "root"
     (root / "frames").mkdir(parents=True)
@@ -277,9 +277,9 @@ def test_safe_join_refuses_a_symlink_out(tmp_path):
 
 
 def _normalized_capture(root: Path) -> Path:
-    """A small normalized capture written by gen.capture's own writers (what import-real writes)."""
-    from gen.capture import REAL_FORMAT, Capture, frame_row, write_manifest
-    from gen.io import write_json, write_png, write_text
+    """A small normalized capture written by gen.sim2real.capture's own writers (what import-real writes)."""
+    from gen.sim2real.capture import REAL_FORMAT, Capture, frame_row, write_manifest
+    from gen.core.io import write_json, write_png, write_text
 
     K = np.array([[80.0, 0, 32], [0, 80.0, 32], [0, 0, 1]])
     Kp = np.array([[900.0, 0, 512], [0, 900.0, 384], [0, 0, 1]])
@@ -299,7 +299,7 @@ def _normalized_capture(root: Path) -> Path:
 
 
 def test_capture_rows_stay_inside_and_match_their_checksums(tmp_path):
-    from gen.capture import load_real
+    from gen.sim2real.capture import load_real
 
     real = _normalized_capture(tmp_path / "real")
     cap, rows = load_real(real)
@@ -330,7 +330,7 @@ def test_capture_rows_stay_inside_and_match_their_checksums(tmp_path):
 
 
 def test_frames_csv_paths_stay_inside_the_capture(tmp_path):
-    from gen.capture import read_frames_csv
+    from gen.sim2real.capture import read_frames_csv
 
     csv = tmp_path / "frames.csv"
     csv.write_text("image,sequence,step,dx_m,dy_m,ambient\n"

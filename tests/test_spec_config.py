@@ -4,8 +4,8 @@ import json
 import pytest
 
 from gen.config import config_from_dict, load_config, scene_from_config
-from gen.errors import ProcamError
-from gen.spec import SceneSpec
+from gen.core.errors import ProcamError
+from gen.core.spec import SceneSpec
 
 from conftest import DEFAULT_CONFIG, run_cli
 
@@ -66,7 +66,7 @@ def test_help_is_fast_and_light():
     import sys
     import time
 
-    code = "import sys, gen.cli; gen.cli.build_parser().format_help(); print(json.dumps(sorted(m for m in ('bpy','torch','cv2') if m in sys.modules)))"
+    code = "import sys, procam.cli; procam.cli.build_parser().format_help(); print(json.dumps(sorted(m for m in ('bpy','torch','cv2') if m in sys.modules)))"
     r = subprocess.run([sys.executable, "-c", "import json;" + code], capture_output=True, text=True)
     assert json.loads(r.stdout) == []
     t = time.perf_counter()

@@ -7,10 +7,10 @@ import pytest
 
 from eval import structured_light as sl
 from eval.rig import RigView, SimRig
-from gen import geometry as geo
-from gen.camera_pipeline import CameraPipeline
+from gen.core import geometry as geo
+from gen.core.camera_pipeline import CameraPipeline
 from gen.render import FrameRenderer
-from gen.spec import RenderSettings
+from gen.core.spec import RenderSettings
 
 from conftest import DEFAULT_CONFIG, SAMPLES, run_cli
 

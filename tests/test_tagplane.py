@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from gen import geometry as geo
-from gen.detect import highlight_displacement, tag_plane_points
-from gen.pattern import highlight_corners_px, tag_corners_px
+from gen.core import geometry as geo
+from gen.core.detect import highlight_displacement, tag_plane_points
+from gen.core.pattern import highlight_corners_px, tag_corners_px
 from train.roi import tag_plane_crop, tag_plane_crop_matrix, tag_plane_window
 from train.tagplane import TagPlaneInput, is_visible
 
@@ -53,7 +53,7 @@ def test_displacement_jacobian_recovers_the_correction(small_spec, offset):
     displacement d (geometry, no rendering); the shared Jacobian (believed ray, plane normal)
     maps d back to the correction ``label = -offset``. First order in the offset: the error
     is under 2% of |offset| + 2 µm (the ray's direction changes by |offset| / 1 m)."""
-    from eval.policies import correction_from_displacement
+    from gen.core.geometry import correction_from_displacement
 
     o = np.array(offset)
     T_b = geo.apply_offset(small_spec.projector.T, o)
@@ -80,7 +80,7 @@ def test_visibility_label():
 @pytest.fixture(scope="module")
 def compositor(small_spec):
     from gen.render import FrameRenderer
-    from gen.spec import RenderSettings
+    from gen.core.spec import RenderSettings
 
     return FrameRenderer(small_spec, RenderSettings(samples=16), "transport").compositor
 
@@ -95,7 +95,7 @@ def test_highlight_lands_in_the_crop_where_the_target_says(small_spec, composito
     is left is the bilinear resampling of the edges and the pattern's projector pixels). The training target is the corners' mean, which is the
     same point for a parallelogram: at (6, 4) mm the two differ by 0.01 crop px, at (-30, 20)
     mm the perspective-distorted highlight puts them 0.4 px apart, so both are checked."""
-    from gen.pattern import highlight_emission
+    from gen.core.pattern import highlight_emission
 
     inp = TagPlaneInput()
     T_b = geo.apply_offset(small_spec.projector.T, np.array(offset))
@@ -142,7 +142,8 @@ def test_model_policy_units_coarse_step_and_lost(small_spec, tmp_path):
     displacement of (0.1, -0.05) tag sides, i.e. (10, -5) mm on the 0.10 m tag, which the
     policy turns into the shared Jacobian's correction; a visibility logit of -9 in both views
     makes the policy lost (None) instead of predicting a small correction."""
-    from eval.policies import ModelPolicy, correction_from_displacement
+    from eval.policies import ModelPolicy
+    from gen.core.geometry import correction_from_displacement
     from train.predict import Predictor
 
     img = np.zeros((small_spec.camera.height, small_spec.camera.width, 3), np.uint8)
@@ -171,10 +172,10 @@ def test_predict_cli_tagplane_known_answer(small_spec, compositor, tmp_path):
 
     import cv2
 
-    from eval.policies import correction_from_displacement
-    from gen.camera_pipeline import CameraPipeline, apply
-    from gen.detect import find_tag, tag_pose_from_corners
-    from gen.pattern import highlight_emission, projector_emission
+    from gen.core.geometry import correction_from_displacement
+    from gen.core.camera_pipeline import CameraPipeline, apply
+    from gen.core.detect import find_tag, tag_pose_from_corners
+    from gen.core.pattern import highlight_emission, projector_emission
 
     T_b = geo.apply_offset(small_spec.projector.T, np.array([0.004, -0.002]))
     black = projector_emission(small_spec.projector, np.zeros((small_spec.projector.height,

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from gen.errors import ProcamError
+from gen.core.errors import ProcamError
 from train.config import TrainConfig
 from train.loop import train
 from train.model import load_checkpoint, model_from_checkpoint
@@ -41,11 +41,12 @@ def test_training_loss_falls(tiny_ds, tmp_path):
     from torch.utils.data import DataLoader
 
     from train.data import FrameDataset
-    from train.loop import evaluate, input_transform, make_meta
+    from train.data import InputTransform
+    from train.loop import evaluate, make_meta
     from train.model import OffsetRegressor
 
     cfg = small_cfg(tiny_ds, tmp_path / "run", epochs=30, batch_size=4, lr=1e-3, val_fraction=0.0)
-    ds = FrameDataset(tiny_ds, "train", input_transform(make_meta(cfg), train=False, corners="label"), cfg.label_scale)
+    ds = FrameDataset(tiny_ds, "train", InputTransform.from_meta(make_meta(cfg), train=False, corners="label"), cfg.label_scale)
     dl = DataLoader(ds, batch_size=20)
     torch.manual_seed(cfg.seed)
     before = evaluate(OffsetRegressor("resnet18", 2), dl, "cpu", cfg.label_scale, ["x", "y"])["val_l2_mean_mm"]
@@ -61,7 +62,7 @@ def test_validation_is_carved_from_training_scenes(tiny_ds, tmp_path):
     val_fraction 0.25 the last one validates, the other three train, and no test-split scene
     is in either list. Validation detects the tag as at test time: every one of the val
     scene's 5 frames is either scored or counted as a miss, never cropped with the label."""
-    from gen.dataset import read_labels
+    from gen.core.dataset_format import read_labels
 
     train(small_cfg(tiny_ds, tmp_path / "run", max_steps=2, val_fraction=0.25), progress=False)
     meta = load_checkpoint(tmp_path / "run" / "best.pt")["meta"]
@@ -71,7 +72,7 @@ def test_validation_is_carved_from_training_scenes(tiny_ds, tmp_path):
     assert not (set(meta["train_scenes"]) | set(meta["val_scenes"])) & test_ids
     import csv
 
-    from gen.serde import raise_on_check
+    from gen.core.serde import raise_on_check
 
     (m,) = list(csv.DictReader((tmp_path / "run" / "metrics.csv").open()))
     assert int(float(m["val_frames"])) + int(float(m["val_tag_misses"])) == 5, m
@@ -88,7 +89,7 @@ def _kill_and_resume(args, tmp_path):
 
     r = run_cli("train", *args, "--out", tmp_path / "a")
     assert r.returncode == 0, r.stderr
-    p = subprocess.Popen([sys.executable, "-m", "gen.cli", "train", *map(str, args), "--out", str(tmp_path / "b")],
+    p = subprocess.Popen([sys.executable, "-m", "procam", "train", *map(str, args), "--out", str(tmp_path / "b")],
                          cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     metrics = tmp_path / "b" / "metrics.csv"
     deadline = time.time() + 300
@@ -144,11 +145,11 @@ def test_checkpoint_round_trip_and_exact_resume(tiny_ds, tmp_path):
 
 def test_predict_cli_prints_the_correction(tiny_ds, tmp_path):
     train(small_cfg(tiny_ds, tmp_path / "run", max_steps=2), progress=False)
-    from gen.dataset import read_labels
-    from gen.io import read_image_rgb
+    from gen.core.dataset_format import read_labels
+    from gen.core.io import read_image_rgb
 
     # a frame where the detector finds the tag at this tiny size (tag ~20 px)
-    from gen.detect import find_tag
+    from gen.core.detect import find_tag
 
     rows = [r for r in read_labels(tiny_ds)
             if find_tag(read_image_rgb(tiny_ds / r["frame"]), r["tag_family"], r["tag_id"], ecc=False) is not None]
@@ -162,14 +163,14 @@ def test_predict_cli_prints_the_correction(tiny_ds, tmp_path):
     # the printed correction is the network's output over the label scale (mm -> m), axis by
     # axis: recomputed here from the checkpoint's weights on the crop the detector's corners give
     from train.data import to_tensor
-    from train.loop import input_transform
+    from train.data import InputTransform
     from train.model import load_checkpoint, model_from_checkpoint
 
     ck = load_checkpoint(tmp_path / "run" / "best.pt")
     net = model_from_checkpoint(ck).eval()
     img = read_image_rgb(tiny_ds / row["frame"])
     corners = find_tag(img, row["tag_family"], row["tag_id"], ecc=False)
-    x = input_transform(ck["meta"], train=False, corners="label")(
+    x = InputTransform.from_meta(ck["meta"], train=False, corners="label")(
         img, {"tag_size_m": row["tag_size_m"], "tag_corners_px": corners.tolist()})
     with torch.no_grad():
         want = net(to_tensor(x)[None])[0].numpy() / ck["meta"]["label_scale"]
@@ -203,7 +204,7 @@ def test_train_bad_input(tiny_ds, tmp_path):
     # an empty torch cache and no reachable network (a proxy on a closed port) on any machine
     env = dict(os.environ, TORCH_HOME=str(tmp_path / "torch_home"), HTTPS_PROXY="http://127.0.0.1:9",
                HTTP_PROXY="http://127.0.0.1:9", https_proxy="http://127.0.0.1:9", http_proxy="http://127.0.0.1:9")
-    r = subprocess.run([sys.executable, "-m", "gen.cli", "train", "--data", str(tiny_ds), "--out", str(tmp_path / "r5"),
+    r = subprocess.run([sys.executable, "-m", "procam", "train", "--data", str(tiny_ds), "--out", str(tmp_path / "r5"),
                         "--backbone", "resnet18", "--weights", "imagenet", "--max-steps", "1", "--workers", "0"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 2, r.stderr

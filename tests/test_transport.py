@@ -5,12 +5,16 @@ import cv2
 import numpy as np
 import pytest
 
-from gen import detect, geometry as geo, pattern as pat
-from gen.camera_pipeline import CameraPipeline, apply
+from gen.core import detect
+
+from gen.core import geometry as geo
+
+from gen.core import pattern as pat
+from gen.core.camera_pipeline import CameraPipeline, apply
 from gen.config import scene_from_config
 from gen.render import FrameRenderer, render_linear
-from gen.spec import DistractorSpec, RenderSettings
-from gen.transport import (Bases, Compositor, draw_lighting, expected_bright, highlight_regions, projector_lit_mask,
+from gen.core.spec import DistractorSpec, RenderSettings
+from gen.core.transport import (Bases, Compositor, draw_lighting, expected_bright, highlight_regions, projector_lit_mask,
                            region_errors, stripe_contrast)
 
 from conftest import SAMPLES, small_config
@@ -133,7 +137,7 @@ def test_relit_composite_matches_a_cycles_render_of_that_lighting(small_spec, re
     """One render, another lighting: world and lamp re-drawn (strength, colour, colour
     temperature) at composite time agree with Cycles renders of the relit scene, region by
     region, as the unlit composite does (32 samples for the relit pair)."""
-    from gen.randomize import RandomizeConfig
+    from gen.config import RandomizeConfig
 
     comp = renderers[0].compositor
     assert comp.bases.group_names() == ("world", "lamp_0")
@@ -228,7 +232,7 @@ def test_distractor_shadow_is_in_the_transport_frame():
 
 
 def test_on_the_fly_frame_is_fast_and_labelled(small_spec, renderers):
-    from gen.transport import draw_frame
+    from gen.core.transport import draw_frame
 
     comp = renderers[0].compositor
     rng = np.random.default_rng(5)
@@ -239,7 +243,7 @@ def test_on_the_fly_frame_is_fast_and_labelled(small_spec, renderers):
     img2, label2 = draw_frame(comp, np.random.default_rng(5), offset_range_m=0.02, dof="xy")
     assert label2 == label and np.array_equal(img, img2)
     # relit (training's default): the same offset and labels, another light
-    from gen.randomize import RandomizeConfig
+    from gen.config import RandomizeConfig
 
     img3, label3 = draw_frame(comp, np.random.default_rng(5), offset_range_m=0.02, dof="xy", relight=RandomizeConfig())
     assert label3 == label and not np.array_equal(img, img3)
@@ -250,7 +254,7 @@ def test_on_the_fly_frame_is_fast_and_labelled(small_spec, renderers):
 
 
 def test_region_composite_is_the_full_composite_cut_out(small_spec, renderers):
-    from gen.camera_pipeline import CameraPipeline, apply as apply_pipe
+    from gen.core.camera_pipeline import CameraPipeline, apply as apply_pipe
 
     comp = renderers[0].compositor
     em = renderers[0].emission(geo.apply_offset(small_spec.projector.T, [0.004, -0.003]))

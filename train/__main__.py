@@ -12,10 +12,14 @@ import sys
 
 
 def main(argv=None) -> int:
-    from gen.cli import build_parser, train_config_from_args
-    from gen.errors import ProcamError
+    import argparse
 
-    args = build_parser().parse_args(["train", *(sys.argv[1:] if argv is None else argv)])
+    from gen.core.errors import ProcamError
+    from train.commands import add_train_arguments, train_config_from_args
+
+    ap = argparse.ArgumentParser(prog="python -m train", description="procam train, for torchrun")
+    add_train_arguments(ap)
+    args = ap.parse_args(sys.argv[1:] if argv is None else argv)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     try:

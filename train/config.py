@@ -4,7 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from gen.errors import ProcamError
+from gen.core.errors import ProcamError
 
 
 @dataclass(frozen=True)

@@ -11,9 +11,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from gen.dataset import load_manifest, read_labels
-from gen.errors import ProcamError
-from gen.io import read_image_rgb
+from gen.core.dataset_format import load_manifest, read_labels
+from gen.core.errors import ProcamError
+from gen.core.io import read_image_rgb
 
 from .roi import augment, full_frame, roi_crop
 
@@ -27,7 +27,7 @@ class InputTransform:
     """Frame -> network input, as recorded in a checkpoint: ``full`` or ``roi``.
 
     ``roi`` centres a metric crop on the tag corners found by OpenCV's detector
-    (``corners="detect"``, gen.detect.find_tag; a miss raises, it never falls back to the
+    (``corners="detect"``, gen.core.detect.find_tag; a miss raises, it never falls back to the
     label); ``corners="label"`` uses the label's corners with ``jitter_px`` of Gaussian
     noise, standing in for the detector's error (training only).
     """
@@ -37,6 +37,16 @@ class InputTransform:
         self.mode, self.full_size, self.roi_size, self.roi_side_m = mode, full_size, roi_size, roi_side_m
         self.corners, self.jitter_px = corners, jitter_px
 
+    @classmethod
+    def from_meta(cls, meta: dict, train: bool, corners: str | None = None) -> "InputTransform":
+        """The input pipeline a checkpoint's meta describes.
+
+        Training takes the label's corners with 0.5 px jitter; inference detects them, or
+        (``corners="label"``) takes corners handed in, without jitter."""
+        corners = corners or ("label" if train else "detect")
+        return cls(meta["input"], meta["full_size"], meta["roi_size"], meta["roi_side_m"],
+                   corners=corners, jitter_px=0.5 if train else 0.0)
+
     @property
     def size(self) -> int:
         return self.roi_size if self.mode == "roi" else self.full_size
@@ -45,7 +55,7 @@ class InputTransform:
         """(4, 2) corners: the detector's (None when it misses: no fallback to the label), or the
         row's with jitter."""
         if self.corners == "detect":
-            from gen.detect import find_tag
+            from gen.core.detect import find_tag
 
             return find_tag(img, row.get("tag_family", "tag36h11"), row.get("tag_id"), ecc=False)
         c = np.asarray(row["tag_corners_px"], float)
@@ -136,7 +146,7 @@ class SceneItems(Dataset):
         return self.n
 
     def _compositor(self, sid):
-        from gen.transport import load_compositor
+        from gen.core.transport import load_compositor
 
         cache = self.__dict__.setdefault("_cache", {})
         if sid not in cache:
@@ -176,14 +186,14 @@ class OnTheFlyDataset(SceneItems):
         self.dof, self.range_m, self.rot_rad = seq["dof"], seq["offset_range_m"], seq["rot_range_rad"]
         self.n, self.seed, self.transform = frames_per_epoch, seed, transform
         self.label_scale, self.do_augment = label_scale, do_augment
-        from gen.transport import relight_ranges  # relight: lamps and world re-drawn per frame
+        from gen.core.transport import relight_ranges  # relight: lamps and world re-drawn per frame
 
         self.relight = relight_ranges(man["config"]) if relight else None
         self.epoch = 0
 
     def _region(self, comp):
         """For ROI input: the 8-aligned window of the frame that the crop can reach."""
-        from gen.pattern import tag_corners_px
+        from gen.core.pattern import tag_corners_px
 
         if self.transform.mode != "roi":
             return None
@@ -197,8 +207,8 @@ class OnTheFlyDataset(SceneItems):
 
     def draw(self, i):
         """(sRGB frame or its ROI window, labels row in that window's pixels, rng) of item ``i``."""
-        from gen.camera_pipeline import CameraPipeline
-        from gen.transport import draw_frame
+        from gen.core.camera_pipeline import CameraPipeline
+        from gen.core.transport import draw_frame
 
         rng = np.random.default_rng([self.seed, self.epoch, i])
         sid = self.scene_ids[int(rng.integers(len(self.scene_ids)))]
@@ -230,7 +240,7 @@ def manifest_hash(root) -> str:
 def dataset_dof(root) -> tuple[str, list[str]]:
     man = load_manifest(root)
     dof = man["config"]["sequence"]["dof"]
-    from gen.geometry import DOF_AXES
+    from gen.core.geometry import DOF_AXES
 
     return dof, list(DOF_AXES[dof])
 

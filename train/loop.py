@@ -12,8 +12,8 @@ import torch
 import torch.nn as nn
 from torch.utils.data import DataLoader
 
-from gen.errors import ProcamError
-from gen.serde import to_dict
+from gen.core.errors import ProcamError
+from gen.core.serde import to_dict
 
 from .config import TrainConfig, resolve_device, resolve_recipe
 from .data import FrameDataset, InputTransform, OnTheFlyDataset, dataset_dof, manifest_hash, train_val_scenes
@@ -22,20 +22,10 @@ from .model import build_model, load_backbone_weights, load_checkpoint, save_che
 METRICS = "metrics.csv"
 
 
-def input_transform(meta: dict, train: bool, corners: str | None = None) -> InputTransform:
-    """The input pipeline a checkpoint's meta describes.
-
-    Training takes the label's corners with 0.5 px jitter; inference detects them, or
-    (``corners="label"``) takes corners handed in, without jitter."""
-    corners = corners or ("label" if train else "detect")
-    return InputTransform(meta["input"], meta["full_size"], meta["roi_size"], meta["roi_side_m"],
-                          corners=corners, jitter_px=0.5 if train else 0.0)
-
-
 def make_meta(cfg: TrainConfig, backbone: str | None = None, weights: str | None = None) -> dict:
     """The checkpoint's meta; ``backbone``/``weights``: the recipe with ``auto`` resolved."""
     dof, axes = dataset_dof(cfg.data)
-    from gen.versions import versions
+    from gen.core.versions import versions
 
     fit, val = train_val_scenes(cfg.data, cfg.val_fraction)
     tp = cfg.input == "tagplane"
@@ -94,7 +84,7 @@ def evaluate(model, loader, device, label_scale: float, axes) -> dict:
 
 
 def _write_metrics(path: Path, rows: list[dict]) -> None:
-    from gen.io import write_text
+    from gen.core.io import write_text
 
     keys = list(dict.fromkeys(k for r in rows for k in r))
     buf = io.StringIO()
@@ -170,7 +160,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
         val_ds = TagPlaneDataset(cfg.data, val_scenes, cfg.val_frames, cfg.seed + 7919, inp, cfg.tp_coarse_fraction,
                                  do_augment=False, corners="detect") if val_scenes else None
     else:
-        tf_train, tf_val = input_transform(meta, True), input_transform(meta, False)
+        tf_train, tf_val = InputTransform.from_meta(meta, True), InputTransform.from_meta(meta, False)
         if cfg.source == "onthefly":
             train_ds = OnTheFlyDataset(cfg.data, "train", cfg.frames_per_epoch, cfg.seed, tf_train, cfg.label_scale,
                                        cfg.augment, scenes=fit_scenes)
@@ -204,7 +194,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
         out.mkdir(parents=True, exist_ok=True)
         import tomli_w
 
-        from gen.io import write_text
+        from gen.core.io import write_text
 
         write_text(out / "config.toml", tomli_w.dumps({k: v for k, v in to_dict(cfg).items()}))
         try:

@@ -10,7 +10,7 @@ import torch
 import torch.nn as nn
 import torchvision
 
-from gen.errors import ProcamError
+from gen.core.errors import ProcamError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -149,7 +149,7 @@ def save_checkpoint(path, model, optimizer, scheduler, epoch: int, step: int, me
 
     ``meta`` must hold plain values only (:func:`_is_plain`) so that :func:`load_checkpoint`
     reads it back with ``weights_only=True``."""
-    from gen.io import atomic_path
+    from gen.core.io import atomic_path
 
     if not _is_plain(meta):
         raise TypeError("checkpoint meta must hold plain values only (dict, list, str, numbers, bool, None)")
@@ -193,7 +193,7 @@ def check_checkpoint(ck, field: str, path) -> dict:
     Meta: backbone, dof, axes, label_scale, input, full_size, roi_size, roi_side_m (plain
     values); model: the state dict of ``OffsetRegressor(backbone, len(axes))``, key by key
     and shape by shape (checked on the meta device: nothing is allocated)."""
-    from gen.geometry import DOF_AXES
+    from gen.core.geometry import DOF_AXES
 
     def bad(why):
         return ProcamError(field, f"not a procam checkpoint ({why})", str(path))

@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from gen.errors import ProcamError
+from gen.core.errors import ProcamError
 
 from .config import resolve_device
-from .data import to_tensor
+from .data import InputTransform, to_tensor
 from .model import load_checkpoint, model_from_checkpoint
 
 
@@ -29,10 +29,8 @@ class Predictor:
 
             self.inp = TagPlaneInput.from_meta(self.meta)
         else:
-            from .loop import input_transform
-
-            self.transform = input_transform(self.meta, train=False)
-            self.transform_given = input_transform(self.meta, train=False, corners="label")  # e.g. from an ambient frame
+            self.transform = InputTransform.from_meta(self.meta, train=False)
+            self.transform_given = InputTransform.from_meta(self.meta, train=False, corners="label")  # e.g. from an ambient frame
 
     @torch.no_grad()
     def displacement(self, img_rgb: np.ndarray, ambient_rgb: np.ndarray, tag_corners_px: np.ndarray,
@@ -71,7 +69,7 @@ class Predictor:
 
 
 def _read(path, field):
-    from gen.io import read_image_rgb
+    from gen.core.io import read_image_rgb
 
     try:
         return read_image_rgb(path)
@@ -103,7 +101,7 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
     models (need ``ambient_path``, the same view with the projector black): the highlight's
     displacement in the tag plane (m), its visibility and the expected error; with
     ``rig_path`` (K_cam, believed T_proj_from_cam) also the correction, through the
-    geometric Jacobian (eval.policies.correction_from_displacement)."""
+    geometric Jacobian (gen.core.geometry.correction_from_displacement)."""
     pred = Predictor(model_path, device)
     img = _read(image_path, "--image")
     tag_size_given = tag_size_m
@@ -121,7 +119,7 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
     if amb.shape != img.shape:
         raise ProcamError("--ambient", f"must have the image's size {img.shape[1]}x{img.shape[0]}",
                           f"{amb.shape[1]}x{amb.shape[0]}")
-    from gen.detect import find_tag
+    from gen.core.detect import find_tag
 
     corners = find_tag(amb, tag_family, tag_id)
     if corners is None:
@@ -138,8 +136,8 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
     if rig_path is not None and tag_size_given is None:
         raise ProcamError("--tag-size", "is required with --rig (the correction scales with the tag's size)")
     if rig_path is not None and use is not None:
-        from eval.policies import correction_from_displacement
-        from gen.detect import tag_pose_from_corners
+        from gen.core.geometry import correction_from_displacement
+        from gen.core.detect import tag_pose_from_corners
 
         rig = _rig_json(rig_path)
         c = correction_from_displacement(np.asarray(out[use]["displacement_m"]),

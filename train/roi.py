@@ -49,7 +49,7 @@ def tag_plane_crop_matrix(corners_px: np.ndarray, span: float, size: int) -> np.
     """M (3, 3): crop px (col, row, 1) -> image px, for a crop rectified to the tag plane.
 
     The crop covers ``span`` tag sides on each axis, centred on the tag, upright (the tag's
-    +y up, as in :func:`gen.geometry.square_corners`); crop pixel centres are at integers
+    +y up, as in :func:`gen.core.geometry.square_corners`); crop pixel centres are at integers
     (OpenCV). Plane coordinates are in tag units (the tag's side = 1): crop pixel
     (c, r) <-> ``x = ((c + 0.5) / size - 0.5) * span``, ``y = (0.5 - (r + 0.5) / size) * span``.
     The homography comes from ``corners_px`` (4, 2), aruco order.

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gen.errors import ProcamError
+from gen.core.errors import ProcamError
 
 from .data import SceneItems
 from .roi import augment, tag_plane_crop, tag_plane_window
@@ -55,7 +55,7 @@ class TagPlaneInput:
 def displacement_tag_units(row: dict) -> np.ndarray:
     """The highlight's displacement from the tag's centre in the tag plane (2,), in tag sides,
     from a labels row's ground-truth corners (x right, y up)."""
-    from gen.detect import highlight_displacement
+    from gen.core.detect import highlight_displacement
 
     return highlight_displacement(np.asarray(row["highlight_corners_px"]), np.asarray(row["tag_corners_px"]),
                                   row["tag_size_m"]) / row["tag_size_m"]
@@ -101,7 +101,7 @@ class TagPlaneDataset(SceneItems):
     def __init__(self, root, scenes, n: int, seed: int, inp: TagPlaneInput, coarse_fraction: float = 0.2,
                  corner_noise_px: float = 0.5, do_augment: bool = True, corners: str = "jitter",
                  relight: bool = True):
-        from gen.dataset import load_manifest, read_labels
+        from gen.core.dataset_format import load_manifest, read_labels
 
         self.root = Path(root)
         man = load_manifest(self.root)
@@ -117,7 +117,7 @@ class TagPlaneDataset(SceneItems):
         self.pipelines = {s: rows[s]["camera_pipeline"] for s in self.scene_ids}
         seq = man["config"]["sequence"]
         self.dof, self.rot_rad = seq["dof"], seq["rot_range_rad"]
-        from gen.transport import relight_ranges
+        from gen.core.transport import relight_ranges
 
         self.relight = relight_ranges(man["config"]) if relight else None
         self.n, self.seed, self.inp = n, seed, inp
@@ -128,9 +128,9 @@ class TagPlaneDataset(SceneItems):
     def draw(self, i, epoch: int | None = None):
         """(frame window, ambient window, window origin, labels row, coarse, rng) of item ``i``
         of ``epoch`` (default: the one set by :meth:`set_epoch`)."""
-        from gen.camera_pipeline import CameraPipeline
-        from gen.pattern import tag_corners_px
-        from gen.transport import draw_frame
+        from gen.core.camera_pipeline import CameraPipeline
+        from gen.core.pattern import tag_corners_px
+        from gen.core.transport import draw_frame
 
         rng = np.random.default_rng([self.seed, self.epoch if epoch is None else epoch, i])
         sid = self.scene_ids[int(rng.integers(len(self.scene_ids)))]
@@ -158,7 +158,7 @@ class TagPlaneDataset(SceneItems):
         c_true = np.asarray(row["tag_corners_px"], float)
         found = True
         if self.corners == "detect":
-            from gen.detect import find_tag
+            from gen.core.detect import find_tag
 
             c = find_tag(amb, row["tag_family"], row["tag_id"], ecc=False)
             if c is None:

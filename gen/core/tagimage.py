@@ -4,7 +4,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .spec import TagSpec
+from gen.core.spec import TagSpec
 
 _DICTS = {"tag36h11": cv2.aruco.DICT_APRILTAG_36h11}
 #: Cells across the black square (6 data bits + a 1-cell black border on each side).

@@ -6,14 +6,18 @@ Unknown keys and wrong types raise :class:`ProcamError` naming the dotted field.
 """
 from __future__ import annotations
 
+import ast
 import dataclasses
+import functools
+import inspect
 import json
 import math
+import textwrap
 import types
 import typing
 from typing import Any
 
-from .errors import ProcamError
+from gen.core.errors import ProcamError
 
 
 def to_dict(obj) -> Any:
@@ -122,3 +126,61 @@ def raise_on_check(obj, path: str = "") -> None:
 
 def from_json(cls, text: str):
     return from_dict(cls, json.loads(text))
+
+
+@functools.cache
+def field_docs(cls) -> dict[str, str]:
+    """The attribute docstrings of dataclass ``cls`` and its dataclass bases, by field name,
+    read from the source (the string literal right under each field), whitespace folded.
+    The one source of a field's documentation: the CLI's help text is built from it."""
+    out: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass):
+            continue
+        try:
+            body = ast.parse(textwrap.dedent(inspect.getsource(klass))).body[0].body
+        except (OSError, TypeError):  # no source (frozen app): help falls back to the bare flag
+            continue
+        for a, b in zip(body, body[1:]):
+            if (isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name) and isinstance(b, ast.Expr)
+                    and isinstance(b.value, ast.Constant) and isinstance(b.value.value, str)):
+                out[a.target.id] = " ".join(b.value.value.split())
+    return out
+
+
+def field_help(cls, name: str, default: bool = True) -> str:
+    """argparse help for field ``name`` of ``cls``: its docstring, plus its default."""
+    doc = field_docs(cls).get(name, "")
+    if default:
+        f = {f.name: f for f in dataclasses.fields(cls)}[name]
+        if f.default is not dataclasses.MISSING and f.default not in ("", None):
+            d = f.default
+            d = " ".join(map(str, d)) if isinstance(d, tuple) else d
+            doc += f" (default: {d})"
+    return doc.replace("%", "%%")
+
+
+def add_field_flag(parser, cls, name: str, *flags: str, default_from: str | None = None, **kw):
+    """Add ``--name`` (or ``flags``) for field ``name`` of dataclass ``cls`` to an argparse
+    parser: help from the field's docstring, type and choices from its hint (Literal ->
+    choices, tuple[X, ...] -> nargs="+"), default None (the dataclass keeps the default),
+    dest the field's name. ``default_from`` names where the value comes from when the flag
+    is absent (e.g. "the config's render.device"), instead of the dataclass default.
+    ``kw`` overrides any of these."""
+    hint = typing.get_type_hints(cls)[name]
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (types.UnionType, typing.Union):  # X | None
+        hint = next(a for a in args if a is not type(None))
+        origin, args = typing.get_origin(hint), typing.get_args(hint)
+    doc = field_help(cls, name, default=default_from is None)
+    if default_from:
+        doc += f" (default: {default_from})"
+    opts: dict = {"dest": name, "default": None, "help": doc}
+    if origin is typing.Literal:
+        opts.update(choices=list(args), type=type(args[0]))
+    elif origin is tuple:
+        opts.update(nargs="+", type=args[0])
+    elif hint in (int, float, str):
+        opts["type"] = hint
+    opts.update(kw)
+    parser.add_argument(*(flags or ("--" + name.replace("_", "-"),)), **opts)

@@ -10,9 +10,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from . import geometry as geo
-from .camera_pipeline import srgb_to_linear
-from .tagimage import aruco_dictionary
+from gen.core import geometry as geo
+from gen.core.camera_pipeline import srgb_to_linear
+from gen.core.tagimage import aruco_dictionary
 
 
 @dataclass(frozen=True)
@@ -96,7 +96,7 @@ def tag_pose_from_corners(corners_px: np.ndarray, K: np.ndarray, size_m: float,
 
 def tag_plane_points(points_px: np.ndarray, tag_corners_px: np.ndarray, tag_size_m: float) -> np.ndarray:
     """Image points (N, 2) px -> the tag plane (N, 2), metres in the tag's own frame (x right,
-    y up, origin at its centre; :func:`gen.geometry.square_corners`), through the homography
+    y up, origin at its centre; :func:`gen.core.geometry.square_corners`), through the homography
     the tag's corners (4, 2, aruco order) give. Exact for points on the tag's plane."""
     obj = geo.square_corners(tag_size_m)[:, :2]
     H = cv2.getPerspectiveTransform(np.asarray(tag_corners_px, np.float32), obj.astype(np.float32))
@@ -239,7 +239,7 @@ def refine_corners_ecc(image_rgb_u8: np.ndarray, det: Detection, family: str = "
     offset). Returns the refined (4, 2) corners, or the detected ones when ECC does not
     converge or moves a corner by more than ``max_shift_px``.
     """
-    from .tagimage import CELLS
+    from gen.core.tagimage import CELLS
 
     cells = CELLS[family]
     c0 = np.asarray(det.corners_px, float)

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import OpenEXR
 
-from .errors import ProcamError
+from gen.core.errors import ProcamError
 
 _CH = "RGBA"
 

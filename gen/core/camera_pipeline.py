@@ -7,12 +7,14 @@ The same function serves Cycles frames and composited frames.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import cv2
+
 import numpy as np
 
-from .spec import Vec3
+from gen.core.spec import Vec3
 
 
 @dataclass(frozen=True)
@@ -150,3 +152,14 @@ def apply(linear_rgb: np.ndarray, cam: CameraPipeline, rng: np.random.Generator 
         ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(cam.jpeg_quality)])
         out = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
     return out
+
+
+def kelvin_to_rgb(t: float) -> tuple[float, float, float]:
+    """Approximate linear RGB of a black body at ``t`` kelvin, max channel 1."""
+    t = t / 100.0
+    r = 255.0 if t <= 66 else 329.698727446 * (t - 60) ** -0.1332047592
+    g = 99.4708025861 * math.log(t) - 161.1195681661 if t <= 66 else 288.1221695283 * (t - 60) ** -0.0755148492
+    b = 255.0 if t >= 66 else (0.0 if t <= 19 else 138.5177312231 * math.log(t - 10) - 305.0447927307)
+    srgb = np.clip(np.array([r, g, b]) / 255.0, 0, 1)
+    lin = np.where(srgb <= 0.04045, srgb / 12.92, ((srgb + 0.055) / 1.055) ** 2.4)
+    return tuple(float(v) for v in lin / lin.max())

@@ -1,7 +1,7 @@
 """A pseudo-real capture: a PROXY for a real one, rendered from a held-out domain.
 
 No real captures ship with procam, so tests and demos of the sim-to-real tools need a
-stand-in. This writes a capture in the *real* format (gen.capture, docs/capture_format.md)
+stand-in. This writes a capture in the *real* format (gen.sim2real.capture, docs/capture_format.md)
 from a domain that the training configs never draw: the materials, lighting, projector
 response and camera noise of ``configs/pseudo_real.toml`` (a table pattern training does
 not use, glossy paper and table, warm low-temperature lamps, a gamma/black-level/blurred
@@ -24,34 +24,14 @@ import csv
 import dataclasses
 import io
 import json
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from . import geometry as geo
-from .capture import OFFSET_COLUMNS, PROXY_NOTE, SRC_FORMAT, Capture, distort
-from .errors import ProcamError
-
-#: OpenCV (k1, k2, p1, p2, k3) of the proxy camera: a typical wide webcam lens (barrel).
-DEFAULT_DIST = (-0.18, 0.08, 0.0008, -0.0006, 0.0)
-
-
-@dataclass(frozen=True)
-class PseudoRealSettings:
-    sequences: int = 6
-    """Number of sequences (one scene each)."""
-    seed: int = 0
-    """Root seed of the proxy's scenes (stream (2, i))."""
-    dist: tuple[float, ...] = DEFAULT_DIST
-    """Camera lens distortion, OpenCV coefficients k1, k2, p1, p2, k3."""
-
-    def check(self):
-        out = [] if self.sequences >= 1 else [("--sequences", "must be >= 1", self.sequences)]
-        if self.seed < 0:
-            out.append(("--seed", "must be >= 0", self.seed))
-        return out
-
+from gen.core import geometry as geo
+from gen.core.errors import ProcamError
+from gen.sim2real.capture import OFFSET_COLUMNS, PROXY_NOTE, SRC_FORMAT, Capture, distort
+from gen.sim2real.settings import DEFAULT_DIST, PseudoRealSettings  # noqa: F401  (DEFAULT_DIST: public here too)
 
 def proxy_rng(seed: int, i: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(2, i)))
@@ -62,7 +42,7 @@ def rig_tag_pose(amb_u8: np.ndarray, spec, K: np.ndarray, dist: np.ndarray):
     corners, solve the pose. Returns (T_cam_from_tag, corners_px pinhole) or (None, None)."""
     import cv2
 
-    from .detect import detect_tags, refine_corners_ecc, tag_pose_from_corners
+    from gen.core.detect import detect_tags, refine_corners_ecc, tag_pose_from_corners
 
     dets = [d for d in detect_tags(amb_u8, spec.tag.family) if d.tag_id == spec.tag.tag_id]
     if not dets:
@@ -74,12 +54,12 @@ def rig_tag_pose(amb_u8: np.ndarray, spec, K: np.ndarray, dist: np.ndarray):
 
 def _sequence(cfg, settings: PseudoRealSettings, i: int) -> tuple[list[dict], list[dict], dict]:
     """Render sequence ``i``: (frame rows, truth rows, {image name: sRGB uint8})."""
-    from .camera_pipeline import apply
-    from .config import check_visibility, scene_from_config
-    from .pattern import highlight_corners_px, projector_emission, tag_corners_px
-    from .randomize import sample_config
-    from .render import FrameRenderer
-    from .transport import draw_offset
+    from gen.core.camera_pipeline import apply
+    from gen.config import check_visibility, scene_from_config
+    from gen.core.pattern import highlight_corners_px, projector_emission, tag_corners_px
+    from gen.randomize import sample_config
+    from gen.render import FrameRenderer
+    from gen.core.draws import draw_offset
 
     rng = proxy_rng(settings.seed, i)
     seq = cfg.sequence
@@ -134,9 +114,9 @@ def make_pseudo_real(cfg, out, settings: PseudoRealSettings, progress: bool = Tr
     """
     from tqdm import tqdm
 
-    from .io import write_json, write_png, write_text
-    from .serde import raise_on_check
-    from .versions import versions
+    from gen.core.io import write_json, write_png, write_text
+    from gen.core.serde import raise_on_check
+    from gen.core.versions import versions
 
     raise_on_check(settings)
     r = cfg.randomize
@@ -171,7 +151,7 @@ def make_pseudo_real(cfg, out, settings: PseudoRealSettings, progress: bool = Tr
         d = json.loads((sp / f"s{i:03d}.json").read_text())
         rows += d["rows"]
         truth += d["truth"]
-    from .spec import SceneSpec
+    from gen.core.spec import SceneSpec
 
     s0 = SceneSpec.from_dict(truth[0]["spec"])
     cap = Capture((s0.camera.width, s0.camera.height), s0.camera.K, np.asarray(settings.dist, float),
@@ -197,6 +177,6 @@ def make_pseudo_real(cfg, out, settings: PseudoRealSettings, progress: bool = Tr
 
 
 def cfg_to_dict(cfg) -> dict:
-    from .serde import to_dict
+    from gen.core.serde import to_dict
 
     return to_dict(cfg)

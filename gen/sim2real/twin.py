@@ -1,6 +1,6 @@
 """Digital twins of real frames: the synthetic replica of each, pair by pair.
 
-For every sequence of an imported capture (gen.capture): the same camera K and calibrated
+For every sequence of an imported capture (gen.sim2real.capture): the same camera K and calibrated
 extrinsic, the tag pose estimated from the real image (OpenCV's detector + ECC, the
 corners import stored), the same offsets and highlight. The world is put in the tag's
 frame (the tag at the origin on the table, z up). Appearance is fitted roughly from the
@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import geometry as geo
-from .capture import REAL_FORMAT, Capture, load_real, require_new_out, write_manifest
-from .errors import ProcamError
+from gen.core import geometry as geo
+from gen.sim2real.capture import REAL_FORMAT, Capture, load_real, require_new_out, write_manifest
+from gen.core.errors import ProcamError
 
 PAPER_ALBEDO = 0.85
 
@@ -53,7 +53,7 @@ def _sample(lin: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 def fit_table_color(reference_u8: np.ndarray, T_cam_from_tag: np.ndarray, K: np.ndarray, tag_size_m: float) -> tuple:
     """Table albedo (linear RGB) from a projector-black image: paper ring vs table ring."""
-    from .camera_pipeline import srgb_to_linear
+    from gen.core.camera_pipeline import srgb_to_linear
 
     lin = srgb_to_linear(reference_u8)
     s = tag_size_m
@@ -67,8 +67,8 @@ def fit_table_color(reference_u8: np.ndarray, T_cam_from_tag: np.ndarray, K: np.
 
 def twin_spec(cap: Capture, T_cam_from_tag: np.ndarray, table_color, seed: int = 0, base=None):
     """SceneSpec of the twin: world = the tag's frame on the table (z up)."""
-    from .config import PAPER_HEIGHT_M, scene_from_config
-    from .spec import CameraSpec, HighlightSpec, TableSpec, TagSpec, mat4
+    from gen.config import PAPER_HEIGHT_M, scene_from_config
+    from gen.core.spec import CameraSpec, HighlightSpec, TableSpec, TagSpec, mat4
 
     base = base if base is not None else _base_config()
     ref = scene_from_config(base)
@@ -89,7 +89,7 @@ def twin_spec(cap: Capture, T_cam_from_tag: np.ndarray, table_color, seed: int =
 
 
 def _base_config():
-    from .config import load_config
+    from gen.config import load_config
 
     return load_config(Path(__file__).resolve().parents[1] / "configs" / "default.toml")
 
@@ -106,7 +106,7 @@ def fit_gains(ambient: np.ndarray, projector_lights: list[np.ndarray], reals_u8:
     ``ambient`` (H, W, 3) is the ambient basis, ``projector_lights`` the frames'
     :func:`projector_light`. Pixels clipped in the real image (sRGB >= 250) or black are
     left out; up to ``max_px`` pixels per frame on a regular grid (deterministic)."""
-    from .camera_pipeline import srgb_to_linear
+    from gen.core.camera_pipeline import srgb_to_linear
 
     amb = ambient
     h, w = amb.shape[:2]
@@ -131,7 +131,7 @@ def fit_gains(ambient: np.ndarray, projector_lights: list[np.ndarray], reals_u8:
 
 def twin_frame(ambient: np.ndarray, projector_light_: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """sRGB uint8 twin frame: a ⊙ ambient + b ⊙ projector light, noise-free."""
-    from .camera_pipeline import linear_to_srgb_u8
+    from gen.core.camera_pipeline import linear_to_srgb_u8
 
     return linear_to_srgb_u8(ambient * a.astype(np.float32) + projector_light_ * b.astype(np.float32))
 
@@ -139,15 +139,15 @@ def twin_frame(ambient: np.ndarray, projector_light_: np.ndarray, a: np.ndarray,
 def make_twin(real, out, settings, progress: bool = True, seed: int = 0) -> dict:
     """Render the twin of every frame of imported capture ``real`` into ``out``; returns the manifest.
 
-    ``settings``: gen.spec.RenderSettings for the one Cycles render (bases) per sequence.
+    ``settings``: gen.core.spec.RenderSettings for the one Cycles render (bases) per sequence.
     Resumable: finished sequences are kept in ``out``'s hidden work folder.
     """
     from tqdm import tqdm
 
-    from .detect import tag_pose_from_corners
-    from .io import read_image_rgb, write_json, write_png, write_text
-    from .pattern import highlight_corners_px, highlight_emission, projector_emission
-    from .render import FrameRenderer
+    from gen.core.detect import tag_pose_from_corners
+    from gen.core.io import read_image_rgb, write_json, write_png, write_text
+    from gen.core.pattern import highlight_corners_px, highlight_emission, projector_emission
+    from gen.render import FrameRenderer
 
     real, out = Path(real), Path(out)
     cap, rows = load_real(real)

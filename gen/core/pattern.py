@@ -11,8 +11,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from . import geometry as geo
-from .spec import ProjectorSpec, SceneSpec
+from gen.core import geometry as geo
+from gen.core.spec import ProjectorSpec, SceneSpec
 
 #: Supersampling per axis of the rasteriser; the coverage error is below 1/SS px.
 SS = 8

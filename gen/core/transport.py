@@ -41,9 +41,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import geometry as geo
-from .io import read_exr, write_exr
-from .spec import SceneSpec
+from gen.core import geometry as geo
+from gen.core.camera_pipeline import kelvin_to_rgb
+from gen.core.dataset_format import frame_labels
+from gen.core.draws import draw_offset, uniform
+from gen.core.errors import ProcamError
+from gen.core.io import read_exr, write_exr
+from gen.core.spec import SceneSpec
 
 BASES_FILE = "bases.exr"
 
@@ -325,8 +329,8 @@ class Compositor:
         """How a scene meter (gen.render.meter_scene: mean luma of the ambient light plus the
         projector's highlight at the true pose) changes its gain when the ambient light is
         relit with ``gains``: old mean / new mean (means of the bases, cached)."""
-        from .camera_pipeline import LUMA
-        from .pattern import highlight_emission
+        from gen.core.camera_pipeline import LUMA
+        from gen.core.pattern import highlight_emission
 
         if self._means is None:
             groups = self.bases.groups or (("ambient", self.bases.ambient),)
@@ -341,7 +345,7 @@ class Compositor:
     def composite(self, emission: np.ndarray, region=None, gains: dict | None = None) -> np.ndarray:
         """Linear frame (H, W, 3) float32 for a projector emission (H_p, W_p, 3|1).
 
-        ``emission`` is what :func:`gen.pattern.projector_emission` returns; ``region``
+        ``emission`` is what :func:`gen.core.pattern.projector_emission` returns; ``region``
         (x0, y0, x1, y1) composites only that window of the frame; ``gains`` relights the
         ambient light (:meth:`ambient`).
         """
@@ -398,28 +402,46 @@ class Lighting:
 
 def draw_lighting(spec: SceneSpec, rng: np.random.Generator, ranges) -> Lighting:
     """A new lighting for ``spec`` from the randomization ranges ``ranges``
-    (gen.randomize.RandomizeConfig: light_level, world_strength, world_color,
-    light_power_w, light_temperature_k), as a scene of the dataset would draw it."""
-    from .randomize import _u, kelvin_to_rgb
-
-    level = _u(rng, ranges.light_level)
-    strength = _u(rng, ranges.world_strength) * level
-    color = tuple(_u(rng, ranges.world_color) for _ in range(3))
+    (a :class:`LightRanges`, or a gen.config.RandomizeConfig), as a scene of the dataset would draw it."""
+    level = uniform(rng, ranges.light_level)
+    strength = uniform(rng, ranges.world_strength) * level
+    color = tuple(uniform(rng, ranges.world_color) for _ in range(3))
     powers, colors = [], []
     for _ in spec.lights:
-        powers.append(_u(rng, ranges.light_power_w) * level)
-        colors.append(kelvin_to_rgb(_u(rng, ranges.light_temperature_k)))
+        powers.append(uniform(rng, ranges.light_power_w) * level)
+        colors.append(kelvin_to_rgb(uniform(rng, ranges.light_temperature_k)))
     return Lighting(strength, color, tuple(powers), tuple(colors))
 
 
-def relight_ranges(config: dict):
-    """The RandomizeConfig to relight a dataset's scenes with, from its manifest's
-    ``config`` dict; None when that config does not randomize (frames keep their light)."""
-    from .randomize import RandomizeConfig
-    from .serde import from_dict
+@dataclass(frozen=True)
+class LightRanges:
+    """The ranges a relighting draws from: the keys of the same names in a config's
+    ``[randomize]`` table (gen.config.RandomizeConfig), which any object with these
+    attributes may stand in for. Each is ``(min, max)``."""
 
-    r = from_dict(RandomizeConfig, config.get("randomize", {}))
-    return r if r.enabled else None
+    light_level: tuple[float, float]
+    """Overall light level, a factor on world strength and lamp power."""
+    world_strength: tuple[float, float]
+    """World background strength before the level (Blender units)."""
+    world_color: tuple[float, float]
+    """Each channel of the world's colour, linear [0, 1]."""
+    light_power_w: tuple[float, float]
+    """Lamp power before the level (W)."""
+    light_temperature_k: tuple[float, float]
+    """Lamp colour temperature (K)."""
+
+
+def relight_ranges(config: dict) -> LightRanges | None:
+    """The ranges to relight a dataset's scenes with, from its manifest's ``config`` dict;
+    None when that config does not randomize (frames keep their light)."""
+    r = config.get("randomize", {})
+    if not r.get("enabled", True):
+        return None
+    names = [f.name for f in dataclasses.fields(LightRanges)]
+    missing = [n for n in names if n not in r]
+    if missing:
+        raise ProcamError(f"manifest.config.randomize.{missing[0]}", "is missing; regenerate the dataset")
+    return LightRanges(**{n: tuple(float(v) for v in r[n]) for n in names})
 
 
 def load_compositor(scene_dir) -> Compositor:
@@ -429,35 +451,26 @@ def load_compositor(scene_dir) -> Compositor:
     return Compositor(spec, Bases.load(scene_dir / BASES_FILE))
 
 
-def draw_offset(rng: np.random.Generator, dof: str, offset_range_m: float, rot_range_rad: float = 0.0) -> np.ndarray:
-    """A uniform offset over ``dof``'s axes: translations in ±offset_range_m, rotations in
-    ±rot_range_rad. Returns (n,) with n = 2, 3 or 6."""
-    axes = geo.DOF_AXES[dof]
-    lim = np.array([offset_range_m if a in "xyz" else rot_range_rad for a in axes])
-    return rng.uniform(-1.0, 1.0, len(axes)) * lim
-
-
 def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m: float, dof: str = "xy",
                rot_range_rad: float = 0.0, pipeline=None, T_cam_from_tag: np.ndarray | None = None,
                region=None, relight=None, ambient: bool = False, offset=None):
     """An on-the-fly training frame: a new offset, composited (milliseconds).
 
-    ``relight`` (a gen.randomize.RandomizeConfig, e.g. :func:`relight_ranges`) re-draws the
+    ``relight`` (a LightRanges or gen.config.RandomizeConfig, e.g. :func:`relight_ranges`) re-draws the
     world's and every lamp's intensity and colour (:func:`draw_lighting`) after the offset,
     so the labels of a seed do not depend on it; None keeps the rendered light. A metered
     pipeline (meter_gain != 1) re-meters the relit scene (:meth:`Compositor.meter_ratio`).
 
-    Returns (sRGB (H, W, 3) uint8, labels dict as :func:`gen.labels.frame_labels`).
-    ``pipeline`` is a :class:`gen.camera_pipeline.CameraPipeline` (default: identity).
+    Returns (sRGB (H, W, 3) uint8, labels dict as :func:`gen.core.dataset_format.frame_labels`).
+    ``pipeline`` is a :class:`gen.core.camera_pipeline.CameraPipeline` (default: identity).
     ``region`` (x0, y0, x1, y1) renders only that window (pixel coordinates in the labels
     stay those of the full frame). ``ambient``: also return the same scene's frame with the
     projector showing black (same light and pipeline, its own noise, drawn after the
     frame's), as ``(img, labels, ambient_img)``. ``offset`` (len(dof's axes),): use this
     offset instead of drawing one.
     """
-    from .camera_pipeline import CameraPipeline, apply
-    from .labels import frame_labels
-    from .pattern import highlight_emission
+    from gen.core.camera_pipeline import CameraPipeline, apply
+    from gen.core.pattern import highlight_emission
 
     spec = compositor.spec
     if offset is None:
@@ -474,7 +487,7 @@ def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m:
     labels = frame_labels(spec, T_b, T_cam_from_tag, dof=dof)
     if not ambient:
         return img, labels
-    from .pattern import projector_emission
+    from gen.core.pattern import projector_emission
 
     black = projector_emission(spec.projector, np.zeros((spec.projector.height, spec.projector.width, 1), np.float32))
     amb = apply(compositor.composite(black, region, gains), pipeline, rng, origin=origin, frame_size=size)
@@ -493,7 +506,7 @@ def highlight_regions(spec: SceneSpec, T_proj_from_cam_believed: np.ndarray, T_c
     """Boolean (H, W) masks of the camera image: ``edge`` (pixel centres within ``band_px``
     of the highlight's edges, where it lands with the true projector), ``interior`` (inside
     it, beyond the band) and ``rest`` (outside, beyond the band)."""
-    from .pattern import highlight_corners_px
+    from gen.core.pattern import highlight_corners_px
 
     poly = highlight_corners_px(spec, T_proj_from_cam_believed, T_cam_from_tag)
     h, w = spec.camera.height, spec.camera.width
@@ -528,7 +541,7 @@ def stripe_contrast(frame_pattern: np.ndarray, frame_inverse: np.ndarray, expect
     """Contrast of a stripe pattern against its inverse over ``mask``: Σ s·(P − I) / Σ (P + I)
     of linear luma, s = +1 where the pattern is expected bright (``expected``, bool) and −1
     elsewhere. 1 = fully resolved stripes, 0 = none; sensor noise averages out (no |·|)."""
-    from .camera_pipeline import LUMA
+    from gen.core.camera_pipeline import LUMA
 
     P = np.asarray(frame_pattern, np.float64)[..., :3] @ np.asarray(LUMA)
     I = np.asarray(frame_inverse, np.float64)[..., :3] @ np.asarray(LUMA)
@@ -547,7 +560,7 @@ def expected_bright(compositor: Compositor, pattern: np.ndarray) -> np.ndarray:
 def projector_lit_mask(bases: Bases, fraction: float = 0.25) -> np.ndarray:
     """Pixels the projector lights directly: its white pass's luma above ``fraction`` of its
     99th percentile (shadows, the background and the projector's cone edge are left out)."""
-    from .camera_pipeline import LUMA
+    from gen.core.camera_pipeline import LUMA
 
     L = bases.projector @ np.asarray(LUMA, np.float32)
     return L > fraction * np.percentile(L, 99)

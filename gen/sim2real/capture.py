@@ -29,9 +29,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import geometry as geo
-from .errors import ProcamError
-from .io import read_jsonl, safe_join, verify_checksums
+from gen.core import geometry as geo
+from gen.core.errors import ProcamError
+from gen.core.io import read_jsonl, safe_join, verify_checksums
 
 SRC_FORMAT = "procam-capture/1"
 REAL_FORMAT = "procam-real/1"
@@ -41,7 +41,7 @@ PROXY_NOTE = "PROXY: rendered by procam pseudo-real, not real data"
 
 @dataclass(frozen=True)
 class Capture:
-    """The rig description in ``capture.json`` (numpy arrays; frames as in gen.geometry)."""
+    """The rig description in ``capture.json`` (numpy arrays; frames as in gen.core.geometry)."""
 
     camera_size: tuple[int, int]
     """Camera image (width, height) (px)."""
@@ -119,7 +119,7 @@ def _check_K(K, path, fname):
 
 def parse_capture(d: dict, fname: str = "capture.json") -> Capture:
     """Validate a capture.json dict; every error names the file and the dotted field."""
-    from .spec import TAG_FAMILIES
+    from gen.core.spec import TAG_FAMILIES
 
     w, h = _number(d, "camera.width", fname, int), _number(d, "camera.height", fname, int)
     K = _matrix(d, "camera.K", (3, 3), fname)
@@ -210,7 +210,7 @@ def read_frames_csv(path: Path, dof: str) -> list[dict]:
 
 
 def _read_checked(path: Path, rel: str, size: tuple[int, int]) -> np.ndarray:
-    from .io import read_image_rgb
+    from gen.core.io import read_image_rgb
 
     if not path.is_file():
         raise ProcamError(rel, "missing image file")
@@ -250,7 +250,7 @@ def sequence_tag_corners(images: list[np.ndarray], cap: Capture, rel: str) -> np
 
     Detected (AprilTag + ECC over the tag's edges) in every image given; the median over
     the images where it is found (the highlight can hide the code in some)."""
-    from .detect import detect_tags, refine_corners_ecc
+    from gen.core.detect import detect_tags, refine_corners_ecc
 
     found = []
     for img in images:
@@ -263,7 +263,7 @@ def sequence_tag_corners(images: list[np.ndarray], cap: Capture, rel: str) -> np
 
 
 def frame_row(cap: Capture, frame: str, sequence: str, step: int, offset, tag_corners_px, ambient=None) -> dict:
-    """One normalized frame row, with the keys of a dataset label row (gen.labels)."""
+    """One normalized frame row, with the keys of a dataset label row (gen.core.dataset_format)."""
     T_b = geo.apply_offset(cap.T_proj_from_cam, np.asarray(offset, float))
     return {
         "scene_id": sequence, "sequence": sequence, "step": step, "split": "real", "frame": frame, "ambient": ambient,
@@ -301,8 +301,8 @@ def _publish(tmp: Path, out: Path) -> None:
 
 
 def write_manifest(root: Path, fmt: str, extra: dict) -> dict:
-    from .io import checksums, write_json
-    from .versions import versions
+    from gen.core.io import checksums, write_json
+    from gen.core.versions import versions
 
     man = {"format": fmt, "complete": True, **extra, "versions": versions(), "checksums": checksums(root)}
     write_json(root / "manifest.json", man)
@@ -317,7 +317,7 @@ def import_real(src, out, progress: bool = True) -> dict:
     """
     from tqdm import tqdm
 
-    from .io import write_json, write_png, write_text
+    from gen.core.io import write_json, write_png, write_text
 
     src, out = Path(src), Path(out)
     if not src.is_dir():

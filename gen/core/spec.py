@@ -1,7 +1,7 @@
 """Renderer-agnostic scene description (frozen dataclasses, numpy-free fields).
 
 A :class:`SceneSpec` saved as JSON is enough to re-render any frame. Frames and units are
-as in :mod:`gen.geometry`: OpenCV camera frames, world z up with the table top at z = 0,
+as in :mod:`gen.core.geometry`: OpenCV camera frames, world z up with the table top at z = 0,
 metres, radians, pixels. Matrices are stored as row-major nested tuples; the ``.T_*`` /
 ``.K`` properties return numpy arrays.
 """
@@ -12,8 +12,8 @@ from typing import Literal
 
 import numpy as np
 
-from . import geometry as geo
-from .serde import from_dict, from_json, to_dict, to_json
+from gen.core import geometry as geo
+from gen.core.serde import from_dict, from_json, to_dict, to_json
 
 Mat4 = tuple[tuple[float, float, float, float], ...]
 Vec3 = tuple[float, float, float]
@@ -29,7 +29,8 @@ def mat4(T: np.ndarray) -> Mat4:
     return tuple(tuple(float(v) for v in row) for row in np.asarray(T, dtype=float))
 
 
-def _positive(obj, names):
+def positive_fields(obj, names):
+    """check() problems for each of ``names`` on ``obj`` that is not > 0: (field, why, value)."""
     return [(n, "must be positive", getattr(obj, n)) for n in names if not getattr(obj, n) > 0]
 
 
@@ -65,7 +66,7 @@ class CameraSpec:
         return np.array(self.T_world_from_cam)
 
     def check(self):
-        return _positive(self, ["width", "height", "fx", "fy"])
+        return positive_fields(self, ["width", "height", "fx", "fy"])
 
 
 @dataclass(frozen=True)
@@ -92,7 +93,7 @@ class ProjectorSpec:
     """Response exponent: emitted = black + (1 - black) * v**gamma, v the (blurred) pattern value."""
     blur_px: float = 0.0
     """Blur of the pattern values before the response, Gaussian sigma (projector px); 0 =
-    none (see gen.pattern.projector_emission for why it comes first)."""
+    none (see gen.core.pattern.projector_emission for why it comes first)."""
     interpolation: Literal["Linear", "Closest"] = "Linear"
     """Texture filtering of the pattern, as Blender's Image Texture node names it."""
 
@@ -105,7 +106,7 @@ class ProjectorSpec:
         return np.array(self.T_proj_from_cam)
 
     def check(self):
-        out = _positive(self, ["width", "height", "fx", "fy", "power_w", "gamma"])
+        out = positive_fields(self, ["width", "height", "fx", "fy", "power_w", "gamma"])
         if not 0.0 <= self.black_level < 1.0:
             out.append(("black_level", "must lie in [0, 1)", self.black_level))
         if self.blur_px < 0:
@@ -143,7 +144,7 @@ class TagSpec:
         return self.size_m + 2 * self.margin_m
 
     def check(self):
-        out = _positive(self, ["size_m"])
+        out = positive_fields(self, ["size_m"])
         if self.family not in TAG_FAMILIES:
             out.append(("family", f"unsupported; known: {', '.join(TAG_FAMILIES)}", self.family))
         elif not 0 <= self.tag_id < TAG_FAMILIES[self.family]:
@@ -182,7 +183,7 @@ class TableSpec:
         for n in ("roughness", "specular", "texture_contrast"):
             if not 0.0 <= getattr(self, n) <= 1.0:
                 out.append((n, "must lie in [0, 1]", getattr(self, n)))
-        out += _positive(self, ["texture_scale"])
+        out += positive_fields(self, ["texture_scale"])
         return out
 
 
@@ -244,7 +245,7 @@ class DistractorSpec:
     """Principled roughness."""
 
     def check(self):
-        return _positive(self, ["size_m", "height_m"]) + _unit_rgb("color", self.color)
+        return positive_fields(self, ["size_m", "height_m"]) + _unit_rgb("color", self.color)
 
 
 @dataclass(frozen=True)
@@ -280,7 +281,7 @@ class RoomSpec:
             out.append(("walls_m", "must enclose the table's centre by 0.5 m", list(self.walls_m)))
         if self.floor_z_m >= 0:
             out.append(("floor_z_m", "must lie below the table top (z = 0)", self.floor_z_m))
-        out += _positive(self, ["wall_height_m", "texture_scale"])
+        out += positive_fields(self, ["wall_height_m", "texture_scale"])
         for n in ("wall_color", "floor_color", "sky_color"):
             out += _unit_rgb(n, getattr(self, n))
         for n in ("wall_roughness", "floor_roughness", "texture_contrast"):
@@ -297,7 +298,7 @@ class HighlightSpec:
     """Pattern value of the square, projector RGB in [0, 1]."""
 
     def check(self):
-        return _positive(self, ["size_m"]) + _unit_rgb("color", self.color)
+        return positive_fields(self, ["size_m"]) + _unit_rgb("color", self.color)
 
 
 @dataclass(frozen=True)
@@ -375,7 +376,7 @@ class RenderSettings:
         return dataclasses.replace(self, samples=n, denoise=False)
 
     def check(self):
-        out = _positive(self, ["samples"])
+        out = positive_fields(self, ["samples"])
         if self.bases_samples < 0:
             out.append(("bases_samples", "must be >= 0 (0 = samples)", self.bases_samples))
         if self.threads < 0:

@@ -182,3 +182,25 @@ def extrinsic_error(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
     dp = A[:3, 3] - B[:3, 3]
     dr = R_to_rotvec(A[:3, :3] @ B[:3, :3].T)
     return np.concatenate([dp, dr])
+
+
+def correction_from_displacement(d_tag_m: np.ndarray, T_cam_from_tag: np.ndarray, T_believed: np.ndarray,
+                                 axes: str) -> np.ndarray:
+    """The projector correction (len(axes),) (m; 0 for rotations) that moves the highlight by
+    ``-d_tag_m``, its displacement in the tag plane (2,) m (tag frame).
+
+    With the believed projector ray r towards the tag and the plane normal n (camera frame),
+    moving the projector centre by c moves the landing point by ``Δ = (I - r nᵀ / nᵀr) c``;
+    c is the least-squares (minimum-norm) solution over the dof's translation axes. One
+    function for every policy that measures a displacement (geometric, tag-plane model)."""
+    R = T_cam_from_tag[:3, :3]
+    delta = R @ np.array([d_tag_m[0], d_tag_m[1], 0.0])
+    n = R[:, 2]
+    r = T_cam_from_tag[:3, 3] - proj_center_in_cam(T_believed)
+    r /= np.linalg.norm(r)
+    P = np.eye(3) - np.outer(r, n) / (n @ r)
+    cols = [k for k, a in enumerate("xyz") if a in axes]
+    c_sub, *_ = np.linalg.lstsq(P[:, cols], delta, rcond=None)
+    out = np.zeros(len(axes))
+    out[: len(cols)] = c_sub
+    return out

@@ -1,0 +1,80 @@
+"""Evaluation configs (frozen dataclasses, no heavy imports: the CLI reads their docs)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+POLICIES = ("model", "geometric", "oracle", "structured-light")
+"""Policy names the closed loop knows."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    trials: int = 30
+    """Number of trials (scenes)."""
+    alpha: float = 0.5
+    """Step size α: fraction of each predicted correction applied per update, in (0, 1]
+    (``--alpha``, also ``--step``)."""
+    eps_m: float = 2e-4
+    """Stop when the predicted translation correction is below this (m)."""
+    max_iters: int = 20
+    """At most this many updates per trial."""
+    seed: int = 0
+    """Root seed of the trials (disjoint from the dataset's scene streams)."""
+    renderer: Literal["transport", "cycles"] = "transport"
+    """transport: one Cycles render per trial, composites per iteration; cycles: full renders."""
+    policies: tuple[str, ...] = ("model", "geometric", "oracle")
+    """Policies to compare on the same trials."""
+    success_m: float = 1e-3
+    """A trial succeeds when its final error is below this (m)."""
+    tag_pose: Literal["detector", "truth"] = "detector"
+    """Tag pose (and corners) for the pattern and policies: OpenCV's detector on an ambient
+    frame (as a rig), or ground truth (isolates the policy's own error)."""
+
+    def check(self):
+        out = []
+        if not 0 < self.alpha <= 1:
+            out.append(("alpha", "must lie in (0, 1]", self.alpha))
+        if self.trials < 1:
+            out.append(("trials", "must be >= 1", self.trials))
+        if self.max_iters < 1:
+            out.append(("max_iters", "must be >= 1", self.max_iters))
+        if not self.eps_m > 0:
+            out.append(("eps_m", "must be positive", self.eps_m))
+        for p in self.policies:
+            if p not in POLICIES:
+                out.append(("policies", f"unknown policy; known: {', '.join(POLICIES)}", p))
+        return out
+
+
+@dataclass(frozen=True)
+class GapConfig:
+    max_sim: int = 300
+    """At most this many synthetic frames (drawn from the dataset's test split, else all)."""
+    seed: int = 0
+    """Seed of every draw here: the synthetic subset, the halves, KID subsets, classifier folds."""
+    batch_size: int = 16
+    """Frames per forward pass."""
+    kid_subsets: int = 100
+    """KID: number of random subset pairs."""
+    kid_subset_size: int = 1000
+    """KID: rows per subset (capped by the smaller set)."""
+    folds: int = 5
+    """Domain classifier: cross-validation folds (capped by the smaller set)."""
+    tag_margin: float = 0.35
+    """Tag region for PSNR/SSIM: the tag corners' box grown by this fraction on each side."""
+    worst: int = 4
+    """Number of worst twin pairs shown side by side."""
+    imagenet_weights: str = "imagenet"
+    """ImageNet ResNet-50 features: imagenet (torchvision's, if cached), none, or a state-dict PATH."""
+
+    def check(self):
+        out = []
+        for n in ("max_sim", "batch_size", "kid_subsets", "worst"):
+            if getattr(self, n) < 1:
+                out.append((f"--{n.replace('_', '-')}", "must be >= 1", getattr(self, n)))
+        if self.folds < 2:
+            out.append(("--folds", "must be >= 2", self.folds))
+        if self.tag_margin < 0:
+            out.append(("--tag-margin", "must be >= 0", self.tag_margin))
+        return out

@@ -1,0 +1,23 @@
+"""Settings of the sim-to-real tools (frozen dataclasses; no heavy imports, the CLI reads their docs)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+#: OpenCV (k1, k2, p1, p2, k3) of the proxy camera: a typical wide webcam lens (barrel).
+DEFAULT_DIST = (-0.18, 0.08, 0.0008, -0.0006, 0.0)
+
+
+@dataclass(frozen=True)
+class PseudoRealSettings:
+    sequences: int = 6
+    """Number of sequences (one scene each)."""
+    seed: int = 0
+    """Root seed of the proxy's scenes (stream (2, i))."""
+    dist: tuple[float, ...] = DEFAULT_DIST
+    """Camera lens distortion, OpenCV coefficients k1, k2, p1, p2, k3."""
+
+    def check(self):
+        out = [] if self.sequences >= 1 else [("--sequences", "must be >= 1", self.sequences)]
+        if self.seed < 0:
+            out.append(("--seed", "must be >= 0", self.seed))
+        return out

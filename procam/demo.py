@@ -1,0 +1,78 @@
+"""``procam demo``: generate, train and evaluate end to end on the embedded default config.
+
+The one command that spans the layers, so it lives on the top floor. Its sizes are a
+:class:`DemoConfig`; training is TrainConfig's CPU recipe (docs/design.md, "The learned
+corrector") shortened by those sizes.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from gen.commands import add_size_overrides, load_overridden
+from gen.core.serde import add_field_flag
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    sequences: int = 6
+    """Sequences generated (one scene each)."""
+    epochs: int = 4
+    """Training epochs."""
+    frames_per_epoch: int = 512
+    """On-the-fly training items per epoch."""
+    val_frames: int = 32
+    """Validation items that choose best.pt (from the training split's held-out scenes)."""
+    trials: int = 6
+    """Closed-loop trials, every policy on the same ones."""
+    policies: tuple[str, ...] = ("model", "geometric", "structured-light", "oracle")
+    """Policies in the report."""
+
+
+def run_demo(args) -> int:
+    """gen -> train (CPU recipe: ResNet-18, tag plane) -> eval -> report."""
+    from gen.core.serde import from_dict, to_dict
+    from gen.core.versions import versions
+    from gen.dataset import generate
+
+    from eval.closed_loop import evaluate, format_summary
+    from eval.config import EvalConfig
+    from eval.report import write_report
+    from train.config import TrainConfig
+    from train.loop import train
+
+    demo = DemoConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(DemoConfig)
+                         if getattr(args, f.name, None) is not None})
+    out = Path(args.out)
+    cfg = load_overridden(args)
+    t0 = time.perf_counter()
+    print(f"[1/3] generating {demo.sequences} sequences -> {out / 'dataset'}", flush=True)
+    generate(cfg, out / "dataset", seed=cfg.seed, sequences=demo.sequences)
+    print(f"[2/3] training ResNet-18 (tag plane, CPU) -> {out / 'run'}", flush=True)
+    run = out / "run"
+    tcfg = TrainConfig(data=str(out / "dataset"), out=str(run), epochs=demo.epochs,
+                       frames_per_epoch=demo.frames_per_epoch, val_frames=demo.val_frames, device="cpu", seed=cfg.seed)
+    train(tcfg, resume=(run / "last.pt").exists())
+    print(f"[3/3] closed loop, {demo.trials} trials x {len(demo.policies)} policies -> {out / 'report'}", flush=True)
+    ecfg = from_dict(EvalConfig, {"trials": demo.trials, "seed": cfg.seed, "policies": list(demo.policies)})
+    results, summary = evaluate(cfg, ecfg, run / "best.pt")
+    path = write_report(results, summary, out / "report",
+                        {"config": to_dict(cfg), "eval": to_dict(ecfg), "model": str(run / "best.pt"),
+                         "train": to_dict(tcfg), "demo": to_dict(demo), "versions": versions()})
+    print(format_summary(summary))
+    print(f"done in {(time.perf_counter() - t0) / 60:.1f} min")
+    print(path.resolve())
+    return 0
+
+
+def register(sub) -> None:
+    """Add demo to the subparsers ``sub``."""
+    p = sub.add_parser("demo", help="end to end on the default config: generate, train briefly, evaluate, report")
+    p.add_argument("--config", default="configs/default.toml", help="scene config (default: configs/default.toml)")
+    p.add_argument("--out", default="out/demo", help="folder for dataset/, run/ and report/ (default: out/demo)")
+    for name in ("sequences", "epochs", "frames_per_epoch", "trials"):
+        add_field_flag(p, DemoConfig, name)
+    add_size_overrides(p)
+    p.set_defaults(func=run_demo)

@@ -1,0 +1,85 @@
+"""The training commands: ``procam train`` (also ``python -m train``) and ``procam predict``.
+
+``register`` adds them to the ``procam`` parser (procam.cli); ``add_train_arguments`` is the
+one definition of train's flags, which ``python -m train`` parses too. Every flag that sets
+a :class:`train.config.TrainConfig` field takes its help from that field's docstring.
+torch is imported inside the commands only.
+"""
+from __future__ import annotations
+
+import json
+
+from gen.core.errors import ProcamError
+from gen.core.serde import add_field_flag
+from train.config import TrainConfig
+
+TRAIN_FLAGS = ("data", "out", "backbone", "weights", "input", "tp_size", "tp_span", "tp_coarse_span", "val_frames",
+               "source", "epochs", "batch_size", "lr", "frames_per_epoch", "max_steps", "roi_size", "workers",
+               "threads", "seed", "val_fraction", "device")
+"""The TrainConfig fields that have a flag (--data, --tp-size, ...), in help order."""
+
+
+def add_train_arguments(p) -> None:
+    """train's flags: --config, one per TRAIN_FLAGS field, --resume."""
+    p.add_argument("--config", help="TOML with TrainConfig fields (top level or a [train] table)")
+    for name in TRAIN_FLAGS:
+        add_field_flag(p, TrainConfig, name)
+    p.add_argument("--resume", action="store_true", help="continue RUN/last.pt exactly where it stopped")
+
+
+def train_config_from_args(args) -> TrainConfig:
+    """TrainConfig from an optional --config TOML ([train] table or top level), then flags."""
+    import tomllib
+    from pathlib import Path
+
+    from gen.core.serde import from_dict
+
+    data = {}
+    if args.config:
+        p = Path(args.config)
+        if not p.is_file():
+            raise ProcamError("--config", "no such file", str(p))
+        data = tomllib.loads(p.read_text())
+        data = data.get("train", data)
+    for name in TRAIN_FLAGS:
+        v = getattr(args, name, None)
+        if v is not None:
+            data[name] = v
+    for need in ("data", "out"):
+        if not data.get(need):
+            raise ProcamError(f"--{need}", "is required (flag or config)")
+    return from_dict(TrainConfig, data)
+
+
+def run_train(args) -> int:
+    from train.loop import train
+
+    cfg = train_config_from_args(args)
+    last = train(cfg, resume=args.resume)
+    print(json.dumps({"run": cfg.out, **{k: round(v, 4) if isinstance(v, float) else v for k, v in last.items()}}))
+    return 0
+
+
+def run_predict(args) -> int:
+    from train.predict import predict_image
+
+    print(json.dumps(predict_image(args.model, args.image, tag_size_m=args.tag_size, device=args.device,
+                                   ambient_path=args.ambient, rig_path=args.rig, tag_id=args.tag_id), indent=1))
+    return 0
+
+
+def register(sub) -> None:
+    """Add train and predict to the subparsers ``sub``."""
+    p = sub.add_parser("train", help="train the ResNet offset regressor")
+    add_train_arguments(p)
+    p.set_defaults(func=run_train)
+
+    p = sub.add_parser("predict", help="predict the extrinsic correction for one camera image")
+    p.add_argument("--model", required=True, help="checkpoint (RUN/best.pt)")
+    p.add_argument("--image", required=True, help="camera image (sRGB PNG/JPEG)")
+    p.add_argument("--tag-size", type=float, help="tag side (m), needed for roi and tagplane models (default 0.10)")
+    p.add_argument("--ambient", help="tagplane models: the same view with the projector black")
+    p.add_argument("--rig", help="tagplane models: JSON with K_cam (3x3) and T_proj_from_cam_believed (4x4) -> correction")
+    p.add_argument("--tag-id", type=int, help="tag id to look for (default: any)")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.set_defaults(func=run_predict)
