@@ -12,17 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
-@dataclass(frozen=True)
-class Intrinsics:
-    """A pinhole device as calibrated (OpenCV convention)."""
-
-    K: np.ndarray
-    """(3, 3) intrinsic matrix (px)."""
-    width: int
-    """Image width (px)."""
-    height: int
-    """Image height (px)."""
+from gen.core.spec import Intrinsics
 
 
 @dataclass(frozen=True)
@@ -52,7 +42,7 @@ class RigView:
     """Everything a non-oracle policy may know about the rig: no pose, no scene truth."""
 
     camera: Intrinsics
-    """Camera intrinsics."""
+    """Camera intrinsics (gen.core.spec.Intrinsics: size, fx, fy, cx, cy; ``.K``)."""
     projector: Intrinsics
     """Projector intrinsics and resolution."""
     tag: TagInfo
@@ -66,8 +56,7 @@ class RigView:
     def from_spec(cls, spec, dof: str) -> "RigView":
         """Copy only intrinsics, tag and highlight from a SceneSpec (no pose, no appearance)."""
         c, p = spec.camera, spec.projector
-        return cls(Intrinsics(np.array(c.K, float), int(c.width), int(c.height)),
-                   Intrinsics(np.array(p.K, float), int(p.width), int(p.height)),
+        return cls(Intrinsics(**c.intrinsics()), Intrinsics(**p.intrinsics()),
                    TagInfo(spec.tag.family, int(spec.tag.tag_id), float(spec.tag.size_m)),
                    HighlightInfo(tuple(float(v) for v in spec.highlight.color), float(spec.highlight.size_m)),
                    dof)

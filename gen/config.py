@@ -18,8 +18,8 @@ from gen.core import geometry as geo
 from gen.core.errors import ProcamError
 from gen.core.serde import from_dict
 from gen.core.spec import (
-    DISTRACTOR_SHAPES, CameraSpec, DistractorSpec, HighlightSpec, LightSpec, ProjectorSpec, RenderSettings,
-    SceneSpec, TableSpec, TagSpec, WorldSpec, mat4, Vec3, positive_fields,
+    DISTRACTOR_SHAPES, CameraSpec, Intrinsics, DistractorSpec, HighlightSpec, LightSpec, ProjectorSpec, RenderSettings,
+    SceneSpec, TableSpec, TagSpec, WorldSpec, mat4, Vec3,
 )
 
 
@@ -182,43 +182,26 @@ class RandomizeConfig:
         return out
 
 
-@dataclass(frozen=True)
-class CameraConfig:
-    width: int = 700
-    """Image width (px)."""
-    height: int = 700
-    """Image height (px)."""
-    fx: float = 800.0
-    """Focal length x (px)."""
-    fy: float = 800.0
-    """Focal length y (px)."""
-    cx: float | None = None
-    """Principal point x (px); default (width - 1) / 2."""
-    cy: float | None = None
-    """Principal point y (px); default (height - 1) / 2."""
+@dataclass(frozen=True, kw_only=True)
+class CameraConfig(Intrinsics):
+    """The camera as a person sets it up: :class:`gen.core.spec.Intrinsics` (principal point
+    None = the centre) and where it stands and looks."""
+
     position: Vec3 = (0.0, -0.55, 0.85)
     """Camera centre in the world (m)."""
     target: Vec3 = (0.0, 0.0, 0.0)
     """World point on the optical axis (m)."""
 
-    def check(self):
-        return positive_fields(self, ["width", "height", "fx", "fy"])
 
+@dataclass(frozen=True, kw_only=True)
+class ProjectorConfig(Intrinsics):
+    """The projector as a person sets it up: :class:`gen.core.spec.Intrinsics`, where it
+    stands and looks, and its light."""
 
-@dataclass(frozen=True)
-class ProjectorConfig:
-    width: int = 1024
-    """Projector width (px)."""
+    width: int = 1024  # the default projector's size and focal length (docs: Intrinsics)
     height: int = 768
-    """Projector height (px)."""
     fx: float = 1400.0
-    """Focal length x (px)."""
     fy: float = 1400.0
-    """Focal length y (px)."""
-    cx: float | None = None
-    """Principal point x (px); default (width - 1) / 2."""
-    cy: float | None = None
-    """Principal point y (px); default (height - 1) / 2."""
     position: Vec3 = (0.3, -0.5, 0.8)
     """Projector centre in the world (m)."""
     target: Vec3 = (0.0, 0.0, 0.0)
@@ -235,7 +218,7 @@ class ProjectorConfig:
     """Pattern texture filtering."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class TagConfig:
     family: str = "tag36h11"
     """AprilTag family."""
@@ -414,8 +397,12 @@ def override(cfg: Config, *, width=None, height=None, samples=None) -> Config:
     return dataclasses.replace(cfg, camera=cam, render=render)
 
 
-def _center(c, n):
-    return (n - 1) / 2.0 if c is None else float(c)
+def _shared(spec_cls, cfg_obj) -> dict:
+    """The fields that config ``cfg_obj`` and ``spec_cls`` share by name, other than the
+    intrinsics (copied by keyword: reordering either class cannot mislabel a field)."""
+    skip = {f.name for f in dataclasses.fields(Intrinsics)}
+    names = {f.name for f in dataclasses.fields(cfg_obj)}
+    return {f.name: getattr(cfg_obj, f.name) for f in dataclasses.fields(spec_cls) if f.name in names and f.name not in skip}
 
 
 def tag_pose_world(position, yaw: float) -> np.ndarray:
@@ -436,13 +423,9 @@ def scene_from_config(cfg: Config, seed: int | None = None) -> SceneSpec:
     T_world_from_proj = _look_at("projector", p.position, p.target)
     T_proj_from_cam = geo.invert_T(T_world_from_proj) @ T_world_from_cam
     spec = SceneSpec(
-        camera=CameraSpec(c.width, c.height, c.fx, c.fy, _center(c.cx, c.width), _center(c.cy, c.height), mat4(T_world_from_cam)),
-        projector=ProjectorSpec(
-            p.width, p.height, p.fx, p.fy, _center(p.cx, p.width), _center(p.cy, p.height),
-            mat4(T_proj_from_cam), p.power_w, p.black_level, p.gamma, p.blur_px, p.interpolation,
-        ),
-        tag=TagSpec(t.family, t.tag_id, t.size_m, t.margin_m, mat4(tag_pose_world(t.position, t.yaw)),
-                    t.paper_albedo, t.ink_albedo, t.roughness, t.specular),
+        camera=CameraSpec(**c.intrinsics(), T_world_from_cam=mat4(T_world_from_cam)),
+        projector=ProjectorSpec(**_shared(ProjectorSpec, p), **p.intrinsics(), T_proj_from_cam=mat4(T_proj_from_cam)),
+        tag=TagSpec(**_shared(TagSpec, t), T_world_from_tag=mat4(tag_pose_world(t.position, t.yaw))),
         table=cfg.table, world=cfg.world, lights=cfg.lights, distractors=cfg.distractors,
         highlight=cfg.highlight, seed=cfg.seed if seed is None else seed,
     )

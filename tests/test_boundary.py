@@ -6,7 +6,9 @@ import sys
 from conftest import ROOT
 
 PURE = ["gen", "gen.core.geometry", "gen.core.spec", "gen.config", "gen.core.pattern", "gen.core.camera_pipeline",
-        "gen.core.io", "gen.core.detect", "gen.core.tagimage", "gen.render", "gen.cli", "train", "eval"]
+        "gen.core.io", "gen.core.detect", "gen.core.tagimage", "gen.core.dataset_format", "gen.core.transport",
+        "gen.render", "gen.commands", "gen.sim2real.commands", "train", "train.commands", "eval", "eval.commands",
+        "procam.cli"]
 
 
 def test_pure_core_and_train_do_not_import_bpy():
@@ -19,7 +21,7 @@ def test_pure_core_and_train_do_not_import_bpy():
 
 def test_only_blender_scenes_mentions_bpy():
     offenders = []
-    for pkg in ("gen", "train", "eval"):
+    for pkg in ("procam", "gen", "train", "eval"):
         for p in (ROOT / pkg).rglob("*.py"):
             for line in p.read_text().splitlines():
                 s = line.strip()

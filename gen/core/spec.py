@@ -8,7 +8,7 @@ metres, radians, pixels. Matrices are stored as row-major nested tuples; the ``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 
@@ -40,8 +40,12 @@ def _unit_rgb(name, rgb):
     return []
 
 
-@dataclass(frozen=True)
-class CameraSpec:
+@dataclass(frozen=True, kw_only=True)
+class Intrinsics:
+    """A pinhole image's size and intrinsic matrix, OpenCV conventions: the one block that
+    the camera and the projector, as specs (:class:`CameraSpec`, :class:`ProjectorSpec`)
+    and as configs (gen.config), all share. Defaults are the default camera's."""
+
     width: int = 700
     """Image width (px)."""
     height: int = 700
@@ -50,39 +54,63 @@ class CameraSpec:
     """Focal length along x (px)."""
     fy: float = 800.0
     """Focal length along y (px)."""
-    cx: float = 349.5
-    """Principal point x (px, OpenCV: pixel centres at integers)."""
-    cy: float = 349.5
-    """Principal point y (px)."""
-    T_world_from_cam: Mat4 = IDENTITY4
-    """Camera pose: OpenCV camera frame -> world (4x4, m)."""
+    cx: float | None = None
+    """Principal point x (px, OpenCV: pixel centres at integers); None: the centre, (width - 1) / 2."""
+    cy: float | None = None
+    """Principal point y (px); None: the centre, (height - 1) / 2."""
+
+    exact: ClassVar[bool] = False
+    """Specs are exact: their principal point is filled in at construction (a config's
+    may stay None, meaning the centre of whatever size it ends up with)."""
+
+    def __post_init__(self):
+        if self.exact:
+            cx, cy = self.principal_point
+            object.__setattr__(self, "cx", cx)
+            object.__setattr__(self, "cy", cy)
+
+    @property
+    def principal_point(self) -> tuple[float, float]:
+        """(cx, cy) in px, the centre where unset."""
+        return (float((self.width - 1) / 2.0 if self.cx is None else self.cx),
+                float((self.height - 1) / 2.0 if self.cy is None else self.cy))
 
     @property
     def K(self) -> np.ndarray:
-        return geo.K_matrix(self.fx, self.fy, self.cx, self.cy)
+        """3x3 intrinsic matrix (px)."""
+        return geo.K_matrix(self.fx, self.fy, *self.principal_point)
 
-    @property
-    def T(self) -> np.ndarray:
-        return np.array(self.T_world_from_cam)
+    def intrinsics(self) -> dict:
+        """The six intrinsic fields by name, principal point filled in (for building a spec)."""
+        cx, cy = self.principal_point
+        return {"width": self.width, "height": self.height, "fx": self.fx, "fy": self.fy, "cx": cx, "cy": cy}
 
     def check(self):
         return positive_fields(self, ["width", "height", "fx", "fy"])
 
 
-@dataclass(frozen=True)
-class ProjectorSpec:
-    width: int = 1024
-    """Projector image width (px)."""
+@dataclass(frozen=True, kw_only=True)
+class CameraSpec(Intrinsics):
+    """The camera: :class:`Intrinsics` and its pose."""
+
+    exact: ClassVar[bool] = True
+    T_world_from_cam: Mat4 = IDENTITY4
+    """Camera pose: OpenCV camera frame -> world (4x4, m)."""
+
+    @property
+    def T(self) -> np.ndarray:
+        return np.array(self.T_world_from_cam)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ProjectorSpec(Intrinsics):
+    """The projector: :class:`Intrinsics`, the true extrinsic and its light's response."""
+
+    exact: ClassVar[bool] = True
+    width: int = 1024  # the default projector's size and focal length (docs: Intrinsics)
     height: int = 768
-    """Projector image height (px)."""
     fx: float = 1400.0
-    """Projector focal length along x (px)."""
     fy: float = 1400.0
-    """Projector focal length along y (px)."""
-    cx: float = 511.5
-    """Projector principal point x (px)."""
-    cy: float = 383.5
-    """Projector principal point y (px)."""
     T_proj_from_cam: Mat4 = IDENTITY4
     """True extrinsic: camera frame -> projector frame (4x4, m), as stereoCalibrate's R, T."""
     power_w: float = 33.0
@@ -98,15 +126,11 @@ class ProjectorSpec:
     """Texture filtering of the pattern, as Blender's Image Texture node names it."""
 
     @property
-    def K(self) -> np.ndarray:
-        return geo.K_matrix(self.fx, self.fy, self.cx, self.cy)
-
-    @property
     def T(self) -> np.ndarray:
         return np.array(self.T_proj_from_cam)
 
     def check(self):
-        out = positive_fields(self, ["width", "height", "fx", "fy", "power_w", "gamma"])
+        out = super().check() + positive_fields(self, ["power_w", "gamma"])
         if not 0.0 <= self.black_level < 1.0:
             out.append(("black_level", "must lie in [0, 1)", self.black_level))
         if self.blur_px < 0:
@@ -114,7 +138,7 @@ class ProjectorSpec:
         return out
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class TagSpec:
     family: str = "tag36h11"
     """AprilTag family (OpenCV's DICT_APRILTAG_36h11)."""
@@ -157,7 +181,7 @@ class TagSpec:
         return out
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class TableSpec:
     size_m: tuple[float, float] = (1.6, 1.0)
     """Table top extent along world x and y (m), centred on the world origin."""
@@ -187,7 +211,7 @@ class TableSpec:
         return out
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class LightSpec:
     kind: Literal["point", "spot", "area", "sun"] = "point"
     """Blender light type."""
@@ -208,7 +232,7 @@ class LightSpec:
         )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class WorldSpec:
     color: Vec3 = (0.8, 0.85, 1.0)
     """World background colour, linear RGB."""
@@ -226,7 +250,7 @@ class WorldSpec:
 DISTRACTOR_SHAPES = ("cube", "cylinder", "sphere", "cone", "torus", "monkey", "cup", "rounded_box")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class DistractorSpec:
     shape: Literal["cube", "cylinder", "sphere", "cone", "torus", "monkey", "cup", "rounded_box"] = "cube"
     """Shape: a primitive (cube, cylinder, sphere, cone, torus, monkey = Suzanne) or cup (open
@@ -248,7 +272,7 @@ class DistractorSpec:
         return positive_fields(self, ["size_m", "height_m"]) + _unit_rgb("color", self.color)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class RoomSpec:
     """The room around the table: a floor below it, four walls, a sky gradient above."""
 
@@ -290,7 +314,7 @@ class RoomSpec:
         return out
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class HighlightSpec:
     size_m: float = 0.10
     """Side of the projected square, in the tag plane (m)."""
@@ -301,7 +325,7 @@ class HighlightSpec:
         return positive_fields(self, ["size_m"]) + _unit_rgb("color", self.color)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class SceneSpec:
     camera: CameraSpec = field(default_factory=CameraSpec)
     """The observing camera."""
@@ -349,7 +373,7 @@ class SceneSpec:
         return from_dict(SceneSpec, d)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class RenderSettings:
     samples: int = 32
     """Cycles samples per pixel."""

@@ -75,23 +75,23 @@ def twin_spec(cap: Capture, T_cam_from_tag: np.ndarray, table_color, seed: int =
     T_world_from_tag = geo.make_T(np.eye(3), [0.0, 0.0, PAPER_HEIGHT_M])
     T_world_from_cam = T_world_from_tag @ geo.invert_T(T_cam_from_tag)
     K, Kp = cap.K_cam, cap.K_proj
-    cam = CameraSpec(cap.camera_size[0], cap.camera_size[1], float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
-                     float(K[1, 2]), mat4(T_world_from_cam))
+    cam = CameraSpec(width=cap.camera_size[0], height=cap.camera_size[1], fx=float(K[0, 0]), fy=float(K[1, 1]),
+                     cx=float(K[0, 2]), cy=float(K[1, 2]), T_world_from_cam=mat4(T_world_from_cam))
     proj = dataclasses.replace(ref.projector, width=cap.proj_size[0], height=cap.proj_size[1], fx=float(Kp[0, 0]),
                                fy=float(Kp[1, 1]), cx=float(Kp[0, 2]), cy=float(Kp[1, 2]),
                                T_proj_from_cam=mat4(cap.T_proj_from_cam))
-    tag = TagSpec(cap.tag_family, cap.tag_id, cap.tag_size_m, cap.tag_size_m / 8.0, mat4(T_world_from_tag),
-                  PAPER_ALBEDO)
+    tag = TagSpec(family=cap.tag_family, tag_id=cap.tag_id, size_m=cap.tag_size_m, margin_m=cap.tag_size_m / 8.0,
+                  T_world_from_tag=mat4(T_world_from_tag), paper_albedo=PAPER_ALBEDO)
     table = TableSpec(size_m=(4.0, 4.0), color=tuple(table_color), roughness=0.5, specular=0.5, texture="plain")
     # the lamps of the default scene are placed relative to its tag at the origin: keep them
     return dataclasses.replace(ref, camera=cam, projector=proj, tag=tag, table=table, distractors=(),
-                               highlight=HighlightSpec(cap.highlight_size_m, tuple(cap.highlight_color)), seed=seed)
+                               highlight=HighlightSpec(size_m=cap.highlight_size_m, color=tuple(cap.highlight_color)), seed=seed)
 
 
 def _base_config():
     from gen.config import load_config
 
-    return load_config(Path(__file__).resolve().parents[1] / "configs" / "default.toml")
+    return load_config(Path(__file__).resolve().parents[2] / "configs" / "default.toml")
 
 
 def projector_light(compositor, emission: np.ndarray) -> np.ndarray:
