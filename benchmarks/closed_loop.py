@@ -18,12 +18,6 @@ Usage: .venv/bin/python benchmarks/closed_loop.py --model RUN/best.pt [--paper-m
 """
 from __future__ import annotations
 
-import os
-import sys
-
-# benchmarks/gen.py is named like the `gen` package: keep this folder off the import path
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
-
 import argparse
 import dataclasses
 import json

@@ -13,12 +13,6 @@ Usage: .venv/bin/python benchmarks/detection.py [--trials 100] [--samples 16] [-
 """
 from __future__ import annotations
 
-import os
-import sys
-
-# benchmarks/gen.py is named like the `gen` package: keep this folder off the import path
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
-
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
 import time  # noqa: E402

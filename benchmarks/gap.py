@@ -10,12 +10,6 @@ Usage: .venv/bin/python benchmarks/gap.py --model RUN/best.pt --sim DATASET [--s
 """
 from __future__ import annotations
 
-import os
-import sys
-
-# benchmarks/gen.py is named like the `gen` package: keep this folder off the import path
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
-
 import argparse
 import json
 import shutil

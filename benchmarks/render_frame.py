@@ -5,12 +5,6 @@ Baseline: 16 samples, no denoising, measured in the same run. Usage:
 """
 from __future__ import annotations
 
-import os
-import sys
-
-# benchmarks/gen.py is named like the `gen` package: keep this folder off the import path
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
-
 import argparse
 import dataclasses
 import time

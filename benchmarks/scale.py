@@ -8,11 +8,6 @@ Usage: .venv/bin/python benchmarks/scale.py [--scenes 6] [--memory-scenes 50]
 """
 from __future__ import annotations
 
-import os
-import sys
-
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
-
 import argparse
 import shutil
 import tempfile

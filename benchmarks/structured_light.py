@@ -12,12 +12,6 @@ Usage: .venv/bin/python benchmarks/structured_light.py [--config configs/paper.t
 """
 from __future__ import annotations
 
-import os
-import sys
-
-# benchmarks/gen.py is named like the `gen` package: keep this folder off the import path
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
-
 import argparse
 import time
 

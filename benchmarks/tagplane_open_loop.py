@@ -9,11 +9,6 @@ Usage: .venv/bin/python benchmarks/tagplane_open_loop.py --model RUN/best.pt [--
 """
 from __future__ import annotations
 
-import os
-import sys
-
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
-
 import argparse
 import time
 

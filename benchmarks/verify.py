@@ -16,10 +16,6 @@ Usage: .venv/bin/python benchmarks/verify.py --like DATASET [--scenes 100] [--wo
 from __future__ import annotations
 
 import os
-import sys
-
-# benchmarks/gen.py is named like the `gen` package: keep this folder off the import path
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
 
 import argparse
 import json

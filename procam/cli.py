@@ -29,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.register(sub)
     gen.sim2real.commands.register(sub)
     for p in sub.choices.values():  # error messages name the flag as typed, not the field
-        p.set_defaults(flag_names={a.dest: a.option_strings[0] for a in p._actions if a.option_strings})
+        p.set_defaults(flag_names={a.dest: "/".join(a.option_strings) for a in p._actions if a.option_strings})
     return ap
 
 

@@ -100,7 +100,7 @@ def test_red_region_at_zero_offset_matches_the_tag(small_spec, frames):
 @pytest.mark.parametrize("off", [(0.006, 0.004), (-0.004, 0.007)])
 def test_red_region_with_offset_matches_highlight_corners(small_spec, frames, off):
     """With an offset the red corners land on highlight_corners_px (0.5 px, measured
-    <= 0.4 px), and they moved away from the tag against the offset (DESIGN.md sign)."""
+    <= 0.4 px), and they moved away from the tag against the offset (the sign of docs/design.md, "Frames and sign conventions")."""
     T_b, img = frames[off]
     tag = pat.tag_corners_px(small_spec)
     want = pat.highlight_corners_px(small_spec, T_b)

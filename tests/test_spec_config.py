@@ -72,7 +72,7 @@ def test_help_is_fast_and_light():
     t = time.perf_counter()
     r = run_cli("--help")
     assert r.returncode == 0 and "render-frame" in r.stdout
-    assert time.perf_counter() - t < 5.0  # generous: a cold interpreter on a shared 2-core machine
+    assert time.perf_counter() - t < 2.0  # the bar; it takes about 0.3 s here (configs only: no bpy, torch, cv2)
 
 
 def test_paper_preset_extends_default():

@@ -14,7 +14,7 @@ from .model import load_checkpoint, model_from_checkpoint
 class Predictor:
     """A loaded checkpoint with its own input pipeline. ``__call__(img, tag_size_m) -> (n,)``.
 
-    Returns the correction (m, rad): ``believed ⊕ correction = true`` (DESIGN.md).
+    Returns the correction (m, rad): ``believed ⊕ correction = true`` (docs/design.md, "Frames and sign conventions").
     """
 
     def __init__(self, path, device: str = "cpu"):

@@ -4,7 +4,7 @@ Frames: every camera-like frame (camera, projector) uses OpenCV's convention: x 
 y down, z forward; pixel centres at integer coordinates. The world has z up, the table top
 at z = 0. ``T_b_from_a`` (4x4, metres) maps homogeneous points from frame a to frame b.
 
-Offset convention (DESIGN.md): the believed projector pose, expressed in the camera frame,
+Offset convention (docs/design.md, "Frames and sign conventions"): the believed projector pose, expressed in the camera frame,
 is the true one perturbed by ``offset = (dp, dr)``:
 
     p_believed = p_true + dp                  (projector centre in the camera frame, m)

@@ -10,7 +10,7 @@ A *capture* (what a rig writes, ``SRC``; documented in ``docs/capture_format.md`
 
 The injected offset follows the paper's data collection: the believed extrinsic the rig
 used to place the highlight is ``geo.apply_offset(T_proj_from_cam, offset)``; the label a
-model learns is ``-offset`` (DESIGN.md).
+model learns is ``-offset`` (docs/design.md, "Frames and sign conventions").
 
 ``import_real(SRC, REAL)`` validates every field and image and writes the *normalized*
 capture (``REAL``): images undistorted to the pinhole K (so they match what the renderer

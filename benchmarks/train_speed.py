@@ -5,14 +5,9 @@ For each backbone and input size, side by side in one run:
 - loader: the on-the-fly pipeline (composite + camera pipeline + ROI/resize + augment)
   through a DataLoader with the given workers, frames/s.
 The ratio loader/model must be >= 2 (the pipeline feeds twice what the model eats).
-Usage: .venv/bin/python benchmarks/train.py --data DATASET [--workers 2] [--seconds 20]
+Usage: .venv/bin/python benchmarks/train_speed.py --data DATASET [--workers 2] [--seconds 20]
 """
 from __future__ import annotations
-
-import os
-import sys
-
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
 
 import argparse
 import time

@@ -7,15 +7,9 @@ the config's samples and no denoising (the path before issue 15), and one scene 
 cycles renderer as the baseline: frames/min, s/scene, ratios.
 Part 2: 50 scenes at 128x128 in the same process: peak RSS after 5 and after 50 scenes
 (memory growth is about Blender data blocks, which do not depend on the image size).
-Prints an estimate for the 100-sequence preset. Usage: .venv/bin/python benchmarks/gen.py
+Prints an estimate for the 100-sequence preset. Usage: .venv/bin/python benchmarks/gen_speed.py
 """
 from __future__ import annotations
-
-import os
-import sys
-
-# this file is named like the `gen` package: keep its own folder off the import path
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
 
 import argparse
 import dataclasses
