@@ -538,6 +538,9 @@ def _denoise_light_groups(scene, spec: SceneSpec, out_path: Path) -> None:
     ``Combined_<group>`` of a float multilayer EXR at ``out_path``."""
     tree = bpy.data.node_groups.new("procam_denoise", "CompositorNodeTree")
     scene.compositing_node_group = tree
+    # Blender 5.3 made the GPU compositor the default; headless there is no GL context
+    # (an EGL error on stderr, and a fallback). The CPU compositor is 5.0's default.
+    scene.render.compositor_device = "CPU"
     rl = tree.nodes.new("CompositorNodeRLayers")
     fo = tree.nodes.new("CompositorNodeOutputFile")
     fo.format.media_type = "MULTI_LAYER_IMAGE"

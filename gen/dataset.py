@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gen.core.dataset_format import FORMAT, MANIFEST, config_hash, read_labels, scene_id
+from gen.core.dataset_format import FORMAT, MANIFEST, check_format, config_hash, read_labels, scene_id
 from gen.core.errors import ProcamError
 from gen.core.io import checksums, read_image_rgb, write_json, write_png, write_text
 from gen.core.serde import to_dict
@@ -33,6 +33,7 @@ def check_out_dir(out: Path, cfg, seed: int) -> dict | None:
                               hint="choose a new folder")
         return None
     man = json.loads(m.read_text())
+    check_format(man, "--out", out)
     if man.get("config_hash") != config_hash(cfg) or man.get("seed") != seed:
         raise ProcamError("--out", "holds a dataset made with a different config or seed", str(out),
                           hint="use a new folder, or --resume with the same config and seed to finish it")

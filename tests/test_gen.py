@@ -57,7 +57,9 @@ def test_manifest_and_rows(clean_run):
     man = load_manifest(clean_run)
     assert man["seed"] == 7 and man["counts"]["sequences"] == 5 and man["counts"]["frames"] == 25
     assert man["split"] == {"train": ["000000", "000001", "000002", "000003"], "test": ["000004"]}
-    assert man["versions"]["bpy"] == "5.0.1"
+    from importlib.metadata import version
+
+    assert man["versions"]["bpy"] == version("bpy") == "5.3.1" and man["versions"]["python"].startswith("3.13")
     rows = read_labels(clean_run)
     for k in ("scene_id", "step", "split", "frame", "K_cam", "K_proj", "T_proj_from_cam_true",
               "T_proj_from_cam_believed", "offset", "label", "image_size", "tag_id", "tag_size_m",
@@ -79,6 +81,24 @@ def test_different_config_in_out_dir_is_refused(tmp_path, clean_run):
     assert len(r.stderr.strip().splitlines()) == 1
     assert "--out" in r.stderr and "new folder" in r.stderr and "--resume" in r.stderr
     assert verify(clean_run) == []  # untouched
+
+
+def test_a_dataset_of_the_retired_format_is_refused_by_name(tmp_path, clean_run):
+    """A format-1 dataset (the Python 3.11 stack's) is refused with one line that names its
+    format and says to regenerate, both where a dataset is read (train) and resumed (gen)."""
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(clean_run, old)
+    man = json.loads((old / "manifest.json").read_text())
+    man["format"] = "procam-dataset/1"
+    (old / "manifest.json").write_text(json.dumps(man))
+    r = run_cli("train", "--data", old, "--out", tmp_path / "run", "--epochs", "1")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "--data" in r.stderr and "procam-dataset/1" in r.stderr and "regenerate" in r.stderr
+    r = run_cli("gen", "--config", DEFAULT_CONFIG, "--out", old, "--sequences", "5", "--seed", "7", *TINY)
+    assert r.returncode == 2 and "--out" in r.stderr and "procam-dataset/1" in r.stderr, r.stderr
+    assert not (tmp_path / "run").exists() and json.loads((old / "manifest.json").read_text()) == man
 
 
 @pytest.mark.parametrize("toml, field", [

@@ -177,11 +177,6 @@ def test_import_refuses_an_existing_output(world, tmp_path):
 # ---------------------------------------------------------------------------- twin
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "known regression since the room, denoised bases and pixel-footprint compositing (issue 15): the "
-    "tag pose ECC finds on the glossy proxy's specular gradient now puts the twin's highlight corners "
-    "1.10 px from the truth (was 0.92 px; bound 1 px) and its rendered corners 0.95 px from its geometry; "
-    "the fix is a tag-corner refiner robust to specular gradients, not a wider bound"))
 def test_twin_highlight_corners_within_1px_of_the_pseudo_real(world):
     """The twin rebuilds each frame from the capture alone (K, extrinsic, offset, the tag
     pose detected in the imported image). The highlight corners it renders lie within 1 px

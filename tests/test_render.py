@@ -145,11 +145,14 @@ def test_scene_metering_exposes_for_mid_grey(small_spec):
     assert g == meter_scene(small_spec, SETTINGS, 0.18)
     lin = render_cycles_frame(small_spec, RenderSettings(samples=16), small_spec.projector.T)
     mean_ok = abs(float(np.mean(lin @ np.asarray(LUMA))) * g / 0.18 - 1) < 0.03
-    # or the highlight protection set the gain: the brightest 0.1 % sits at the headroom
-    # (3 %: the small metering render's noise) and nothing of the highlight clips
+    # or the highlight protection set the gain: the brightest 0.1 % sits at the headroom and
+    # nothing of the highlight clips. The quarter-size metering render sees that percentile
+    # dimmer than the full frame does (its pixels average 16 of the frame's): measured over
+    # seeds 0-9 of this scene, the full frame's sits +2.5 % to +6.7 % above the headroom on
+    # bpy 5.3.1 (+2.2 % to +4.1 % on 5.0.1, seeds 0-2), never below; hence [-3 %, +10 %].
     hi = float(np.percentile(lin.max(axis=-1), 99.9)) * g
-    assert mean_ok or abs(hi / METER_HEADROOM - 1) < 0.03, (g, hi)
-    assert hi <= METER_HEADROOM * 1.03 and np.mean(lin.max(axis=-1) * g >= 1.0) < 1e-3
+    assert mean_ok or -0.03 < hi / METER_HEADROOM - 1 < 0.10, (g, hi)
+    assert hi <= METER_HEADROOM * 1.10 and np.mean(lin.max(axis=-1) * g >= 1.0) < 1e-3
 
 
 def test_everyday_distractors_fit_their_boxes():

@@ -29,8 +29,24 @@ from gen.core.spec import SceneSpec
 
 MANIFEST = "manifest.json"
 """The manifest's file name inside DATASET."""
-FORMAT = "procam-dataset/1"
-"""The format tag a reader requires in ``manifest["format"]``."""
+FORMAT = "procam-dataset/2"
+"""The format tag a reader requires in ``manifest["format"]``. 2: written on the Python 3.13
+stack (bpy 5.3.1, numpy 2.5); its labels differ from format 1's in the last bits (numpy 2's
+float kernels) and its frames come from Blender 5.3's Cycles, so the two are never mixed."""
+
+RETIRED = {"procam-dataset/1": "made by procam on Python 3.11 (bpy 5.0.1, numpy 1.26): its labels differ "
+                               "in the last bits and its frames come from Blender 5.0"}
+"""Older formats a reader refuses, and why."""
+
+
+def check_format(man: dict, field: str, root) -> None:
+    """ProcamError naming ``field`` unless manifest ``man`` is of :data:`FORMAT`."""
+    fmt = man.get("format")
+    if fmt in RETIRED:
+        raise ProcamError(field, f"dataset of format {fmt}, {RETIRED[fmt]}; this procam reads {FORMAT}",
+                          str(root), hint="regenerate it with procam gen (same config and seed)")
+    if fmt != FORMAT:
+        raise ProcamError(field, f"not a procam dataset of format {FORMAT} (format: {fmt})", str(root))
 
 
 def config_hash(cfg) -> str:
@@ -94,8 +110,9 @@ def load_manifest(root) -> dict:
         man = json.loads(m.read_text())
     except json.JSONDecodeError as e:
         raise ProcamError("--data", f"corrupt manifest.json: {e}", str(root)) from None
-    if man.get("format") != FORMAT or not man.get("complete"):
-        raise ProcamError("--data", "dataset is incomplete or of another format; rerun procam gen", str(root))
+    check_format(man, "--data", root)
+    if not man.get("complete"):
+        raise ProcamError("--data", "dataset is incomplete; rerun procam gen to finish it", str(root))
     verify_checksums(root, man.get("checksums"), "--data", required=("labels.jsonl",))  # docs/design.md#loading-shared-files-safely
     return man
 

@@ -29,6 +29,12 @@ class Detection:
 APRILTAG_PIXEL_ORIGIN = 0.5
 
 
+
+def cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """z of the cross product of 2-D vectors (..., 2) x (..., 2) (numpy 2 refuses 2-D np.cross)."""
+    a, b = np.asarray(a), np.asarray(b)
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
 def linear_luma(image_rgb_u8: np.ndarray) -> np.ndarray:
     """Linear-light Rec. 709 luminance (H, W) float32 of an sRGB uint8 image."""
     return srgb_to_linear(image_rgb_u8) @ np.array([0.2126, 0.7152, 0.0722], np.float32)
@@ -120,7 +126,7 @@ def _order_like(quad: np.ndarray, reference: np.ndarray) -> np.ndarray:
     a_ref = angles(reference)
     # Same winding as the reference
     def winding(q):
-        return np.sign(np.cross(q[1] - q[0], q[2] - q[1]))
+        return np.sign(cross2(q[1] - q[0], q[2] - q[1]))
     if winding(quad) != winding(reference):
         quad = quad[::-1]
     a = angles(quad)
@@ -212,7 +218,7 @@ def highlight_corners(image_rgb_u8: np.ndarray, reference_corners: np.ndarray,
         d = b - a
         L = np.linalg.norm(d)
         t = (pts - a) @ d / L**2
-        dist = np.abs(np.cross(d / L, pts - a))
+        dist = np.abs(cross2(d / L, pts - a))
         sel = (t > 0.15) & (t < 0.85) & (dist < 2.0 * upsample)
         if sel.sum() < 5:
             return None

@@ -239,8 +239,9 @@ def distort(img: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
     """
     h, w = img.shape[:2]
     uv = np.stack(np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)), -1).reshape(-1, 1, 2)
-    und = cv2.undistortPointsIter(uv, K, dist, np.eye(3), K,
-                                  (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-8)).reshape(h, w, 2)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-8)
+    # OpenCV 5 folded 4.x's undistortPointsIter into undistortPoints(..., criteria)
+    und = cv2.undistortPoints(uv, K, dist, R=np.eye(3), P=K, criteria=crit).reshape(h, w, 2)
     return cv2.remap(img, und[..., 0].astype(np.float32), und[..., 1].astype(np.float32), cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_REPLICATE)
 
