@@ -80,7 +80,10 @@ def old_stack_python(venv: Path) -> Path:
             sys.exit("render_frame: the old stack needs Python 3.11 (set PYTHON311, or pass --no-old)")
         print(f"making the old stack's venv in {venv} ({' '.join(OLD_STACK)})", flush=True)
         subprocess.run([base, "-m", "venv", str(venv)], check=True)
-        subprocess.run([str(py), "-m", "pip", "install", "-q", "--disable-pip-version-check", *OLD_STACK], check=True)
+        r = subprocess.run([str(py), "-m", "pip", "install", "-q", "--disable-pip-version-check", *OLD_STACK],
+                           capture_output=True, text=True)
+        if r.returncode != 0:
+            sys.exit(f"render_frame: installing the old stack failed:\n{r.stderr[-2000:]}")
     return py
 
 
