@@ -32,7 +32,8 @@ def main():
     from eval.gap import GapConfig, gap_report
     from gen.sim2real.capture import import_real, load_real
     from gen.config import load_config, override
-    from gen.sim2real.pseudo_real import PseudoRealSettings, make_pseudo_real
+    from gen.sim2real.pseudo_real import make_pseudo_real
+    from gen.sim2real.settings import PseudoRealSettings
     from gen.render import render_cycles_frame
     from gen.core.spec import RenderSettings, SceneSpec
     from gen.sim2real.twin import make_twin

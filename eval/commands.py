@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from gen.commands import add_render_device, add_size_overrides, load_overridden
 from gen.core.errors import ProcamError
-from gen.core.serde import add_field_flag, from_dict
+from gen.core.serde import add_field_flag, flag_values, from_dict
 
 from eval.config import EvalConfig, GapConfig
 
@@ -19,10 +19,6 @@ EVAL_FLAGS = {"trials": ("--trials",), "policies": ("--policy",), "renderer": ("
 
 GAP_FLAGS = ("max_sim", "worst", "imagenet_weights", "seed")
 """The GapConfig fields that have a flag."""
-
-
-def _given(args, names) -> dict:
-    return {k: getattr(args, k) for k in names if getattr(args, k) is not None}
 
 
 def run_eval(args) -> int:
@@ -40,7 +36,7 @@ def run_eval(args) -> int:
 
         check_render_device(args.render_device)
         cfg = dataclasses.replace(cfg, render=dataclasses.replace(cfg.render, device=args.render_device))
-    ecfg = from_dict(EvalConfig, _given(args, EVAL_FLAGS))
+    ecfg = from_dict(EvalConfig, flag_values(args, EVAL_FLAGS))
     if "model" in ecfg.policies and not args.model:
         raise ProcamError("--model", "is required for --policy model", hint="pass --model RUN/best.pt or drop the model policy")
     results, summary = evaluate(cfg, ecfg, args.model, device=args.device)
@@ -54,7 +50,7 @@ def run_eval(args) -> int:
 def run_gap(args) -> int:
     from eval.gap import gap_report
 
-    cfg = from_dict(GapConfig, _given(args, GAP_FLAGS))
+    cfg = from_dict(GapConfig, flag_values(args, GAP_FLAGS))
     res = gap_report(args.model, args.real, args.out, sim_root=args.sim, twin_root=args.twin, cfg=cfg,
                      device=args.device)
     for name, v in res["open_loop"].items():

@@ -18,7 +18,7 @@ from gen.core import geometry as geo
 from gen.core.errors import ProcamError
 from gen.core.serde import from_dict
 from gen.core.spec import (
-    DISTRACTOR_SHAPES, CameraSpec, Intrinsics, DistractorSpec, HighlightSpec, LightSpec, ProjectorSpec, RenderSettings,
+    DISTRACTOR_SHAPES, CameraSpec, DistractorSpec, Intrinsics, HighlightSpec, LightSpec, ProjectorSpec, RenderSettings,
     SceneSpec, TableSpec, TagSpec, WorldSpec, mat4, Vec3,
 )
 
@@ -398,11 +398,10 @@ def override(cfg: Config, *, width=None, height=None, samples=None) -> Config:
 
 
 def _shared(spec_cls, cfg_obj) -> dict:
-    """The fields that config ``cfg_obj`` and ``spec_cls`` share by name, other than the
-    intrinsics (copied by keyword: reordering either class cannot mislabel a field)."""
-    skip = {f.name for f in dataclasses.fields(Intrinsics)}
+    """The fields that config ``cfg_obj`` and ``spec_cls`` share by name (copied by keyword:
+    reordering either class cannot mislabel a field; a spec fills in an unset principal point)."""
     names = {f.name for f in dataclasses.fields(cfg_obj)}
-    return {f.name: getattr(cfg_obj, f.name) for f in dataclasses.fields(spec_cls) if f.name in names and f.name not in skip}
+    return {f.name: getattr(cfg_obj, f.name) for f in dataclasses.fields(spec_cls) if f.name in names}
 
 
 def tag_pose_world(position, yaw: float) -> np.ndarray:
@@ -423,8 +422,8 @@ def scene_from_config(cfg: Config, seed: int | None = None) -> SceneSpec:
     T_world_from_proj = _look_at("projector", p.position, p.target)
     T_proj_from_cam = geo.invert_T(T_world_from_proj) @ T_world_from_cam
     spec = SceneSpec(
-        camera=CameraSpec(**c.intrinsics(), T_world_from_cam=mat4(T_world_from_cam)),
-        projector=ProjectorSpec(**_shared(ProjectorSpec, p), **p.intrinsics(), T_proj_from_cam=mat4(T_proj_from_cam)),
+        camera=CameraSpec(**_shared(CameraSpec, c), T_world_from_cam=mat4(T_world_from_cam)),
+        projector=ProjectorSpec(**_shared(ProjectorSpec, p), T_proj_from_cam=mat4(T_proj_from_cam)),
         tag=TagSpec(**_shared(TagSpec, t), T_world_from_tag=mat4(tag_pose_world(t.position, t.yaw))),
         table=cfg.table, world=cfg.world, lights=cfg.lights, distractors=cfg.distractors,
         highlight=cfg.highlight, seed=cfg.seed if seed is None else seed,

@@ -1,7 +1,7 @@
 """The render entry of the generation layer: Cycles through blender_scenes, imported lazily.
 
 ``render_cycles_frame`` renders one frame of a spec with a given believed extrinsic;
-``frame_labels`` gives the ground truth that goes with it.
+``gen.core.dataset_format.frame_labels`` gives the ground truth that goes with it.
 """
 from __future__ import annotations
 
@@ -14,7 +14,6 @@ import numpy as np
 from gen.core import geometry as geo
 from gen.core import pattern as pat
 from gen.core.io import read_exr
-from gen.core.dataset_format import frame_labels  # noqa: F401  (re-exported)
 from gen.core.spec import RenderSettings, SceneSpec
 
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from gen.commands import add_size_overrides, load_overridden
-from gen.core.serde import add_field_flag
+from gen.core.serde import add_field_flag, flag_values
 
 
 @dataclass(frozen=True)
@@ -43,8 +43,7 @@ def run_demo(args) -> int:
     from train.config import TrainConfig
     from train.loop import train
 
-    demo = DemoConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(DemoConfig)
-                         if getattr(args, f.name, None) is not None})
+    demo = DemoConfig(**flag_values(args, [f.name for f in dataclasses.fields(DemoConfig)]))
     out = Path(args.out)
     cfg = load_overridden(args)
     t0 = time.perf_counter()

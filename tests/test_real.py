@@ -98,7 +98,7 @@ def test_distortion_round_trip_lands_on_the_lens_model():
     cv2.projectPoints with the same K and distortion puts it; undistort brings it back to p.
     Bounds 0.05 px / 0.1 px: centroid of a bilinearly resampled Gaussian dot (sigma 2 px)."""
     from gen.sim2real.capture import distort, undistort
-    from gen.sim2real.pseudo_real import DEFAULT_DIST
+    from gen.sim2real.settings import DEFAULT_DIST
 
     K = np.array([[640.0, 0, 159.5], [0, 640.0, 159.5], [0, 0, 1]])
     dist = np.array(DEFAULT_DIST)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 
 from gen.core.errors import ProcamError
-from gen.core.serde import add_field_flag
+from gen.core.serde import add_field_flag, flag_values
 from train.config import TrainConfig
 
 TRAIN_FLAGS = ("data", "out", "backbone", "weights", "input", "tp_size", "tp_span", "tp_coarse_span", "val_frames",
@@ -41,10 +41,7 @@ def train_config_from_args(args) -> TrainConfig:
             raise ProcamError("--config", "no such file", str(p))
         data = tomllib.loads(p.read_text())
         data = data.get("train", data)
-    for name in TRAIN_FLAGS:
-        v = getattr(args, name, None)
-        if v is not None:
-            data[name] = v
+    data.update(flag_values(args, TRAIN_FLAGS))
     for need in ("data", "out"):
         if not data.get(need):
             raise ProcamError(f"--{need}", "is required (flag or config)")

@@ -11,7 +11,6 @@ import math
 from dataclasses import dataclass
 
 import cv2
-
 import numpy as np
 
 from gen.core.spec import Vec3

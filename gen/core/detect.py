@@ -29,11 +29,11 @@ class Detection:
 APRILTAG_PIXEL_ORIGIN = 0.5
 
 
-
 def cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """z of the cross product of 2-D vectors (..., 2) x (..., 2) (numpy 2 refuses 2-D np.cross)."""
     a, b = np.asarray(a), np.asarray(b)
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
 
 def linear_luma(image_rgb_u8: np.ndarray) -> np.ndarray:
     """Linear-light Rec. 709 luminance (H, W) float32 of an sRGB uint8 image."""

@@ -184,3 +184,9 @@ def add_field_flag(parser, cls, name: str, *flags: str, default_from: str | None
         opts["type"] = hint
     opts.update(kw)
     parser.add_argument(*(flags or ("--" + name.replace("_", "-"),)), **opts)
+
+
+def flag_values(args, names) -> dict:
+    """The fields ``names`` that were given on the command line (not None in the argparse
+    namespace ``args``; a field without a flag counts as not given), by name."""
+    return {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}

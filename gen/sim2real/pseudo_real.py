@@ -31,7 +31,7 @@ import numpy as np
 from gen.core import geometry as geo
 from gen.core.errors import ProcamError
 from gen.sim2real.capture import OFFSET_COLUMNS, PROXY_NOTE, SRC_FORMAT, Capture, distort
-from gen.sim2real.settings import DEFAULT_DIST, PseudoRealSettings  # noqa: F401  (DEFAULT_DIST: public here too)
+from gen.sim2real.settings import PseudoRealSettings
 
 def proxy_rng(seed: int, i: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(2, i)))
