@@ -29,5 +29,5 @@ fi
 # PIP_CONSTRAINT=/dev/null: a machine-wide pip constraints file may cap torch below procam's pin
 PIP_CONSTRAINT=/dev/null .venv/bin/python -m pip install -q --disable-pip-version-check -e '.[test]' 2>&1 \
   | grep -v "^WARNING: Location" || true
-.venv/bin/python -c "import bpy, cv2, OpenEXR, torch, torchvision, gen" >/dev/null
+.venv/bin/python -c "import bpy, cv2, OpenEXR, pyoidn, torch, torchvision, gen" >/dev/null
 echo "procam: .venv ready ($(.venv/bin/python --version), bpy $(.venv/bin/python -c 'import bpy; print(bpy.app.version_string)' 2>/dev/null))"

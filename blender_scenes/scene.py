@@ -494,68 +494,34 @@ def _device(scene, settings: RenderSettings):
 
 def render(spec: SceneSpec, emission: np.ndarray, settings: RenderSettings, exr_path: str | os.PathLike,
            data_passes: bool = False) -> Path:
-    """Render ``spec`` with Cycles to a multilayer half-float EXR at ``exr_path``.
+    """Render ``spec`` with Cycles to a multilayer EXR at ``exr_path``, uncompressed (a
+    renderer's scratch file: ZIP cost ~0.5 s a write at 700², and the file is read once).
 
     Always writes the Combined pass and one light-group pass per emitter
     (``Combined_projector``, ``Combined_world``, ``Combined_lamp_<i>``: :func:`light_groups`);
-    ``data_passes`` adds Position (world, m; Cycles writes it from each pixel's first
-    sample) and Normal (world, averaged over the samples) for the transport bases, and with
-    ``settings.denoise`` the Denoising Albedo/Normal passes. With ``data_passes`` and
-    ``settings.bases_denoise`` the light-group passes are also written denoised to
-    :func:`denoised_path` (``exr_path`` keeps them as rendered).
+    ``data_passes`` adds, as float32, Position (world, m; Cycles writes it from each pixel's
+    first sample) and Normal (world, averaged over the samples) for the transport bases.
+    With ``data_passes`` and ``settings.bases_denoise`` it also writes the Denoising Albedo
+    and Denoising Normal passes that guide OpenImageDenoise on the light groups
+    (gen.denoise); ``settings.denoise`` has Cycles denoise Combined itself.
     """
     scene = build_scene(spec, emission, settings)
     vl = scene.view_layers[0]
     vl.use_pass_combined = True
     vl.use_pass_position = data_passes
     vl.use_pass_normal = data_passes
-    denoise_groups = data_passes and settings.bases_denoise
-    vl.cycles.denoising_store_passes = (data_passes and settings.denoise) or denoise_groups
-    if denoise_groups:
-        _denoise_light_groups(scene, spec, denoised_path(exr_path))
+    vl.cycles.denoising_store_passes = data_passes and settings.bases_denoise
     r = scene.render
     r.image_settings.media_type = "MULTI_LAYER_IMAGE"
     r.image_settings.file_format = "OPEN_EXR_MULTILAYER"
     r.image_settings.color_depth = "32" if data_passes else "16"
-    r.image_settings.exr_codec = "ZIP"
+    r.image_settings.exr_codec = "NONE"
     exr_path = Path(exr_path)
     r.filepath = str(exr_path)
     r.use_file_extension = False
     with _quiet():
         bpy.ops.render.render(write_still=True)
     return exr_path
-
-
-def denoised_path(exr_path) -> Path:
-    """Where :func:`render` writes the denoised light-group passes beside ``exr_path``."""
-    p = Path(exr_path)
-    return p.with_name(p.stem + "_denoised.exr")
-
-
-def _denoise_light_groups(scene, spec: SceneSpec, out_path: Path) -> None:
-    """Compositor: every light-group pass through OpenImageDenoise (Denoise node, guided by
-    Denoising Albedo and Normal; its default prefilter and quality), written as layers
-    ``Combined_<group>`` of a float multilayer EXR at ``out_path``."""
-    tree = bpy.data.node_groups.new("procam_denoise", "CompositorNodeTree")
-    scene.compositing_node_group = tree
-    # Blender 5.3 made the GPU compositor the default; headless there is no GL context
-    # (an EGL error on stderr, and a fallback). The CPU compositor is 5.0's default.
-    scene.render.compositor_device = "CPU"
-    rl = tree.nodes.new("CompositorNodeRLayers")
-    fo = tree.nodes.new("CompositorNodeOutputFile")
-    fo.format.media_type = "MULTI_LAYER_IMAGE"
-    fo.format.file_format = "OPEN_EXR_MULTILAYER"
-    fo.format.color_depth = "32"
-    fo.format.exr_codec = "ZIP"
-    fo.directory = str(out_path.parent)
-    fo.file_name = out_path.name
-    for g in light_groups(spec):
-        dn = tree.nodes.new("CompositorNodeDenoise")
-        tree.links.new(rl.outputs[f"Combined_{g}"], dn.inputs["Image"])
-        tree.links.new(rl.outputs["Denoising Albedo"], dn.inputs["Albedo"])
-        tree.links.new(rl.outputs["Denoising Normal"], dn.inputs["Normal"])
-        fo.file_output_items.new("RGBA", f"Combined_{g}")
-        tree.links.new(dn.outputs["Image"], fo.inputs[f"Combined_{g}"])
 
 
 @contextlib.contextmanager

@@ -26,7 +26,10 @@ def render_exr(spec: SceneSpec, emission: np.ndarray, settings: RenderSettings, 
         blender_scenes.render(spec, emission, settings, exr_path, data_passes=data_passes)
     layers = read_exr(exr_path)
     if data_passes and settings.bases_denoise:  # denoised light groups replace the rendered ones
-        layers.update(read_exr(blender_scenes.denoised_path(exr_path)))
+        from gen.denoise import denoise_groups
+
+        groups = [k[len("Combined_"):] for k in layers if k.startswith("Combined_")]
+        layers.update(denoise_groups(layers, groups, settings.bases_denoise_quality, settings.bases_denoise_prefilter))
     return layers
 
 
@@ -70,47 +73,28 @@ def render_cycles_frame(spec: SceneSpec, settings: RenderSettings, T_proj_from_c
     return layers["Combined"][..., :3]
 
 
-#: Metering render: the camera's image scaled to this fraction of its size (at least
-#: METER_MIN_PX wide), this many samples. The mean of ~20k pixels moves by well under 1 %
-#: with the sampling noise, and both renderers meter the same render, so a scene's metered
-#: gain (and its labels) do not depend on --renderer.
-METER_SCALE, METER_MIN_PX, METER_SAMPLES = 0.25, 64, 16
-
-
-def scaled_camera_spec(spec: SceneSpec, width: int) -> SceneSpec:
-    """``spec`` with its camera image resampled to ``width`` px wide (same field of view)."""
-    import dataclasses
-
-    c = spec.camera
-    s = width / c.width
-    cam = dataclasses.replace(c, width=int(width), height=max(1, int(round(c.height * s))), fx=c.fx * s, fy=c.fy * s,
-                              cx=(c.cx + 0.5) * s - 0.5, cy=(c.cy + 0.5) * s - 0.5)
-    return dataclasses.replace(spec, camera=cam)
-
-
-def meter_scene(spec: SceneSpec, settings: RenderSettings, target: float) -> float:
+def meter_scene(fr: "FrameRenderer", target: float) -> float:
     """A rig camera's auto-exposure, locked for a scene or trial: the gain
     (gen.core.camera_pipeline.meter) that brings the mean luma of the scene, lit by its ambient
     light and the projector showing the highlight on the tag (true extrinsic), to ``target``.
-    One small Cycles render (METER_SCALE, METER_SAMPLES); deterministic for a spec."""
-    import dataclasses
 
+    It meters the composite of that frame from the scene's bases, with either renderer (the
+    cycles renderer renders the bases for this alone), so a scene's gain and its labels do
+    not depend on --renderer, and no render is spent on metering. Deterministic for a spec."""
     from gen.core.camera_pipeline import meter
 
-    small = scaled_camera_spec(spec, max(METER_MIN_PX, int(round(spec.camera.width * METER_SCALE))))
-    st = dataclasses.replace(settings, samples=METER_SAMPLES, denoise=False)
-    emission = pat.highlight_emission(spec, spec.projector.T)
-    return meter(render_linear(small, emission, st)["Combined"][..., :3], target)
+    emission = pat.highlight_emission(fr.spec, fr.spec.projector.T)
+    return meter(fr.compositor.composite(emission), target)
 
 
-def lock_exposure(cfg, spec: SceneSpec, pipe):
-    """``pipe`` with its auto-exposure locked for this scene (meter_scene at the config's
-    ``randomize.meter_target``), or unchanged when metering is off. Used by datasets and by
-    closed-loop trials alike, so both see frames exposed the same way. Draws nothing."""
+def lock_exposure(cfg, fr: "FrameRenderer", pipe):
+    """``pipe`` with its auto-exposure locked for the scene of ``fr`` (meter_scene at the
+    config's ``randomize.meter_target``), or unchanged when metering is off. Used by datasets
+    and by closed-loop trials alike, so both see frames exposed the same way. Draws nothing."""
     import dataclasses
 
     if cfg.randomize.enabled and cfg.randomize.meter_target > 0:
-        return dataclasses.replace(pipe, meter_gain=meter_scene(spec, cfg.render, cfg.randomize.meter_target))
+        return dataclasses.replace(pipe, meter_gain=meter_scene(fr, cfg.randomize.meter_target))
     return pipe
 
 

@@ -46,9 +46,9 @@ def generate_scene(cfg, out, seed: int, i: int) -> str:
     spec, pipe, factors = sample_config(cfg, rng)
     o0 = _draw_initial(rng, seq)
     frame_rng = np.random.default_rng(rng.integers(0, 2**63 - 1))
-    pipe = lock_exposure(cfg, spec, pipe)  # exposure locked per scene (no draws)
-    write_text(sdir / "spec.json", spec.to_json() + "\n")
     fr = FrameRenderer(spec, cfg.render, cfg.dataset.renderer)
+    pipe = lock_exposure(cfg, fr, pipe)  # exposure locked per scene, metered from the bases (no draws)
+    write_text(sdir / "spec.json", spec.to_json() + "\n")
     if cfg.dataset.renderer == "transport":
         fr.compositor.bases.save(sdir / "bases.exr")
     rows = []

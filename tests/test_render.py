@@ -133,26 +133,29 @@ def test_camera_pipeline_meter_gain():
     assert np.array_equal(c, apply(img * 8.0, CameraPipeline(), None))
 
 
+HEADROOM_BAND = (-0.03, 0.03)
+
+
 def test_scene_metering_exposes_for_mid_grey(small_spec):
-    """The small metering render (1/4 size, 16 samples) sets the full frame's mean linear
-    luma to the target within 3 % (measured 0.3 %), the same gain on every call."""
-    from gen.core.camera_pipeline import LUMA
-    from gen.render import meter_scene
+    """The meter reads the composite of the scene's bases (ambient light plus the highlight
+    at the true pose) and sets a full Cycles render of that frame to the target mean linear
+    luma within 3 % (the 4-sample bases' mean over the frame's pixels is well inside that;
+    measured below 1 %), the same gain from a second bases render."""
+    from gen.core.camera_pipeline import LUMA, METER_HEADROOM
+    from gen.render import FrameRenderer, meter_scene
 
-    from gen.core.camera_pipeline import METER_HEADROOM
-
-    g = meter_scene(small_spec, SETTINGS, 0.18)
-    assert g == meter_scene(small_spec, SETTINGS, 0.18)
+    g = meter_scene(FrameRenderer(small_spec, SETTINGS), 0.18)
+    assert g == meter_scene(FrameRenderer(small_spec, SETTINGS), 0.18)
     lin = render_cycles_frame(small_spec, RenderSettings(samples=16), small_spec.projector.T)
     mean_ok = abs(float(np.mean(lin @ np.asarray(LUMA))) * g / 0.18 - 1) < 0.03
-    # or the highlight protection set the gain: the brightest 0.1 % sits at the headroom and
-    # nothing of the highlight clips. The quarter-size metering render sees that percentile
-    # dimmer than the full frame does (its pixels average 16 of the frame's): measured over
-    # seeds 0-9 of this scene, the full frame's sits +2.5 % to +6.7 % above the headroom on
-    # bpy 5.3.1 (+2.2 % to +4.1 % on 5.0.1, seeds 0-2), never below; hence [-3 %, +10 %].
+    # or the highlight protection set the gain: the brightest 0.1 % of the frame sits at the
+    # headroom and nothing of the highlight clips. Both frames are full size now; the
+    # denoised bases' 99.9th percentile differs from a 16-sample render's by its noise:
+    # over seeds 0-9 of this scene the render's sat -1.0 % to -1.4 % from the headroom
+    # (bpy 5.3.1), so a band of ±3 %.
     hi = float(np.percentile(lin.max(axis=-1), 99.9)) * g
-    assert mean_ok or -0.03 < hi / METER_HEADROOM - 1 < 0.10, (g, hi)
-    assert hi <= METER_HEADROOM * 1.10 and np.mean(lin.max(axis=-1) * g >= 1.0) < 1e-3
+    assert mean_ok or HEADROOM_BAND[0] < hi / METER_HEADROOM - 1 < HEADROOM_BAND[1], (g, hi)
+    assert hi <= METER_HEADROOM * (1 + HEADROOM_BAND[1]) and np.mean(lin.max(axis=-1) * g >= 1.0) < 1e-3
 
 
 def test_everyday_distractors_fit_their_boxes():

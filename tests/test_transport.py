@@ -29,8 +29,10 @@ def psnr_u8(a, b):
 #: How far transport's linear RMS against an independent-seed Cycles render may exceed the
 #: Cycles-vs-Cycles two-seed floor on the same pixels (64 samples), per region (a PSNR at
 #: most 20·log10(tol) dB below the floor's). Measured on this scene (320², offset (6, 4) mm)
-#: with the default bases (16 samples, light groups denoised): edge 0.81, interior 1.16,
-#: rest 0.74 (64-sample bases without denoising: 0.87, 1.00, 1.00); without the pixel
+#: with the default bases (16 samples, light groups denoised by OIDN "balanced" with
+#: prefiltered guides): edge 0.82, interior 1.21, rest 0.75 (4-sample bases, "fast", guides
+#: not prefiltered: 1.00, 2.62, 0.99, so that faster setting fails the interior here: its
+#: tag-texture edges, 93 % of the interior's error, blur); without the pixel
 #: filter the edge is 2.7. The edge bound is issue 15's bar; a 5 % projector-intensity
 #: error gives interior 1.5-1.6, a 0.25 px edge shift gives edge 2.5-2.8, so both fail.
 TOL = {"interior": 1.30, "edge": 1.25, "rest": 1.10}

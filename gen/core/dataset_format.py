@@ -29,13 +29,17 @@ from gen.core.spec import SceneSpec
 
 MANIFEST = "manifest.json"
 """The manifest's file name inside DATASET."""
-FORMAT = "procam-dataset/2"
-"""The format tag a reader requires in ``manifest["format"]``. 2: written on the Python 3.13
-stack (bpy 5.3.1, numpy 2.5); its labels differ from format 1's in the last bits (numpy 2's
-float kernels) and its frames come from Blender 5.3's Cycles, so the two are never mixed."""
+FORMAT = "procam-dataset/3"
+"""The format tag a reader requires in ``manifest["format"]``. 3: each scene's exposure is
+metered from its transport bases (gen.render.meter_scene), whose 4-sample render is denoised
+by OpenImageDenoise directly (gen.denoise), so a scene's ``meter_gain`` label and its frames
+differ from format 2's. 2: the Python 3.13 stack (bpy 5.3.1, numpy 2.5); its labels differ
+from format 1's in the last bits (numpy 2's float kernels)."""
 
 RETIRED = {"procam-dataset/1": "made by procam on Python 3.11 (bpy 5.0.1, numpy 1.26): its labels differ "
-                               "in the last bits and its frames come from Blender 5.0"}
+                               "in the last bits and its frames come from Blender 5.0",
+           "procam-dataset/2": "metered by a separate small render and with 16-sample bases: its meter_gain "
+                               "labels and frames differ"}
 """Older formats a reader refuses, and why."""
 
 

@@ -389,8 +389,13 @@ class RenderSettings:
     """Cycles samples of a scene's transport bases render: at most this many (and at most
     ``samples``); 0 = ``samples``."""
     bases_denoise: bool = True
-    """Denoise the bases' light-group passes with OpenImageDenoise (the compositor's Denoise
-    node, guided by the albedo and normal passes); Position and Normal stay as rendered."""
+    """Denoise the bases' light-group passes with OpenImageDenoise (gen.denoise: guided by
+    the albedo and normal passes); Position and Normal stay as rendered."""
+    bases_denoise_quality: str = "balanced"
+    """OpenImageDenoise quality for the bases: high, balanced or fast."""
+    bases_denoise_prefilter: bool = True
+    """Prefilter the albedo and normal guides once before denoising the groups (two more
+    filter runs a scene; the lit interior's texture edges keep their detail)."""
 
     def bases(self) -> "RenderSettings":
         """The settings of the bases render (samples, denoising: see the two fields above)."""
@@ -407,4 +412,6 @@ class RenderSettings:
             out.append(("threads", "must be >= 0", self.threads))
         if self.max_bounces < 0:
             out.append(("max_bounces", "must be >= 0", self.max_bounces))
+        if self.bases_denoise_quality not in ("high", "balanced", "fast"):
+            out.append(("bases_denoise_quality", "must be high, balanced or fast", self.bases_denoise_quality))
         return out

@@ -4,7 +4,7 @@ from __future__ import annotations
 import platform
 from importlib import metadata
 
-PACKAGES = ("procam", "bpy", "numpy", "opencv-contrib-python-headless", "OpenEXR", "torch", "torchvision")
+PACKAGES = ("procam", "bpy", "numpy", "opencv-contrib-python-headless", "OpenEXR", "pyoidn", "torch", "torchvision")
 
 
 def versions() -> dict[str, str]:
