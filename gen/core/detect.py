@@ -141,14 +141,23 @@ def redness(image_rgb_u8: np.ndarray, color=(1.0, 0.0, 0.0), ambient_rgb_u8: np.
     channel c gives I_c = a (A + P), I_other = a A; so I_c / I_other - 1 = P / A is the
     same on ink and paper, and linear in the highlight's pixel coverage. With a reference
     frame of the projector showing black (``ambient_rgb_u8``), I_c / I_ambient,c - 1 is
-    used instead: it also cancels coloured surfaces (a table that is itself reddish).
+    used instead: it also cancels coloured surfaces (a table that is itself reddish). Where
+    the ambient is darker than the frames' noise the ratio would be noise alone (a dark
+    floor, ink, under strong sensor noise), so the denominator is at least 3 σ, σ being the
+    noise of the frame difference measured where the highlight adds nothing: the other
+    channels (robust σ, 1.4826 MAD). There the strength is the added light over the noise.
     """
     lin = srgb_to_linear(image_rgb_u8)
     c = int(np.argmax(color))
-    if ambient_rgb_u8 is not None:
-        amb = srgb_to_linear(ambient_rgb_u8)[..., c]
-        return lin[..., c] / np.maximum(amb, 2e-3) - 1.0
     others = [i for i in range(3) if i != c and color[i] < 0.5 * color[c]]
+    if ambient_rgb_u8 is not None:
+        amb_rgb = srgb_to_linear(ambient_rgb_u8)
+        floor = 2e-3
+        if others:
+            d = (lin[..., others] - amb_rgb[..., others]).ravel()
+            floor = max(floor, 3.0 * 1.4826 * float(np.median(np.abs(d - np.median(d)))))
+        amb = amb_rgb[..., c]
+        return (lin[..., c] - amb) / np.maximum(amb, floor)
     denom = np.max(lin[..., others], axis=-1) if others else lin.mean(axis=-1)
     return lin[..., c] / np.maximum(denom, 2e-3) - 1.0
 
@@ -160,12 +169,15 @@ def highlight_region(image_rgb_u8: np.ndarray, color=(1.0, 0.0, 0.0),
     The whole frame is segmented (:func:`redness`, against the ambient frame when given), so
     a highlight that lies partly on the paper and partly on the table, or is cut by an
     object, is still found; None only when nothing in view is lit by it."""
-    s = redness(image_rgb_u8, color, ambient_rgb_u8)
-    s = cv2.medianBlur(s.astype(np.float32), 3)
-    hi = np.percentile(s, 99.5)
+    s = cv2.medianBlur(redness(image_rgb_u8, color, ambient_rgb_u8).astype(np.float32), 3)
+    # the pieces are chosen on a smoothed copy (σ 1 px: sensor noise averaged over ~6 px, so
+    # noise specks do not outgrow a faint highlight); the strength returned, which corners
+    # are fitted on, stays unsmoothed (smoothing moves an edge that lies on ink/paper)
+    seg = cv2.GaussianBlur(s, (0, 0), 1.0)
+    hi = np.percentile(seg, 99.5)
     if hi <= 0.2:
         return None
-    mask = (s > 0.5 * hi).astype(np.uint8)
+    mask = (seg > 0.5 * hi).astype(np.uint8)
     # one highlight can fall apart into pieces (over ink, paper and table its strength is
     # noisier where the ambient is dark): join pieces a few px apart before choosing one
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((7, 7), np.uint8))
