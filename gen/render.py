@@ -148,4 +148,5 @@ class FrameRenderer:
         """Linear (H, W, 3) float32 frame of the highlight placed with the believed extrinsic."""
         if self.renderer == "cycles":
             return render_cycles_frame(self.spec, self.settings, T_proj_from_cam_believed, T_cam_from_tag)
-        return self.compositor.composite(self.emission(T_proj_from_cam_believed, T_cam_from_tag))
+        support = pat.highlight_support(self.spec, T_proj_from_cam_believed, T_cam_from_tag)
+        return self.compositor.composite(self.emission(T_proj_from_cam_believed, T_cam_from_tag), support=support)

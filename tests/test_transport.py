@@ -267,3 +267,28 @@ def test_region_composite_is_the_full_composite_cut_out(small_spec, renderers):
     cam = CameraPipeline(vignetting=0.3, exposure_ev=0.4)  # position-dependent, noise-free
     assert np.array_equal(apply_pipe(part, cam, None, origin=reg[:2], frame_size=(small_spec.camera.width, small_spec.camera.height)),
                           apply_pipe(full, cam, None)[40:231, 64:250])
+
+
+@pytest.mark.parametrize("off", [(0.0, 0.0), (0.006, 0.004), (-0.06, 0.03), (0.5, 0.0)])
+def test_support_window_gives_the_same_frame_bit_for_bit(small_spec, renderers, off):
+    """Compositing only the camera window that can see the highlight's projector box
+    (Compositor.window) changes no pixel: the window is conservative by construction
+    (footprint taps' reach through each pixel's Jacobian), so the frame is identical to the
+    full-frame composite, including a highlight half off the tag and one off the image."""
+    comp = renderers[0].compositor
+    for spec in (small_spec, dataclasses.replace(
+            small_spec, projector=dataclasses.replace(small_spec.projector, blur_px=1.5, gamma=2.2))):
+        c = Compositor(spec, comp.bases)
+        T_b = geo.apply_offset(spec.projector.T, list(off))
+        em = pat.highlight_emission(spec, T_b)
+        sup = pat.highlight_support(spec, T_b)
+        full, win = c.composite(em), c.composite(em, support=sup)
+        assert np.array_equal(full, win)
+        w = c.window(sup)
+        if off[0] == 0.5:  # 0.5 m off: the highlight misses the camera's view entirely
+            assert w is None and np.array_equal(full, c.bases.ambient)
+        else:
+            x0, y0, x1, y1 = w
+            assert (x1 - x0) * (y1 - y0) < 0.5 * full.shape[0] * full.shape[1]  # it is a window
+    black = dataclasses.replace(small_spec, projector=dataclasses.replace(small_spec.projector, black_level=0.02))
+    assert pat.highlight_support(black, small_spec.projector.T) is None  # lit everywhere: no box

@@ -123,6 +123,23 @@ def highlight_emission(spec: SceneSpec, T_proj_from_cam_believed: np.ndarray,
     return projector_emission(spec.projector, highlight_pattern(spec, T_proj_from_cam_believed, T_cam_from_tag))
 
 
+def highlight_support(spec: SceneSpec, T_proj_from_cam_believed: np.ndarray,
+                      T_cam_from_tag: np.ndarray | None = None):
+    """The projector-pixel box (u0, v0, u1, v1) outside which :func:`highlight_emission`
+    is exactly 0, or None when it is nowhere 0 (a black level above 0). Lets the compositor
+    resample only what the highlight can light."""
+    p = spec.projector
+    if p.black_level > 0.0:
+        return None
+    if T_cam_from_tag is None:
+        T_cam_from_tag = spec.T_cam_from_tag
+    uv = highlight_proj_corners(spec, T_proj_from_cam_believed, T_cam_from_tag)
+    if not np.all(np.isfinite(uv)):
+        return None
+    r = 1.0 + (4.0 * p.blur_px if p.blur_px > 0 else 0.0)  # the polygon's pixels, the blur's reach
+    return (float(uv[:, 0].min() - r), float(uv[:, 1].min() - r), float(uv[:, 0].max() + r), float(uv[:, 1].max() + r))
+
+
 def projector_emission(proj: ProjectorSpec, pattern: np.ndarray) -> np.ndarray:
     """Pattern values -> emitted linear fraction (H_p, W_p[, C]) float32.
 

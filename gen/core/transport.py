@@ -238,6 +238,32 @@ def projector_maps(spec: SceneSpec, position: np.ndarray) -> tuple[np.ndarray, n
 #: (incommensurate, so no change of one channel cancels another's).
 _DETECT_W = np.array([[1.0, 1.618034, 2.718282, 3.141593]], np.float32)
 _DETECT_K = np.ones((5, 5), np.uint8)
+#: Block size (camera px) of the compositor's map bounds (Compositor.window).
+_BLOCK = 16
+
+
+def _block_bounds(map_u: np.ndarray, map_v: np.ndarray, jacobian: np.ndarray, projector: np.ndarray):
+    """Per _BLOCK x _BLOCK block of camera pixels, the projector box (umin, umax, vmin, vmax)
+    (each (H/B, W/B)) that its pixels' footprint taps can reach: centres ± the taps' reach
+    (±2.5 camera px through each pixel's Jacobian, past the ±1.5 px filter and the 5 x 5
+    change detection) ± 1 projector px of bilinear support. Pixels the projector does not
+    light (``projector`` base 0: the composite adds 0 there whatever is sampled) and pixels
+    behind it (maps at -1e6) count for nothing; a block of only those gets an empty box."""
+    h, w = map_u.shape
+    B = _BLOCK
+    ph, pw = (-h) % B, (-w) % B
+    reach_u = 2.5 * (np.abs(jacobian[..., 0]) + np.abs(jacobian[..., 1])) + 1.0
+    reach_v = 2.5 * (np.abs(jacobian[..., 2]) + np.abs(jacobian[..., 3])) + 1.0
+    valid = ((map_u > -1e5) & (map_v > -1e5) & np.isfinite(reach_u) & np.isfinite(reach_v)
+             & (projector.max(axis=-1) > 0))
+
+    def pool(a, fill, op):
+        a = np.where(valid, a, fill)
+        a = np.pad(a, ((0, ph), (0, pw)), constant_values=fill)
+        return op(a.reshape((h + ph) // B, B, (w + pw) // B, B), axis=(1, 3))
+
+    return (pool(map_u - reach_u, np.inf, np.min), pool(map_u + reach_u, -np.inf, np.max),
+            pool(map_v - reach_v, np.inf, np.min), pool(map_v + reach_v, -np.inf, np.max))
 
 
 class Compositor:
@@ -255,12 +281,17 @@ class Compositor:
         u, v, ((dudx, dvdx), (dudy, dvdy)) = projector_coords(spec, X, (dXdx, dXdy))
         f32 = lambda a: a.reshape(h, w).astype(np.float32)  # noqa: E731
         self.map_u, self.map_v = f32(u), f32(v)
+        # camera rays that hit nothing (the world; Position (0, 0, 0)) see no projector light:
+        # sampled black, not the pattern at the world origin
+        empty = ~np.any(bases.position[..., :3] != 0, axis=-1)
+        self.map_u[empty], self.map_v[empty] = -1e6, -1e6
         self.jacobian = np.stack([f32(dudx), f32(dudy), f32(dvdx), f32(dvdy)], axis=-1)
         """(H, W, 4) du/dx, du/dy, dv/dx, dv/dy: projector px per camera px at each pixel."""
         self._interp = cv2.INTER_LINEAR if spec.projector.interpolation == "Linear" else cv2.INTER_NEAREST
         # fixed-point maps: about twice as fast to remap, 1/32 px interpolation steps
         self._m1, self._m2 = cv2.convertMaps(self.map_u, self.map_v, cv2.CV_16SC2)
         self._means = None  # per-group mean radiance, for meter_ratio
+        self._blocks = _block_bounds(self.map_u, self.map_v, self.jacobian, bases.projector)
 
     def sample(self, emission: np.ndarray, region=None) -> np.ndarray:
         """F[emission ∘ π_proj]: the projector image seen through each camera pixel (H, W, C).
@@ -342,13 +373,34 @@ class Compositor:
         new = float((sum(np.asarray(gains.get(n, (1.0, 1.0, 1.0))) * m for n, m in means.items()) + proj) @ luma)
         return old / new if new > 0 else 1.0
 
-    def composite(self, emission: np.ndarray, region=None, gains: dict | None = None) -> np.ndarray:
+    def window(self, support) -> tuple[int, int, int, int] | None:
+        """The camera window (x0, y0, x1, y1) holding every pixel whose footprint can sample
+        the projector box ``support`` (u0, v0, u1, v1); None when no pixel can."""
+        B, (umin, umax, vmin, vmax) = _BLOCK, self._blocks
+        u0, v0, u1, v1 = support
+        hit = (umax >= u0) & (umin <= u1) & (vmax >= v0) & (vmin <= v1)
+        if not hit.any():
+            return None
+        rows, cols = np.flatnonzero(hit.any(axis=1)), np.flatnonzero(hit.any(axis=0))
+        h, w = self.map_u.shape
+        return (int(cols[0] * B), int(rows[0] * B), int(min((cols[-1] + 1) * B, w)), int(min((rows[-1] + 1) * B, h)))
+
+    def composite(self, emission: np.ndarray, region=None, gains: dict | None = None, support=None) -> np.ndarray:
         """Linear frame (H, W, 3) float32 for a projector emission (H_p, W_p, 3|1).
 
         ``emission`` is what :func:`gen.core.pattern.projector_emission` returns; ``region``
         (x0, y0, x1, y1) composites only that window of the frame; ``gains`` relights the
-        ambient light (:meth:`ambient`).
+        ambient light (:meth:`ambient`); ``support`` (u0, v0, u1, v1), a projector box
+        outside which the emission is 0 (gen.core.pattern.highlight_support), lets the full
+        frame resample only the pixels that can see it (the same frame, bit for bit).
         """
+        if support is not None and region is None:
+            win = self.window(support)
+            out = self.ambient(gains).copy()
+            if win is not None:
+                x0, y0, x1, y1 = win
+                out[y0:y1, x0:x1] += self.sample(emission, win) * self.bases.projector[y0:y1, x0:x1]
+            return out
         proj = self.bases.projector
         if region is not None:
             x0, y0, x1, y1 = region
@@ -470,7 +522,7 @@ def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m:
     offset instead of drawing one.
     """
     from gen.core.camera_pipeline import CameraPipeline, apply
-    from gen.core.pattern import highlight_emission
+    from gen.core.pattern import highlight_emission, highlight_support
 
     spec = compositor.spec
     if offset is None:
@@ -481,9 +533,10 @@ def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m:
         pipeline = dataclasses.replace(pipeline, meter_gain=pipeline.meter_gain * compositor.meter_ratio(gains))
     T_b = geo.apply_offset(spec.projector.T, offset)
     emission = highlight_emission(spec, T_b, T_cam_from_tag)
+    support = highlight_support(spec, T_b, T_cam_from_tag) if region is None else None
     origin = (0, 0) if region is None else region[:2]
     size = (spec.camera.width, spec.camera.height)
-    img = apply(compositor.composite(emission, region, gains), pipeline, rng, origin=origin, frame_size=size)
+    img = apply(compositor.composite(emission, region, gains, support=support), pipeline, rng, origin=origin, frame_size=size)
     labels = frame_labels(spec, T_b, T_cam_from_tag, dof=dof)
     if not ambient:
         return img, labels
