@@ -45,6 +45,33 @@ def cost(cfg):
         print(f"{k:>9}: {dt:7.1f} s/trial, {n} frames, {dt / n:6.2f} s/iteration (setup included), final error "
               f"{e * 1e3:.3f} mm, 30 trials ~{30 * dt / 60:.1f} min")
     print(f"ratio cycles/transport per trial: {per['cycles'][0] / per['transport'][0]:.1f}x")
+    # a trial's setup (scene, bases render, metering, ambient frame, tag detection): timed
+    # with a policy that stops at its first frame, for the default bases and the fast ones
+    setup = {}
+    fast = dataclasses.replace(cfg, render=dataclasses.replace(
+        cfg.render, bases_samples=4, bases_denoise_quality="fast", bases_denoise_prefilter=False))
+    for name, c in (("default bases", cfg), ("fast bases", fast)):
+        ecfg = EvalConfig(trials=1, policies=("geometric",))
+        ts = []
+        for i in range(3):
+            t = time.perf_counter()
+            run_trial(c, ecfg, i, {"stop": _StopAtOnce()})
+            ts.append(time.perf_counter() - t)
+        setup[name] = sorted(ts)[1]
+        print(f"trial setup, {name} (median of 3 trials, one frame included): {setup[name]:.2f} s")
+    print(f"ratio default/fast setup: {setup['default bases'] / setup['fast bases']:.2f}x; "
+          f"share of the geometric trial above: {setup['default bases'] / per['transport'][0]:.0%}")
+
+
+class _StopAtOnce:
+    """A policy whose first prediction is 0 (it stops at once): the loop's cost is its setup."""
+
+    def __call__(self, ctx):
+        import numpy as np
+
+        from gen.core.geometry import DOF_AXES
+
+        return np.zeros(len(DOF_AXES[ctx.rig.dof]))
 
 
 def _record(r) -> dict:

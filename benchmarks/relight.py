@@ -144,15 +144,21 @@ def speed(args):
         tr.frame(T)
     t_transport = (time.perf_counter() - t) / args.steps
     point = Compositor(spec, tr.compositor.bases, footprint=False)
+    from gen.core.pattern import highlight_support
+
     ems = [tr.emission(T) for T in Ts]
     ms = {}
-    for name, comp in (("footprint", tr.compositor), ("point", point)):
+    for name, comp, windowed in (("footprint", tr.compositor, False), ("point", point, False),
+                                 ("window", tr.compositor, True)):
         comp.composite(ems[0])
         times = []
         for _ in range(3):
-            for em in ems:
+            for em, T in zip(ems, Ts):
                 c0 = time.perf_counter()
-                comp.composite(em)
+                if windowed:  # what FrameRenderer.frame does: the box from the believed pose, then the window
+                    comp.composite(em, support=highlight_support(spec, T))
+                else:
+                    comp.composite(em)
                 times.append(time.perf_counter() - c0)
         ms[name] = (np.median(times) * 1e3, np.min(times) * 1e3)
     per_frame_30 = (t_bases + 30 * (t_transport - t_bases / args.steps)) / 30
@@ -165,6 +171,9 @@ def speed(args):
     print(f"  composite at {spec.camera.width}x{spec.camera.height} (median, min of 30): {fm:.2f}, {fmin:.2f} ms with "
           f"the pixel filter; {pm:.2f}, {pmin:.2f} ms without (baseline); ratio {fm / pm:.2f}x (medians), "
           f"{fmin / pmin:.2f}x (minima)")
+    wm, wmin = ms["window"]
+    print(f"  composite of the highlight through its support window (FrameRenderer.frame, same frame bit for bit): "
+          f"{wm:.2f}, {wmin:.2f} ms; full frame / window {fm / wm:.2f}x (medians)")
 
 
 def main():
