@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from gen.core.spec import DENOISE_QUALITIES
+
 #: The render passes that guide the denoiser (blender_scenes.render writes them).
 ALBEDO, NORMAL = "Denoising Albedo", "Denoising Normal"
-QUALITIES = ("high", "balanced", "fast")
 
 _device = None
 _filters: dict = {}
@@ -76,15 +77,16 @@ def prefiltered(img: np.ndarray, kind: str, quality: str) -> np.ndarray:
     return out
 
 
-def denoise_groups(layers: dict[str, np.ndarray], groups: list[str], quality: str = "fast",
-                   prefilter: bool = True) -> dict[str, np.ndarray]:
+def denoise_groups(layers: dict[str, np.ndarray], groups: list[str], quality: str,
+                   prefilter: bool) -> dict[str, np.ndarray]:
     """Denoised ``Combined_<group>`` layers, (H, W, 3) float32 linear, for each of ``groups``.
 
     ``layers`` is a bases render (gen.core.io.read_exr) with the ALBEDO and NORMAL passes;
     it is left untouched. Non-finite or negative radiance is set to 0 first (OIDN wants HDR
-    colour >= 0). ``quality``: OIDN's high, balanced or fast network."""
-    if quality not in QUALITIES:
-        raise ValueError(f"quality must be one of {QUALITIES}, not {quality!r}")
+    colour >= 0). ``quality``: OIDN's network (DENOISE_QUALITIES); ``prefilter``: denoise
+    the guides once first (RenderSettings.bases_denoise_quality, bases_denoise_prefilter)."""
+    if quality not in DENOISE_QUALITIES:
+        raise ValueError(f"quality must be one of {DENOISE_QUALITIES}, not {quality!r}")
     missing = [k for k in (ALBEDO, NORMAL) if k not in layers]
     if missing:
         raise KeyError(f"the render has no {', '.join(missing)} pass (render the bases with bases_denoise)")

@@ -83,8 +83,7 @@ def meter_scene(fr: "FrameRenderer", target: float) -> float:
     not depend on --renderer, and no render is spent on metering. Deterministic for a spec."""
     from gen.core.camera_pipeline import meter
 
-    emission = pat.highlight_emission(fr.spec, fr.spec.projector.T)
-    return meter(fr.compositor.composite(emission), target)
+    return meter(fr.composite(fr.spec.projector.T), target)
 
 
 def lock_exposure(cfg, fr: "FrameRenderer", pipe):
@@ -100,8 +99,8 @@ def lock_exposure(cfg, fr: "FrameRenderer", pipe):
 
 def render_bases(spec: SceneSpec, settings: RenderSettings):
     """One Cycles render with the projector emitting white -> transport Bases (light groups
-    per emitter, Position and Normal passes), at ``settings.bases()``: by default at most 16
-    samples with the light groups denoised (benchmarks/relight.py measures the fidelity)."""
+    per emitter, Position and Normal passes), at ``settings.bases()``: by default 16 samples
+    with the light groups denoised by gen.denoise (benchmarks/relight.py measures the fidelity)."""
     from gen.core.transport import Bases
 
     white = np.ones((spec.projector.height, spec.projector.width, 3), np.float32)
@@ -148,5 +147,10 @@ class FrameRenderer:
         """Linear (H, W, 3) float32 frame of the highlight placed with the believed extrinsic."""
         if self.renderer == "cycles":
             return render_cycles_frame(self.spec, self.settings, T_proj_from_cam_believed, T_cam_from_tag)
+        return self.composite(T_proj_from_cam_believed, T_cam_from_tag)
+
+    def composite(self, T_proj_from_cam_believed, T_cam_from_tag=None) -> np.ndarray:
+        """The same frame through the bases, whatever the renderer (what the meter reads):
+        composited only over the window the highlight can reach (the same frame bit for bit)."""
         support = pat.highlight_support(self.spec, T_proj_from_cam_believed, T_cam_from_tag)
         return self.compositor.composite(self.emission(T_proj_from_cam_believed, T_cam_from_tag), support=support)

@@ -373,6 +373,10 @@ class SceneSpec:
         return from_dict(SceneSpec, d)
 
 
+
+#: OpenImageDenoise qualities the bases may be denoised at (gen.denoise), best first.
+DENOISE_QUALITIES = ("high", "balanced", "fast")
+
 @dataclass(frozen=True, kw_only=True)
 class RenderSettings:
     samples: int = 32
@@ -392,7 +396,7 @@ class RenderSettings:
     """Denoise the bases' light-group passes with OpenImageDenoise (gen.denoise: guided by
     the albedo and normal passes); Position and Normal stay as rendered."""
     bases_denoise_quality: str = "balanced"
-    """OpenImageDenoise quality for the bases: high, balanced or fast."""
+    """OpenImageDenoise quality for the bases: high, balanced or fast (DENOISE_QUALITIES)."""
     bases_denoise_prefilter: bool = True
     """Prefilter the albedo and normal guides once before denoising the groups (two more
     filter runs a scene; the lit interior's texture edges keep their detail)."""
@@ -412,6 +416,7 @@ class RenderSettings:
             out.append(("threads", "must be >= 0", self.threads))
         if self.max_bounces < 0:
             out.append(("max_bounces", "must be >= 0", self.max_bounces))
-        if self.bases_denoise_quality not in ("high", "balanced", "fast"):
-            out.append(("bases_denoise_quality", "must be high, balanced or fast", self.bases_denoise_quality))
+        if self.bases_denoise_quality not in DENOISE_QUALITIES:
+            out.append(("bases_denoise_quality", f"must be one of {', '.join(DENOISE_QUALITIES)}",
+                        self.bases_denoise_quality))
         return out

@@ -396,7 +396,8 @@ class Compositor:
         """
         if support is not None and region is None:
             win = self.window(support)
-            out = self.ambient(gains).copy()
+            out = self.ambient(gains)
+            out = out.copy() if gains is None else out  # relit: already a new array
             if win is not None:
                 x0, y0, x1, y1 = win
                 out[y0:y1, x0:x1] += self.sample(emission, win) * self.bases.projector[y0:y1, x0:x1]
