@@ -13,8 +13,14 @@ measured on the same trials in the same run. Trials use --seed (default 100), a 
 choice of the model or its settings was made on. Per-trial records go to --out/<domain>.jsonl,
 so a killed run resumes where it stopped.
 
+--offset-range M (m) replaces each domain's initial offsets (±M per axis) for issue 14's
+large-offset recovery: ±0.07 m per axis puts |offset| up to 0.099 m, one tag side and more,
+so the highlight starts half or wholly off the tag. Its records go to
+--out/<domain>_offset<M>.jsonl, apart from the domain's own.
+
 Usage: .venv/bin/python benchmarks/closed_loop.py --model RUN/best.pt [--paper-model P.pt]
        [--domains default paper ...] [--trials N] [--tag-pose detector truth] [--out DIR]
+       [--offset-range M]
 """
 from __future__ import annotations
 
@@ -80,16 +86,21 @@ def _record(r) -> dict:
     return d
 
 
-def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int):
+def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int, offset_range_m=None):
     from tqdm import tqdm
 
     from eval.closed_loop import EvalConfig, TrialResult, run_trial, summarize
     from gen.config import load_config
 
     cfg = load_config(config)
-    ecfg = EvalConfig(trials=trials, seed=seed, policies=())
-    path = out / f"{name.replace(' ', '_')}.jsonl"
+    stem = name.replace(' ', '_')
     head = {"seed": seed, "tag_poses": list(tag_poses), "policies": list(policies), "config": str(config)}
+    if offset_range_m is not None:
+        cfg = dataclasses.replace(cfg, sequence=dataclasses.replace(cfg.sequence, offset_range_m=offset_range_m))
+        stem += f"_offset{offset_range_m:g}"
+        head["offset_range_m"] = offset_range_m
+    ecfg = EvalConfig(trials=trials, seed=seed, policies=())
+    path = out / f"{stem}.jsonl"
     done = {}
     if path.is_file():
         lines = path.read_text().splitlines()
@@ -136,7 +147,10 @@ def main():
     ap.add_argument("--seed", type=int, default=100)
     ap.add_argument("--out", default="benchmarks/out/closed_loop")
     ap.add_argument("--skip-cost", action="store_true")
+    ap.add_argument("--offset-range", type=float, help="initial offsets ±M per axis (m), instead of each domain's")
     args = ap.parse_args()
+    if args.offset_range is not None and not args.offset_range > 0:
+        ap.error(f"--offset-range: must be > 0 (m), got {args.offset_range}")
     from gen.config import load_config
 
     if not args.skip_cost:
@@ -160,7 +174,10 @@ def main():
         if args.paper_model:
             policies["model (offset)"] = ModelPolicy(Predictor(args.paper_model), "model (offset)")
         policies.update(make_policies(args.policies, dof))
-        tables, wall = domain_table(name, config, args.trials or n, policies, tuple(args.tag_pose), out, args.seed)
+        tables, wall = domain_table(name, config, args.trials or n, policies, tuple(args.tag_pose), out, args.seed,
+                                    args.offset_range)
+        if args.offset_range is not None:
+            name = f"{name}, offsets ±{args.offset_range:g} m"
         report[name] = tables
         for pose, summary in tables.items():
             by = {r["policy"]: r for r in summary}

@@ -5,7 +5,9 @@ configs/far_dim.toml: light level down to 0.3, camera up to 1.5 m, tags 0.06-0.1
 size; the tag is searched with the plain detector (``detect_tags``, the old path) and with
 ``find_tag`` (metered exposures, several scales, ECC), side by side on the same frames.
 Prints the found rates, their ratio, seconds per frame and the corner error of the found
-tags against the true projection.
+tags against the true projection, and the tag pose's depth error along the camera ray
+(IPPE on the found corners) with the final-error term it leaves, δz·b/Z (docs/design.md,
+"The closed loop's error budget", term 2).
 Part 2 (--recovery N): N geometric closed-loop trials on configs/default.toml and
 configs/paper.toml with initial offsets up to one tag size (±0.07 m per axis, so |o| up to
 0.099 m; tags 0.08-0.12 m), tag pose from the detector: success rate and lost trials.
@@ -26,7 +28,7 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int) -> None:
     from eval.closed_loop import trial_rng
     from eval.rig import SimRig
     from gen.config import load_config, override
-    from gen.core.detect import detect_tags, find_tag
+    from gen.core.detect import detect_tags, find_tag, tag_pose_from_corners
     from gen.core.pattern import tag_corners_px
     from gen.randomize import sample_config
     from gen.render import FrameRenderer
@@ -34,7 +36,7 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int) -> None:
     cfg = override(load_config(cfg_path), samples=samples)
     found_old = found_new = 0
     t_old = t_new = 0.0
-    errs, misses = [], []
+    errs, misses, depth, term = [], [], [], []
     for i in tqdm(range(trials), desc="scenes", unit="scene"):
         rng = trial_rng(seed, i)
         spec, pipe, factors = sample_config(cfg, rng)
@@ -51,6 +53,12 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int) -> None:
         found_new += new is not None
         if new is not None:
             errs.append(float(np.abs(new - tag_corners_px(spec)).max()))
+            t_true = spec.T_cam_from_tag[:3, 3]
+            t_est = tag_pose_from_corners(new, spec.camera.K, spec.tag.size_m)[:3, 3]
+            dz = float((t_est - t_true) @ t_true / np.linalg.norm(t_true))
+            b = float(np.linalg.norm(np.linalg.inv(spec.projector.T)[:3, 3]))  # camera to projector centre
+            depth.append(abs(dz))
+            term.append(abs(dz) * b / float(np.linalg.norm(t_true)))
         else:
             misses.append((i, {k: factors.get(k) for k in ("light_level", "camera_distance_m", "tag_size_m")},
                            float(np.mean(amb))))
@@ -61,6 +69,9 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int) -> None:
     print(f"  ratio new/old found: {found_new / max(found_old, 1):.3f}x; time {t_new / max(t_old, 1e-9):.2f}x")
     if errs:
         print(f"  corner error of found tags vs truth: median {np.median(errs):.2f} px, max {np.max(errs):.2f} px")
+        print(f"  tag pose depth error |δz| along the camera ray: median {np.median(depth) * 1e3:.2f} mm, "
+              f"p90 {np.percentile(depth, 90) * 1e3:.2f} mm; its term δz·b/Z in the final error: median "
+              f"{np.median(term) * 1e3:.3f} mm, p90 {np.percentile(term, 90) * 1e3:.3f} mm")
     for m in misses:
         print(f"  missed: trial {m[0]} {m[1]} mean sRGB {m[2]:.1f}")
 

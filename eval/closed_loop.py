@@ -56,6 +56,10 @@ class TrialResult:
     rot_errors_rad: list[float] = field(default_factory=list)
     """Rotation error |log(R_believed R_trueᵀ)| before each update and after the last (rad)."""
     pred_norms_m: list[float] = field(default_factory=list)
+    """|prediction| of each iteration (m, translation part)."""
+    sigmas_m: list[float] = field(default_factory=list)
+    """The policy's own expected absolute error of each prediction (m, in the tag plane),
+    for policies that report one (the tag-plane model); empty otherwise."""
     iterations: int = 0
     converged: bool = False
     """The policy stopped itself (|prediction| < eps, or a one-shot method returned)."""
@@ -179,6 +183,8 @@ def _run_policy(res, policy, ecfg, fr, pipe, spec, view, amb, tag_px, T_cam_from
             break
         pn = float(np.linalg.norm(np.asarray(pred)[:3]))
         res.pred_norms_m.append(pn)
+        if getattr(policy, "last_sigma_m", None) is not None:
+            res.sigmas_m.append(float(policy.last_sigma_m))
         if pn < ecfg.eps_m:
             res.converged = True
             break

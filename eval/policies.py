@@ -88,13 +88,17 @@ class ModelPolicy:
         self.name = name
         self.p_visible = p_visible
         self.axes = geo.DOF_AXES[predictor.dof]
+        self.last_sigma_m: float | None = None
+        """The network's expected absolute error of its last displacement (m; tag-plane models)."""
 
     def __call__(self, ctx) -> np.ndarray | None:
         tag = ctx.rig.tag
+        self.last_sigma_m = None
         if self.predictor.tagplane:
             for coarse in (False, True):
-                d, p, _ = self.predictor.displacement(ctx.image, ctx.ambient, ctx.tag_corners_px, coarse=coarse)
+                d, p, sigma = self.predictor.displacement(ctx.image, ctx.ambient, ctx.tag_corners_px, coarse=coarse)
                 if p >= self.p_visible:  # rig-invariant: the trial's own dof
+                    self.last_sigma_m = sigma * tag.size_m
                     return correction_from_displacement(d * tag.size_m, _tag_pose(ctx), ctx.T_believed,
                                                         geo.DOF_AXES[ctx.rig.dof])
             return None  # the highlight is in neither view: lost

@@ -156,11 +156,13 @@ def test_model_policy_units_coarse_step_and_lost(small_spec, tmp_path):
     c = pol(ctx)
     np.testing.assert_allclose(c, correction_from_displacement(np.array([0.010, -0.005]), ctx.T_cam_from_tag,
                                                             ctx.T_believed, "xy"), atol=1e-9)
+    # the expected error the loop records with the prediction: 0.02 tag sides of the 0.10 m tag
+    assert abs(pol.last_sigma_m - 0.002) < 1e-9
     # the coarse view (6 tag sides) reads the same output as three times the displacement
     d_c, _, _ = pol.predictor.displacement(img, img, ctx.tag_corners_px, coarse=True)
     np.testing.assert_allclose(d_c, [0.3, -0.15], atol=1e-6)
     blind = ModelPolicy(Predictor(_constant_tagplane_checkpoint(tmp_path / "b.pt", [0.0, 0.0, -9.0, 0.0])))
-    assert blind(ctx) is None
+    assert blind(ctx) is None and blind.last_sigma_m is None
 
 
 def test_predict_cli_tagplane_known_answer(small_spec, compositor, tmp_path):
