@@ -31,7 +31,7 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int) -> None:
     from gen.core.detect import detect_tags, find_tag, tag_pose_from_corners
     from gen.core.pattern import tag_corners_px
     from gen.randomize import sample_config
-    from gen.render import FrameRenderer
+    from gen.render import FrameRenderer, lock_exposure
 
     cfg = override(load_config(cfg_path), samples=samples)
     found_old = found_new = 0
@@ -41,6 +41,7 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int) -> None:
         rng = trial_rng(seed, i)
         spec, pipe, factors = sample_config(cfg, rng)
         fr = FrameRenderer(spec, cfg.render, "transport")
+        pipe = lock_exposure(cfg, fr, pipe)  # the camera's auto-exposure, as in eval's trials
         black = np.zeros((spec.projector.height, spec.projector.width, 3), np.float32)
         amb = SimRig(spec, fr, pipe, np.random.default_rng(i)).project_capture(black)
         t0 = time.perf_counter()

@@ -42,12 +42,11 @@ def rig_tag_pose(amb_u8: np.ndarray, spec, K: np.ndarray, dist: np.ndarray):
     corners, solve the pose. Returns (T_cam_from_tag, corners_px pinhole) or (None, None)."""
     import cv2
 
-    from gen.core.detect import detect_tags, refine_corners_ecc, tag_pose_from_corners
+    from gen.core.detect import find_tag, tag_pose_from_corners
 
-    dets = [d for d in detect_tags(amb_u8, spec.tag.family) if d.tag_id == spec.tag.tag_id]
-    if not dets:
+    c = find_tag(amb_u8, spec.tag.family, spec.tag.tag_id)  # as eval's rig finds it
+    if c is None:
         return None, None
-    c = refine_corners_ecc(amb_u8, dets[0], spec.tag.family)
     c_pin = cv2.undistortPoints(c.reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
     return tag_pose_from_corners(c_pin, K, spec.tag.size_m), c_pin
 
@@ -65,26 +64,29 @@ def _sequence(cfg, settings: PseudoRealSettings, i: int) -> tuple[list[dict], li
     seq = cfg.sequence
     dist = np.asarray(settings.dist, float)
     rig = scene_from_config(cfg)  # one rig: camera and projector fixed, as in the paper's captures
+    black = projector_emission(rig.projector, np.zeros((rig.projector.height, rig.projector.width, 3), np.float32))
+    # what an operator does when the rig cannot see the tag or its detector cannot find it
+    # (a glossy tag under a lamp's reflection): place the tag again, i.e. draw the scene again
+    # from the same stream, so the capture stays a function of (seed, i)
     for _ in range(20):
         spec, pipe, factors = sample_config(cfg, rng)
         spec = dataclasses.replace(spec, camera=rig.camera,
                                    projector=dataclasses.replace(rig.projector, power_w=spec.projector.power_w))
         try:
             check_visibility(spec)
-            break
         except ProcamError:
             continue
+        o0 = draw_offset(rng, seq.dof, seq.offset_range_m, seq.rot_range_rad)
+        noise_rng = np.random.default_rng(rng.integers(0, 2**63 - 1))
+        fr = FrameRenderer(spec, cfg.render, "transport")
+        K = spec.camera.K
+        amb = apply(distort(fr.frame_emission(black), K, dist), pipe, noise_rng)
+        T_cam_from_tag, _ = rig_tag_pose(amb, spec, K, dist)
+        if T_cam_from_tag is not None:
+            break
     else:
-        raise ProcamError("pseudo-real", f"sequence {i}: no scene where the fixed rig sees the tag in 20 draws")
-    o0 = draw_offset(rng, seq.dof, seq.offset_range_m, seq.rot_range_rad)
-    noise_rng = np.random.default_rng(rng.integers(0, 2**63 - 1))
-    fr = FrameRenderer(spec, cfg.render, "transport")
-    K = spec.camera.K
-    black = projector_emission(spec.projector, np.zeros((spec.projector.height, spec.projector.width, 3), np.float32))
-    amb = apply(distort(fr.frame_emission(black), K, dist), pipe, noise_rng)
-    T_cam_from_tag, _ = rig_tag_pose(amb, spec, K, dist)
-    if T_cam_from_tag is None:
-        raise ProcamError("pseudo-real", f"sequence {i}: the rig's detector found no tag in the ambient image")
+        raise ProcamError("pseudo-real", f"sequence {i}: in 20 draws, no scene where the fixed rig sees the tag "
+                                         "and its detector finds it")
     name = f"s{i:03d}"
     images = {f"images/{name}_ambient.png": amb}
     rows, truth = [], []
