@@ -29,6 +29,7 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int) -> None:
     from eval.rig import SimRig
     from gen.config import load_config, override
     from gen.core.detect import detect_tags, find_tag, tag_pose_from_corners
+    from gen.core.geometry import proj_center_in_cam
     from gen.core.pattern import tag_corners_px
     from gen.randomize import sample_config
     from gen.render import FrameRenderer, lock_exposure
@@ -57,7 +58,7 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int) -> None:
             t_true = spec.T_cam_from_tag[:3, 3]
             t_est = tag_pose_from_corners(new, spec.camera.K, spec.tag.size_m)[:3, 3]
             dz = float((t_est - t_true) @ t_true / np.linalg.norm(t_true))
-            b = float(np.linalg.norm(np.linalg.inv(spec.projector.T)[:3, 3]))  # camera to projector centre
+            b = float(np.linalg.norm(proj_center_in_cam(spec.projector.T)))  # the camera-projector baseline
             depth.append(abs(dz))
             term.append(abs(dz) * b / float(np.linalg.norm(t_true)))
         else:

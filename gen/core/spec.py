@@ -373,9 +373,9 @@ class SceneSpec:
         return from_dict(SceneSpec, d)
 
 
-
 #: OpenImageDenoise qualities the bases may be denoised at (gen.denoise), best first.
 DENOISE_QUALITIES = ("high", "balanced", "fast")
+
 
 @dataclass(frozen=True, kw_only=True)
 class RenderSettings:
