@@ -94,18 +94,19 @@ def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int
 
     cfg = load_config(config)
     stem = name.replace(' ', '_')
-    head = {"seed": seed, "tag_poses": list(tag_poses), "policies": list(policies), "config": str(config)}
+    ecfg = EvalConfig(trials=trials, seed=seed, policies=())
+    head = {"seed": seed, "tag_poses": list(tag_poses), "policies": list(policies), "config": str(config),
+            "eps_m": ecfg.eps_m, "confirm": ecfg.confirm, "alpha": ecfg.alpha}
     if offset_range_m is not None:
         cfg = dataclasses.replace(cfg, sequence=dataclasses.replace(cfg.sequence, offset_range_m=offset_range_m))
         stem += f"_offset{offset_range_m:g}"
         head["offset_range_m"] = offset_range_m
-    ecfg = EvalConfig(trials=trials, seed=seed, policies=())
     path = out / f"{stem}.jsonl"
     done = {}
     if path.is_file():
         lines = path.read_text().splitlines()
         if not lines or json.loads(lines[0]) != {"run": head}:
-            raise SystemExit(f"{path}: holds another run (seed, tag poses, policies or config differ); "
+            raise SystemExit(f"{path}: holds another run (seed, tag poses, policies, config or stopping rule differ); "
                              "use another --out")
         for line in lines[1:]:
             try:

@@ -7,7 +7,8 @@ size; the tag is searched with the plain detector (``detect_tags``, the old path
 Prints the found rates, their ratio, seconds per frame and the corner error of the found
 tags against the true projection, and the tag pose's depth error along the camera ray
 (IPPE on the found corners) with the final-error term it leaves, δz·b/Z (docs/design.md,
-"The closed loop's error budget", term 2).
+"The closed loop's error budget", term 2), for find_tag's ECC with and without its glare
+mask side by side (the mask changes only tags where a reflection brightened the paper or ink).
 Part 2 (--recovery N): N geometric closed-loop trials on configs/default.toml and
 configs/paper.toml with initial offsets up to one tag size (±0.07 m per axis, so |o| up to
 0.099 m; tags 0.08-0.12 m), tag pose from the detector: success rate and lost trials.
@@ -38,6 +39,7 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int) -> None:
     found_old = found_new = 0
     t_old = t_new = 0.0
     errs, misses, depth, term = [], [], [], []
+    errs0, depth0, term0, glared = [], [], [], 0  # the same tags without the glare mask
     for i in tqdm(range(trials), desc="scenes", unit="scene"):
         rng = trial_rng(seed, i)
         spec, pipe, factors = sample_config(cfg, rng)
@@ -50,17 +52,20 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int) -> None:
         t1 = time.perf_counter()
         new = find_tag(amb, spec.tag.family, spec.tag.tag_id)
         t2 = time.perf_counter()
+        unmasked = find_tag(amb, spec.tag.family, spec.tag.tag_id, mask_glare=False)  # the previous ECC
         t_old, t_new = t_old + t1 - t0, t_new + t2 - t1
         found_old += bool(old)
         found_new += new is not None
         if new is not None:
-            errs.append(float(np.abs(new - tag_corners_px(spec)).max()))
             t_true = spec.T_cam_from_tag[:3, 3]
-            t_est = tag_pose_from_corners(new, spec.camera.K, spec.tag.size_m)[:3, 3]
-            dz = float((t_est - t_true) @ t_true / np.linalg.norm(t_true))
             b = float(np.linalg.norm(proj_center_in_cam(spec.projector.T)))  # the camera-projector baseline
-            depth.append(abs(dz))
-            term.append(abs(dz) * b / float(np.linalg.norm(t_true)))
+            for c, (e_, d_, t_) in ((new, (errs, depth, term)), (unmasked, (errs0, depth0, term0))):
+                e_.append(float(np.abs(c - tag_corners_px(spec)).max()))
+                t_est = tag_pose_from_corners(c, spec.camera.K, spec.tag.size_m)[:3, 3]
+                dz = float((t_est - t_true) @ t_true / np.linalg.norm(t_true))
+                d_.append(abs(dz))
+                t_.append(abs(dz) * b / float(np.linalg.norm(t_true)))
+            glared += not np.array_equal(new, unmasked)
         else:
             misses.append((i, {k: factors.get(k) for k in ("light_level", "camera_distance_m", "tag_size_m")},
                            float(np.mean(amb))))
@@ -69,11 +74,20 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int) -> None:
     print(f"  detect_tags (old): found {found_old}/{n} = {found_old / n:.1%}, {t_old / n * 1e3:.0f} ms/frame")
     print(f"  find_tag    (new): found {found_new}/{n} = {found_new / n:.1%}, {t_new / n * 1e3:.0f} ms/frame")
     print(f"  ratio new/old found: {found_new / max(found_old, 1):.3f}x; time {t_new / max(t_old, 1e-9):.2f}x")
+    for name, (e_, d_, t_) in (("with the glare mask (find_tag)", (errs, depth, term)),
+                               ("without it (mask_glare=False, before)", (errs0, depth0, term0))):
+        if not e_:
+            continue
+        print(f"  {name}:")
+        print(f"    corner error of found tags vs truth: median {np.median(e_):.2f} px, p90 "
+              f"{np.percentile(e_, 90):.2f} px, max {np.max(e_):.2f} px")
+        print(f"    tag pose depth error |δz| along the camera ray: median {np.median(d_) * 1e3:.2f} mm, "
+              f"p90 {np.percentile(d_, 90) * 1e3:.2f} mm, max {np.max(d_) * 1e3:.2f} mm; its term δz·b/Z in the final "
+              f"error: median {np.median(t_) * 1e3:.3f} mm, p90 {np.percentile(t_, 90) * 1e3:.3f} mm")
     if errs:
-        print(f"  corner error of found tags vs truth: median {np.median(errs):.2f} px, max {np.max(errs):.2f} px")
-        print(f"  tag pose depth error |δz| along the camera ray: median {np.median(depth) * 1e3:.2f} mm, "
-              f"p90 {np.percentile(depth, 90) * 1e3:.2f} mm; its term δz·b/Z in the final error: median "
-              f"{np.median(term) * 1e3:.3f} mm, p90 {np.percentile(term, 90) * 1e3:.3f} mm")
+        print(f"  glare masked on {glared}/{len(errs)} tags; ratio masked/unmasked depth error: median "
+              f"{np.median(depth) / max(np.median(depth0), 1e-12):.2f}x, p90 "
+              f"{np.percentile(depth, 90) / max(np.percentile(depth0, 90), 1e-12):.2f}x")
     for m in misses:
         print(f"  missed: trial {m[0]} {m[1]} mean sRGB {m[2]:.1f}")
 

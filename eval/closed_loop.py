@@ -62,7 +62,8 @@ class TrialResult:
     for policies that report one (the tag-plane model); empty otherwise."""
     iterations: int = 0
     converged: bool = False
-    """The policy stopped itself (|prediction| < eps, or a one-shot method returned)."""
+    """The policy stopped itself (|prediction| < eps on ``confirm`` consecutive frames, or a
+    one-shot method returned)."""
     lost: bool = False
     """The policy reported that it could not measure (no tag, no highlight, failed decode)."""
     tag_missed: bool = False
@@ -171,6 +172,7 @@ def _run_policy(res, policy, ecfg, fr, pipe, spec, view, amb, tag_px, T_cam_from
         record(T_b)
         res.wall_s = time.perf_counter() - t0
         return
+    below = 0  # consecutive frames under eps
     for it in range(ecfg.max_iters + 1):
         record(T_b)
         img = apply(fr.frame(T_b, T_cam_from_tag), pipe, frame_rng)
@@ -185,7 +187,8 @@ def _run_policy(res, policy, ecfg, fr, pipe, spec, view, amb, tag_px, T_cam_from
         res.pred_norms_m.append(pn)
         if getattr(policy, "last_sigma_m", None) is not None:
             res.sigmas_m.append(float(policy.last_sigma_m))
-        if pn < ecfg.eps_m:
+        below = below + 1 if pn < ecfg.eps_m else 0
+        if below >= ecfg.confirm:
             res.converged = True
             break
         if it == ecfg.max_iters:

@@ -16,7 +16,12 @@ class EvalConfig:
     """Step size α: fraction of each predicted correction applied per update, in (0, 1]
     (``--alpha``, also ``--step``)."""
     eps_m: float = 2e-4
-    """Stop when the predicted translation correction is below this (m)."""
+    """Stop when the predicted translation correction is below this (m), on ``confirm``
+    consecutive frames."""
+    confirm: int = 2
+    """Consecutive frames whose predicted correction must be below ``eps_m`` before the loop
+    stops (each still applies its small step). 1 stops at the first; 2 costs one frame and
+    turns one noisy small prediction far from the truth into another look, not a false stop."""
     max_iters: int = 20
     """At most this many updates per trial."""
     seed: int = 0
@@ -39,6 +44,8 @@ class EvalConfig:
             out.append(("trials", "must be >= 1", self.trials))
         if self.max_iters < 1:
             out.append(("max_iters", "must be >= 1", self.max_iters))
+        if self.confirm < 1:
+            out.append(("confirm", "must be >= 1", self.confirm))
         if not self.eps_m > 0:
             out.append(("eps_m", "must be positive", self.eps_m))
         for p in self.policies:

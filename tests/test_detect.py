@@ -103,3 +103,53 @@ def test_non_finite_numbers_are_refused(tmp_path):
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
         assert key.split("\n")[1] in r.stderr and "finite" in r.stderr, r.stderr
     assert not (tmp_path / "o").exists() and not (tmp_path / "e").exists() and not (tmp_path / "d").exists()
+
+
+def _glossy_tag(glare_amp: float, gx: float, gy: float, seed: int = 0):
+    """A synthetic linear-light tag (0.55 white, 0.04 ink, on a 0.15 table) in a 240 px
+    frame under a known homography, 8x supersampled (so its edges are box-filtered like a
+    pixel), blurred by sigma 0.8 px, with a Gaussian reflection (sigma 5 px, ``glare_amp`` in
+    linear units) at (gx, gy) and sensor noise 0.004; returns (sRGB uint8 (240, 240, 3),
+    true corners (4, 2) px)."""
+    import cv2
+
+    from gen.core.camera_pipeline import linear_to_srgb_u8
+    from gen.core.tagimage import aruco_dictionary
+
+    ss, n, m = 8, 240, 40
+    marker = cv2.aruco.generateImageMarker(aruco_dictionary("tag36h11"), 3, 400, borderBits=1) / 255.0
+    paper = np.pad(marker, m, constant_values=1.0).astype(np.float32)
+    src = np.array([[m, m], [m + 400, m], [m + 400, m + 400], [m, m + 400]], np.float32) - 0.5
+    corners = np.array([[62.3, 58.1], [171.7, 64.9], [176.2, 170.4], [57.9, 166.8]], np.float32)
+    H = cv2.getPerspectiveTransform(src, (corners + 0.5) * ss - 0.5)
+    big = cv2.warpPerspective(paper * 0.55 + 0.04, H, (n * ss, n * ss), flags=cv2.INTER_LINEAR, borderValue=-1)
+    lin = cv2.resize(np.where(big < 0, 0.15, big), (n, n), interpolation=cv2.INTER_AREA)
+    lin = cv2.GaussianBlur(lin, (0, 0), 0.8)
+    yy, xx = np.mgrid[0:n, 0:n]
+    lin = lin + glare_amp * np.exp(-((xx - gx) ** 2 + (yy - gy) ** 2) / (2 * 5.0 ** 2))
+    lin = lin + np.random.default_rng(seed).normal(0, 0.004, lin.shape)
+    rgb = linear_to_srgb_u8(np.repeat(np.clip(lin, 0, 1)[..., None], 3, axis=2).astype(np.float32))
+    return rgb, corners
+
+
+@pytest.mark.parametrize("glare", [(0.8, 70, 64), (0.8, 118, 62), (1.5, 100, 110), (0.4, 65, 110)])
+def test_ecc_aligns_a_glossy_tag_around_its_reflection(glare):
+    """A lamp's reflection on a glossy tag drags the detector's corners and plain ECC (the
+    reflection is brighter than the paper, or lights up ink): measured 0.1-1.7 px here.
+    ECC without the glare pixels (gen.core.detect.glare_mask) lands within 0.1 px of the
+    true corners: the clean tag's ECC error here is about 0.01 px, and a reflection over
+    an edge hides a few of its pixels, so 0.1 px is the bound (measured at most 0.05).
+    The same tag without the reflection takes the plain path (no mask) with the same corners."""
+    from gen.core import detect as D
+
+    rgb, truth = _glossy_tag(*glare)
+    (det,) = [d for d in D.detect_tags(rgb, "tag36h11") if d.tag_id == 3]
+    masked = D.refine_corners_ecc(rgb, det)
+    assert np.abs(masked - truth).max() < 0.1
+    plain = D.refine_corners_ecc(rgb, det, mask_glare=False)
+    assert np.abs(plain - truth).max() > 0.1  # the reflection is a real error without the mask
+    clean, truth = _glossy_tag(0.0, 0, 0)
+    (det,) = [d for d in D.detect_tags(clean, "tag36h11") if d.tag_id == 3]
+    c = D.refine_corners_ecc(clean, det)
+    assert np.abs(c - truth).max() < 0.05
+    assert np.array_equal(D.refine_corners_ecc(clean, det, mask_glare=False), c)

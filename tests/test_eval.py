@@ -19,15 +19,17 @@ def cfg_at(w, samples):
 
 
 def test_oracle_converges_in_the_steps_alpha_and_eps_imply():
-    """Oracle: e_k = (1 - α)^k e_0 exactly, so it stops after the first k with
-    e_k < ε: k = ceil(log(ε / e_0) / log(1 - α)) updates, on every trial."""
+    """Oracle: e_k = (1 - α)^k e_0 exactly, so the first frame under ε is frame
+    k = ceil(log(ε / e_0) / log(1 - α)); every later one is under ε too, so the loop stops
+    after k + confirm - 1 updates (it still steps on the frames it waits for), on every trial."""
     cfg = cfg_at(128, 4)
-    for alpha, eps in [(0.5, 2e-4), (0.3, 1e-4)]:
-        ecfg = EvalConfig(trials=3, alpha=alpha, eps_m=eps, max_iters=50, policies=("oracle",), tag_pose="truth")
+    for alpha, eps, confirm in [(0.5, 2e-4, 1), (0.3, 1e-4, 1), (0.5, 2e-4, 2), (0.5, 2e-4, 3)]:
+        ecfg = EvalConfig(trials=3, alpha=alpha, eps_m=eps, max_iters=50, policies=("oracle",), tag_pose="truth",
+                          confirm=confirm)
         results, summary = evaluate(cfg, ecfg, progress=False)
         for r in results:
             assert r.converged and not r.lost
-            want = math.ceil(math.log(eps / r.errors_m[0]) / math.log(1 - alpha))
+            want = math.ceil(math.log(eps / r.errors_m[0]) / math.log(1 - alpha)) + confirm - 1
             assert r.iterations == want, (r.iterations, want)
             assert np.allclose(r.errors_m, r.errors_m[0] * (1 - alpha) ** np.arange(len(r.errors_m)), rtol=1e-6)
         assert summary[0]["success_rate"] == 1.0 and summary[0]["diverged"] == 0
@@ -218,7 +220,8 @@ class _StopAtOnce:
 def test_a_stop_far_from_the_truth_is_a_false_stop():
     """A policy that stops at once while the initial offset (a few cm) is far above the 1 mm
     success bar: every trial converged by its own criterion, none succeeded, and each is
-    counted a false stop; the oracle on the same trials has none."""
+    counted a false stop; the oracle on the same trials has none. With the default
+    confirm = 2 it looks once more (a zero step), so it makes one update."""
     from eval.closed_loop import summarize
 
     cfg = cfg_at(128, 4)
@@ -228,9 +231,42 @@ def test_a_stop_far_from_the_truth_is_a_false_stop():
         results += run_trial(cfg, ecfg, i, {"stopper": _StopAtOnce(), **make_policies(("oracle",), "xy")})
     rows = {s["policy"]: s for s in summarize(results, ecfg)}
     st, orc = rows["stopper"], rows["oracle"]
-    assert st["false_stops"] == 3 and st["success_rate"] == 0.0 and st["median_iterations"] == 0
-    assert st["median_final_error_mm"] == st["median_initial_error_mm"] > 1.0
+    assert st["false_stops"] == 3 and st["success_rate"] == 0.0 and st["median_iterations"] == ecfg.confirm - 1 == 1
+    # its zero step moves the pose by floating-point round-off only
+    assert st["median_final_error_mm"] == pytest.approx(st["median_initial_error_mm"], rel=1e-9)
+    assert st["median_initial_error_mm"] > 1.0
     assert orc["false_stops"] == 0 and orc["success_rate"] == 1.0
+
+
+class _Scripted:
+    """A policy that answers a fixed list of predictions (m), one per frame."""
+
+    def __init__(self, preds):
+        self.preds = list(preds)
+
+    def __call__(self, ctx):
+        return np.asarray(self.preds.pop(0), float)
+
+
+def test_the_loop_stops_after_confirm_frames_under_eps():
+    """Frames predict 0 (under ε), 5 mm, 0, 0: with confirm = 1 the loop stops at the first
+    frame, having made no update; with confirm = 2 the 5 mm frame resets the count, so it
+    stops at the fourth, after 3 updates, having moved the believed pose by α · 5 mm once."""
+    cfg = cfg_at(128, 4)
+    preds = [(0.0, 0.0), (5e-3, 0.0), (0.0, 0.0), (0.0, 0.0)]
+    out = {}
+    for confirm in (1, 2):
+        ecfg = EvalConfig(trials=1, policies=(), tag_pose="truth", confirm=confirm, alpha=0.5)
+        (r,) = run_trial(cfg, ecfg, 0, {"scripted": _Scripted(preds)})
+        out[confirm] = r
+        assert r.converged and not r.lost
+    assert out[1].iterations == 0 and len(out[1].pred_norms_m) == 1
+    assert out[2].iterations == 3 and out[2].pred_norms_m == [0.0, 5e-3, 0.0, 0.0]
+    assert out[2].errors_m[0] == out[1].errors_m[0]
+    assert out[2].errors_m[1] == pytest.approx(out[2].errors_m[0], abs=1e-12)  # a zero step
+    # one step of 2.5 mm along x: the error moves by at most 2.5 mm and by more than 0
+    assert 0 < abs(out[2].errors_m[2] - out[2].errors_m[1]) <= 2.5e-3 + 1e-9
+    assert out[2].errors_m[3] == pytest.approx(out[2].errors_m[2], abs=1e-12)
 
 
 def test_a_tag_nobody_can_see_is_a_tag_miss(tmp_path):

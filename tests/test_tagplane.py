@@ -202,3 +202,29 @@ def test_predict_cli_tagplane_known_answer(small_spec, compositor, tmp_path):
     np.testing.assert_allclose([out["correction"]["x"], out["correction"]["y"]], want, atol=1e-9)
     r = run_cli("predict", "--model", ck, "--image", tmp_path / "img.png", "--device", "cpu")
     assert r.returncode == 2 and "--ambient" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_camera_redraw_ranges_and_stream():
+    """CameraRedraw: fraction 0 keeps the scene's pipeline, fraction 1 re-draws noise, blur
+    and JPEG inside the stated ranges; either way it takes exactly 5 draws, so the rest of an
+    item's stream (offset, relighting, noise) is the same whatever the outcome."""
+    from gen.core.camera_pipeline import CameraPipeline
+    from train.config import TrainConfig
+    from train.tagplane import CameraRedraw
+
+    pipe = CameraPipeline(exposure_ev=0.3, shot_noise=0.001, read_noise=0.002, blur_px=0.2, jpeg_quality=90)
+    keep = CameraRedraw(0.0, 0.012, 1.3, 45)
+    redraw = CameraRedraw.from_config(TrainConfig(tp_camera_fraction=1.0))
+    assert redraw == CameraRedraw(1.0, 0.012, 1.3, 45)
+    seen = []
+    for s in range(200):
+        a, b = np.random.default_rng(s), np.random.default_rng(s)
+        assert keep(pipe, a) is pipe
+        p = redraw(pipe, b)
+        assert a.random() == b.random()  # the streams are aligned after the call
+        assert 0 <= p.shot_noise <= 0.012 and 0 <= p.read_noise <= 0.012 and 0 <= p.blur_px <= 1.3
+        assert 45 <= p.jpeg_quality <= 100 and p.exposure_ev == 0.3 and not p.check()
+        seen.append(p.jpeg_quality)
+    assert min(seen) <= 50 and max(seen) >= 95  # the range is used, not a point
+    p1, p2 = redraw(pipe, np.random.default_rng(3)), redraw(pipe, np.random.default_rng(3))
+    assert p1 == p2

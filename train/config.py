@@ -34,6 +34,17 @@ class TrainConfig:
     tp_corner_noise_px: float = 0.5
     """tagplane: largest std of the Gaussian noise on the true tag corners used to rectify
     training items (px); each item draws its std in [0, this]."""
+    tp_camera_fraction: float = 0.5
+    """tagplane: fraction of training items whose sensor noise, optical blur and JPEG are
+    re-drawn from the tp_camera_* ranges instead of the scene's own (a rig's camera can be
+    noisier, softer and more compressed than the dataset's ranges); 0 = never."""
+    tp_camera_noise: float = 0.012
+    """tagplane: largest shot- and read-noise std of a re-drawn camera (linear, full scale 1;
+    each drawn uniformly in [0, this]). 0.012 is a small webcam sensor in a dim room."""
+    tp_camera_blur_px: float = 1.3
+    """tagplane: largest optical blur of a re-drawn camera (Gaussian sigma, camera px)."""
+    tp_camera_jpeg_min: int = 45
+    """tagplane: lowest JPEG quality of a re-drawn camera (drawn in [this, 100])."""
     val_frames: int = 128
     """tagplane: validation items (drawn once from the validation scenes, through the detector)."""
     full_size: int = 700
@@ -83,6 +94,14 @@ class TrainConfig:
                 out.append((n, "must be positive", getattr(self, n)))
         if not 0 <= self.tp_coarse_fraction < 1:
             out.append(("tp_coarse_fraction", "must lie in [0, 1)", self.tp_coarse_fraction))
+        if not 0 <= self.tp_camera_fraction <= 1:
+            out.append(("tp_camera_fraction", "must lie in [0, 1]", self.tp_camera_fraction))
+        if not 0 <= self.tp_camera_noise <= 0.1:
+            out.append(("tp_camera_noise", "must lie in [0, 0.1]", self.tp_camera_noise))
+        if not 0 <= self.tp_camera_blur_px <= 5:
+            out.append(("tp_camera_blur_px", "must lie in [0, 5] px", self.tp_camera_blur_px))
+        if not 1 <= self.tp_camera_jpeg_min <= 100:
+            out.append(("tp_camera_jpeg_min", "must lie in [1, 100]", self.tp_camera_jpeg_min))
         if not 0 <= self.tp_corner_noise_px <= 5:
             out.append(("tp_corner_noise_px", "must lie in [0, 5] px", self.tp_corner_noise_px))
         if self.tp_coarse_span < self.tp_span:

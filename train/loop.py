@@ -151,11 +151,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
         raise ProcamError("--data", "has no training frames", cfg.data)
     tp = cfg.input == "tagplane"
     if tp:
-        from .tagplane import TagPlaneDataset, TagPlaneInput, evaluate_tagplane, tagplane_loss
+        from .tagplane import CameraRedraw, TagPlaneDataset, TagPlaneInput, evaluate_tagplane, tagplane_loss
 
         inp = TagPlaneInput.from_meta(meta)
         train_ds = TagPlaneDataset(cfg.data, fit_scenes, cfg.frames_per_epoch, cfg.seed, inp, cfg.tp_coarse_fraction,
-                                   cfg.tp_corner_noise_px, cfg.augment)
+                                   cfg.tp_corner_noise_px, cfg.augment, camera=CameraRedraw.from_config(cfg))
         # validation items: drawn once (epoch 0 of a seed of their own), tag found by the detector
         val_ds = TagPlaneDataset(cfg.data, val_scenes, cfg.val_frames, cfg.seed + 7919, inp, cfg.tp_coarse_fraction,
                                  do_augment=False, corners="detect") if val_scenes else None

@@ -11,6 +11,7 @@ docs/design.md#the-learned-corrector.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -79,6 +80,34 @@ def augment_pair(x6: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.concatenate([both[:, :s], both[:, s:]], axis=2)
 
 
+@dataclass(frozen=True)
+class CameraRedraw:
+    """Per-item re-draw of the camera's sensor noise, optical blur and JPEG (training only)."""
+
+    fraction: float = 0.0
+    """Fraction of items re-drawn; the rest keep the scene's own pipeline."""
+    noise: float = 0.0
+    """Largest shot- and read-noise std (linear, full scale 1), each drawn in [0, this]."""
+    blur_px: float = 0.0
+    """Largest Gaussian blur sigma (camera px), drawn in [0, this]."""
+    jpeg_min: int = 100
+    """Lowest JPEG quality, drawn in [this, 100]."""
+
+    @classmethod
+    def from_config(cls, cfg) -> "CameraRedraw":
+        return cls(cfg.tp_camera_fraction, cfg.tp_camera_noise, cfg.tp_camera_blur_px, cfg.tp_camera_jpeg_min)
+
+    def __call__(self, pipe, rng: np.random.Generator):
+        """``pipe`` (CameraPipeline), re-drawn with probability ``fraction``; always 5 draws
+        from ``rng`` so the rest of an item's stream does not depend on the outcome."""
+        u = rng.random(5)
+        if not u[0] < self.fraction:
+            return pipe
+        return dataclasses.replace(pipe, shot_noise=float(u[1] * self.noise), read_noise=float(u[2] * self.noise),
+                                   blur_px=float(u[3] * self.blur_px),
+                                   jpeg_quality=int(round(self.jpeg_min + u[4] * (100 - self.jpeg_min))))
+
+
 class TagPlaneDataset(SceneItems):
     """On-the-fly tag-plane items from stored scenes (transport bases); no bpy.
 
@@ -100,7 +129,7 @@ class TagPlaneDataset(SceneItems):
 
     def __init__(self, root, scenes, n: int, seed: int, inp: TagPlaneInput, coarse_fraction: float = 0.2,
                  corner_noise_px: float = 0.5, do_augment: bool = True, corners: str = "jitter",
-                 relight: bool = True):
+                 relight: bool = True, camera: CameraRedraw | None = None):
         from gen.core.dataset_format import load_manifest, read_labels
 
         self.root = Path(root)
@@ -123,6 +152,7 @@ class TagPlaneDataset(SceneItems):
         self.n, self.seed, self.inp = n, seed, inp
         self.coarse_fraction, self.corner_noise_px = coarse_fraction, corner_noise_px
         self.do_augment, self.corners = do_augment, corners
+        self.camera = camera
         self.epoch = 0
 
     def draw(self, i, epoch: int | None = None):
@@ -141,6 +171,8 @@ class TagPlaneDataset(SceneItems):
             sizes, p = zip(*self.FINE_RANGES)
             r_tag = sizes[int(rng.choice(len(sizes), p=np.asarray(p) / sum(p)))]
         pipe = CameraPipeline(**{k: tuple(v) if isinstance(v, list) else v for k, v in self.pipelines[sid].items()})
+        if self.camera is not None:
+            pipe = self.camera(pipe, rng)
         comp = self._compositor(sid)
         spec = comp.spec
         span = self.inp.coarse_span if coarse else self.inp.span

@@ -248,14 +248,18 @@ def highlight_corners(image_rgb_u8: np.ndarray, reference_corners: np.ndarray,
 
 
 def refine_corners_ecc(image_rgb_u8: np.ndarray, det: Detection, family: str = "tag36h11",
-                       max_shift_px: float = 1.0) -> np.ndarray:
+                       max_shift_px: float = 1.0, max_shift_glare_px: float = 4.0,
+                       mask_glare: bool = True) -> np.ndarray:
     """Sub-pixel tag corners from all of the tag's edges: ECC alignment of its own pattern.
 
     The tag's known bit pattern (with half a cell of white margin) is warped onto the image by
     the homography of the detected corners, and cv2.findTransformECC refines that
     homography over every pixel of the tag, in linear light (invariant to gain and
-    offset). Returns the refined (4, 2) corners, or the detected ones when ECC does not
-    converge or moves a corner by more than ``max_shift_px``.
+    offset). Where a specular reflection brightens part of the tag (:func:`glare_mask`),
+    ECC runs again without those pixels (``mask_glare``). Returns the refined (4, 2) corners, or the detected
+    ones when ECC does not converge or moves a corner by more than ``max_shift_px``
+    (``max_shift_glare_px`` with glare: the reflection drags the detector's own corners,
+    by up to about 4 px on the pseudo-real domain's glossy tags).
     """
     from gen.core.tagimage import CELLS
 
@@ -276,9 +280,14 @@ def refine_corners_ecc(image_rgb_u8: np.ndarray, det: Detection, family: str = "
     crop = np.ascontiguousarray(lin[y0:y1, x0:x1])
     T = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64)
     warp = (T @ H0).astype(np.float32)
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-6)
     try:
-        _, warp = cv2.findTransformECC(tmpl, crop, warp, cv2.MOTION_HOMOGRAPHY,
-                                       (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-6), None, 3)
+        _, warp = cv2.findTransformECC(tmpl, crop, warp, cv2.MOTION_HOMOGRAPHY, crit, None, 3)
+        glare = glare_mask(crop, tmpl, warp) if mask_glare else None
+        if glare is not None:
+            max_shift_px = max_shift_glare_px  # a lamp's reflection on glossy paper: align on the rest of the tag
+            _, warp = cv2.findTransformECC(tmpl, crop, warp, cv2.MOTION_HOMOGRAPHY, crit,
+                                           (~glare).astype(np.uint8) * 255, 3)
     except cv2.error:
         return c0
     H = np.linalg.inv(T) @ warp.astype(np.float64)
@@ -286,6 +295,36 @@ def refine_corners_ecc(image_rgb_u8: np.ndarray, det: Detection, family: str = "
     if not np.all(np.isfinite(c1)) or np.abs(c1 - c0).max() > max_shift_px:
         return c0
     return c1
+
+
+def glare_mask(crop: np.ndarray, tmpl: np.ndarray, warp: np.ndarray, k: float = 0.5) -> np.ndarray | None:
+    """Pixels of ``crop`` (linear luma, (H, W)) that a specular reflection brightened, or None.
+
+    ``tmpl`` (h, w) is the tag's binary template in [0, 1] and ``warp`` (3, 3) maps template
+    px to crop px (ECC's convention). The image is fitted as gain * template + offset over
+    the tag; a blurred binary pattern stays between its black and white levels, so a pixel
+    more than ``k`` * gain above white, or above black by that much deep inside an ink cell,
+    is glare, where it forms a blob of at least 3 x 3 px (single pixels over the bar are
+    noise). The mask is dilated by 2 px (a reflection's soft rim) and returned as bool
+    (H, W) in crop px; None when no pixel qualifies, so a matte tag takes the plain path.
+    """
+    h, w = crop.shape
+    pred = cv2.warpPerspective(tmpl, warp, (w, h), flags=cv2.INTER_LINEAR, borderValue=-1.0)
+    inside = pred >= 0
+    if inside.sum() < 16:
+        return None
+    A = np.stack([pred[inside], np.ones(int(inside.sum()), np.float32)], axis=1)
+    (gain, off), *_ = np.linalg.lstsq(A, crop[inside], rcond=None)
+    if not gain > 0:
+        return None
+    ink = cv2.erode((inside & (pred < 0.05)).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    bright = inside & (crop > off + gain * (1 + k))
+    bright |= ink & (crop > off + gain * k)
+    # a reflection is a blob; single pixels over the bar are sensor noise
+    bright = cv2.morphologyEx(bright.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)).astype(bool)
+    if not bright.any():
+        return None
+    return cv2.dilate(bright.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=2).astype(bool)
 
 
 def _metered_grays(image_rgb_u8: np.ndarray) -> list[np.ndarray]:
@@ -307,7 +346,7 @@ def _metered_grays(image_rgb_u8: np.ndarray) -> list[np.ndarray]:
 
 
 def find_tag(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: bool = True,
-             scales: tuple[float, ...] = (1.0, 2.0, 0.5)) -> np.ndarray | None:
+             scales: tuple[float, ...] = (1.0, 2.0, 0.5), mask_glare: bool = True) -> np.ndarray | None:
     """Corners (4, 2) px of tag ``tag_id`` (None: the first tag found) in an sRGB uint8 frame,
     as a rig finds it; or None.
 
@@ -315,7 +354,8 @@ def find_tag(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: boo
     (:func:`_metered_grays`, made once), each at ``scales`` (2: small, far tags get cells of
     several pixels; 0.5: averaging beats noise in a dark room), and stops at the first that
     finds the tag. Corners found at scale s map back by ``(x + 0.5) / s - 0.5`` (pixel
-    centres at integers). ``ecc``: refine at full resolution with :func:`refine_corners_ecc`.
+    centres at integers). ``ecc``: refine at full resolution with :func:`refine_corners_ecc`
+    (``mask_glare``: without the pixels a reflection brightened).
     """
     def hit(dets, s):
         for d in dets:
@@ -334,4 +374,4 @@ def find_tag(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: boo
                 break
     if det is None:
         return None
-    return refine_corners_ecc(image_rgb_u8, det, family) if ecc else det.corners_px
+    return refine_corners_ecc(image_rgb_u8, det, family, mask_glare=mask_glare) if ecc else det.corners_px
