@@ -54,9 +54,11 @@ def cost(cfg):
     # a trial's setup (scene, bases render, metering, ambient frame, tag detection): timed
     # with a policy that stops at its first frame, for the default bases and the fast ones
     setup = {}
+    default = dataclasses.replace(cfg, render=dataclasses.replace(
+        cfg.render, bases_samples=16, bases_denoise_quality="balanced", bases_denoise_prefilter=True))
     fast = dataclasses.replace(cfg, render=dataclasses.replace(
         cfg.render, bases_samples=4, bases_denoise_quality="fast", bases_denoise_prefilter=False))
-    for name, c in (("default bases", cfg), ("fast bases", fast)):
+    for name, c in (("default bases", default), ("fast bases", fast)):
         ecfg = EvalConfig(trials=1, policies=("geometric",))
         ts = []
         for i in range(3):
@@ -64,7 +66,8 @@ def cost(cfg):
             run_trial(c, ecfg, i, {"stop": _StopAtOnce()})
             ts.append(time.perf_counter() - t)
         setup[name] = sorted(ts)[1]
-        print(f"trial setup, {name} (median of 3 trials, one frame included): {setup[name]:.2f} s")
+        print(f"trial setup, {name} (median of 3 trials, one frame included; each {', '.join(f'{t:.2f}' for t in ts)} s): "
+              f"{setup[name]:.2f} s")
     print(f"ratio default/fast setup: {setup['default bases'] / setup['fast bases']:.2f}x; "
           f"share of the geometric trial above: {setup['default bases'] / per['transport'][0]:.0%}")
 

@@ -2,10 +2,12 @@
 many scenes.
 
 Part 1: N scenes (default 5) of configs/paper.toml at 700x700 with the transport renderer,
-side by side: the default bases (RenderSettings: 16 samples, OIDN balanced, guides
-prefiltered), the fast bases (4 samples, OIDN fast, guides as rendered), bases at the
-config's samples without denoising (the path before issue 15), and one scene with the
-cycles renderer as the baseline: s/scene, frames/min, ratios, the 100-sequence estimate.
+side by side: the config's own bases (paper.toml: 4 samples, OIDN fast, guides as
+rendered), the library's default bases (RenderSettings: 16 samples, OIDN balanced, guides
+prefiltered), bases at the config's samples without denoising (the path before issue 15,
+the baseline of the ratios), and one scene with the cycles renderer: s/scene, frames/min,
+ratios, the 100-sequence estimate. The preset's own wall time is `procam gen --config
+configs/paper.toml`.
 Part 2: 50 scenes at 128x128 in the same process: peak RSS after 5 and after 50 scenes
 (memory growth is about Blender data blocks, which do not depend on the image size).
 Prints an estimate for the 100-sequence preset. Usage: .venv/bin/python benchmarks/gen_speed.py
@@ -52,29 +54,36 @@ def main():
         def bases(**kw):
             return dataclasses.replace(cfg, render=dataclasses.replace(cfg.render, **kw))
 
-        variants = [
-            ("default", cfg),
-            ("fast bases (4 samples, OIDN fast, guides not prefiltered)",
-             bases(bases_samples=4, bases_denoise_quality="fast", bases_denoise_prefilter=False)),
-            (f"bases at {cfg.render.samples} samples, not denoised (the path before issue 15)",
-             bases(bases_samples=0, bases_denoise=False)),
-        ]
+        def describe(r):
+            b = r.bases()
+            if not r.bases_denoise:
+                return f"{b.samples} samples, not denoised"
+            return (f"{b.samples} samples, OIDN {r.bases_denoise_quality}, guides "
+                    f"{'prefiltered' if r.bases_denoise_prefilter else 'as rendered'}")
+
+        fidelity = bases(bases_samples=16, bases_denoise=True, bases_denoise_quality="balanced",
+                         bases_denoise_prefilter=True)
+        before = bases(bases_samples=0, bases_denoise=False)
+        variants = [("the config's bases", cfg)]
+        if fidelity.render != cfg.render:
+            variants.append(("16-sample bases (the library's default)", fidelity))
+        variants.append(("the path before issue 15", before))
         times = {}
         for k, (name, c) in enumerate(variants):
             times[name], frames = timed(f"v{k}", c, args.scenes)
         t_cy, steps = timed("cycles", cfg, 1, renderer="cycles")
-        b = cfg.render.bases()
         print(f"{cfg.camera.width}x{cfg.camera.height}, {cfg.render.samples} samples, {cfg.sequence.steps} steps/sequence, "
-              f"CPU; default bases: {b.samples} samples, OIDN {cfg.render.bases_denoise_quality}, guides "
-              f"{'prefiltered' if cfg.render.bases_denoise_prefilter else 'as rendered'}")
-        t_tr = times["default"]
-        for name, t in times.items():
-            print(f"transport, {name}: {args.scenes} scenes in {t:.1f} s -> {t / args.scenes:.2f} s/scene, "
-                  f"{frames / t * 60:.1f} frames/min; ratio to default {t / t_tr:.2f}x; estimate for "
-                  f"{cfg.dataset.sequences} sequences {cfg.dataset.sequences * t / args.scenes / 60:.1f} min")
+              f"CPU, {args.scenes} scenes per variant (seed 0)")
+        t_base = times["the path before issue 15"]
+        for (name, c) in variants:
+            t = times[name]
+            print(f"transport, {name} ({describe(c.render)}): {t:.1f} s -> {t / args.scenes:.2f} s/scene, "
+                  f"{frames / t * 60:.1f} frames/min; ratio to the path before issue 15 {t / t_base:.2f}x; "
+                  f"estimate for {cfg.dataset.sequences} sequences {cfg.dataset.sequences * t / args.scenes / 60:.1f} min")
+        t_tr = times["the config's bases"]
         fpm_tr, fpm_cy = frames / t_tr * 60, steps / t_cy * 60
         print(f"cycles (baseline): 1 scene in {t_cy:.1f} s -> {fpm_cy:.1f} frames/min")
-        print(f"ratio transport/cycles frames per minute: {fpm_tr / fpm_cy:.2f}x")
+        print(f"ratio transport (the config's bases)/cycles frames per minute: {fpm_tr / fpm_cy:.2f}x")
         print(f"peak RSS after the full-size runs: {rss_mb():.0f} MB")
 
         small = override(cfg, width=128, height=128, samples=4)

@@ -363,7 +363,10 @@ def find_tag(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: boo
                 return Detection(d.tag_id, (d.corners_px + 0.5) / s - 0.5)
         return None
 
-    det = hit(detect_tags(image_rgb_u8, family), 1.0)
+    # detect_tags' order (the linear grey, then the sRGB grey), stopping at the first hit
+    det = hit(_detect(linear_gray(image_rgb_u8), family, "apriltag"), 1.0)
+    if det is None:
+        det = hit(_detect(cv2.cvtColor(np.asarray(image_rgb_u8), cv2.COLOR_RGB2GRAY), family, "apriltag"), 1.0)
     if det is None:
         grays = _metered_grays(image_rgb_u8)
         for s, g in ((s, g) for s in scales for g in grays):

@@ -150,10 +150,11 @@ def _camera_rays(spec: SceneSpec, h: int, w: int) -> tuple[np.ndarray, np.ndarra
     c = spec.camera
     Rw = c.T[:3, :3]
     K_inv = np.linalg.inv(c.K)
-    yy, xx = np.mgrid[0:h, 0:w]
-    pix = np.stack([xx.ravel(), yy.ravel(), np.ones(h * w)], axis=1)
-    rays = pix @ (Rw @ K_inv).T
-    return rays, Rw @ K_inv[:, 0], Rw @ K_inv[:, 1], c.T[:3, 3]
+    M = Rw @ K_inv
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    rays = (xx.reshape(-1, 1) * M[:, 0].astype(np.float32) + yy.reshape(-1, 1) * M[:, 1].astype(np.float32)
+            + M[:, 2].astype(np.float32))
+    return rays, M[:, 0], M[:, 1], c.T[:3, 3]
 
 
 def _estimate_normals(position: np.ndarray) -> np.ndarray:
@@ -169,18 +170,21 @@ def _estimate_normals(position: np.ndarray) -> np.ndarray:
 def pixel_footprints(spec: SceneSpec, position: np.ndarray, normal: np.ndarray | None):
     """Pixel-centre surface points and their derivatives along the image axes.
 
-    Returns (X (H*W, 3) world m, dX/dx (H*W, 3), dX/dy (H*W, 3) m per px, valid (H*W,)).
+    Returns (X (H*W, 3) world m, dX/dx (H*W, 3), dX/dy (H*W, 3) m per px, all float32;
+    valid (H*W,)).
     X is the pixel-centre ray's intersection with the plane through the Position sample
     along the normal; where that is ill-posed (no hit, grazing, or the plane point lies
     more than 2 px of footprint from the sample: a silhouette), X is the sample itself and
     the derivatives are zero (a point sample).
     """
     h, w = position.shape[:2]
-    Xs = position.reshape(-1, 3).astype(np.float64)
-    n = (normal if normal is not None else _estimate_normals(position)).reshape(-1, 3).astype(np.float64)
-    r, a, b, C = _camera_rays(spec, h, w)
-    nlen = np.linalg.norm(n, axis=1)
-    rlen = np.linalg.norm(r, axis=1)
+    f32 = np.float32
+    Xs = position.reshape(-1, 3).astype(f32)
+    n = (normal if normal is not None else _estimate_normals(position)).reshape(-1, 3).astype(f32)
+    r, a, b, C = _camera_rays(spec, h, w)  # float32 throughout: 0.1 um at 1 m, 2x faster than float64
+    a, b, C = a.astype(f32), b.astype(f32), C.astype(f32)
+    length = lambda v: np.sqrt(np.einsum("ij,ij->i", v, v))  # noqa: E731
+    nlen, rlen = length(n), length(r)
     with np.errstate(divide="ignore", invalid="ignore"):
         nn = n / nlen[:, None]
         nr = np.einsum("ij,ij->i", nn, r)
@@ -189,9 +193,9 @@ def pixel_footprints(spec: SceneSpec, position: np.ndarray, normal: np.ndarray |
         # dX/dδ for the ray r + δ a on the fixed plane: t (a - (n·a / n·r) r)
         dXdx = t[:, None] * (a[None] - (nn @ a / nr)[:, None] * r)
         dXdy = t[:, None] * (b[None] - (nn @ b / nr)[:, None] * r)
-        px_m = np.linalg.norm(dXdx, axis=1) + np.linalg.norm(dXdy, axis=1)
+        px_m = length(dXdx) + length(dXdy)
         valid = ((nlen > 1e-6) & (np.abs(nr) > 0.02 * rlen) & (t > 0) & np.isfinite(px_m)
-                 & (np.linalg.norm(X - Xs, axis=1) <= 2.0 * px_m) & (np.abs(Xs).sum(axis=1) > 0))
+                 & (length(X - Xs) <= 2.0 * px_m) & (np.abs(Xs).sum(axis=1) > 0))
     X[~valid] = Xs[~valid]
     dXdx[~valid] = 0.0
     dXdy[~valid] = 0.0
