@@ -99,7 +99,8 @@ def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int
     stem = name.replace(' ', '_')
     ecfg = EvalConfig(trials=trials, seed=seed, policies=())
     head = {"seed": seed, "tag_poses": list(tag_poses), "policies": list(policies), "config": str(config),
-            "eps_m": ecfg.eps_m, "confirm": ecfg.confirm, "alpha": ecfg.alpha}
+            "eps_m": ecfg.eps_m, "confirm": ecfg.confirm, "alpha": ecfg.alpha,
+            "step_rule": ecfg.step_rule}
     if offset_range_m is not None:
         cfg = dataclasses.replace(cfg, sequence=dataclasses.replace(cfg.sequence, offset_range_m=offset_range_m))
         stem += f"_offset{offset_range_m:g}"

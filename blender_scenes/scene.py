@@ -451,6 +451,7 @@ def build_scene(spec: SceneSpec, emission: np.ndarray, settings: RenderSettings)
     cy.use_adaptive_sampling = False
     cy.use_denoising = settings.denoise
     cy.max_bounces = settings.max_bounces
+    cy.use_light_tree = settings.light_tree
     cy.sample_clamp_indirect = 10.0  # tames fireflies from small glossy highlights
     _device(scene, settings)
     r = scene.render

@@ -3,8 +3,9 @@
 Trial i draws its scene from ``SeedSequence(seed, spawn_key=(1, i))``: dataset scenes use
 ``spawn_key=(i,)``, so no trial scene is one that training saw. Per trial:
 believed = true ⊕ offset0; loop: pattern from the believed extrinsic and the tag pose ->
-re-render -> policy predicts c -> believed ← believed ⊕ alpha·c; stop when |c| (its
-translation part) < eps, or after max_iters updates. Every policy runs on the same trials,
+re-render -> policy predicts c -> believed ← believed ⊕ step·c (step = alpha, shrunk by
+Kesten's rule after each reversal of the correction: EvalConfig.step_rule); stop when |c|
+(its translation part) < eps on ``confirm`` consecutive frames, or after max_iters updates. Every policy runs on the same trials,
 the same frames' noise and the same tag pose.
 """
 from __future__ import annotations
@@ -173,6 +174,7 @@ def _run_policy(res, policy, ecfg, fr, pipe, spec, view, amb, tag_px, T_cam_from
         res.wall_s = time.perf_counter() - t0
         return
     below = 0  # consecutive frames under eps
+    reversals, prev = 0, None  # the step rule's state (EvalConfig.step_rule)
     for it in range(ecfg.max_iters + 1):
         record(T_b)
         img = apply(fr.frame(T_b, T_cam_from_tag), pipe, frame_rng)
@@ -193,9 +195,18 @@ def _run_policy(res, policy, ecfg, fr, pipe, spec, view, amb, tag_px, T_cam_from
             break
         if it == ecfg.max_iters:
             break
-        T_b = geo.apply_correction(T_b, ecfg.alpha * np.asarray(pred, float))
+        c = np.asarray(pred, float)
+        if ecfg.step_rule == "kesten" and prev is not None and float(np.dot(c[:3], prev[:3])) < 0:
+            reversals += 1
+        prev = c
+        T_b = geo.apply_correction(T_b, step_size(ecfg, reversals) * c)
         res.iterations += 1
     res.wall_s = time.perf_counter() - t0
+
+
+def step_size(ecfg: EvalConfig, reversals: int) -> float:
+    """The fraction of a correction applied after ``reversals`` reversals (EvalConfig.step_rule)."""
+    return ecfg.alpha if ecfg.step_rule == "constant" else ecfg.alpha / (1 + reversals)
 
 
 def make_policies(names, dof: str, model_path=None, device: str = "cpu") -> dict:

@@ -14,7 +14,7 @@ from eval.config import EvalConfig, GapConfig
 
 EVAL_FLAGS = {"trials": ("--trials",), "policies": ("--policy",), "renderer": ("--renderer",),
               "alpha": ("--alpha", "--step"), "eps_m": ("--eps",), "confirm": ("--confirm",),
-              "max_iters": ("--max-iters",),
+              "step_rule": ("--step-rule",), "max_iters": ("--max-iters",),
               "success_m": ("--success",), "tag_pose": ("--tag-pose",), "seed": ("--seed",)}
 """EvalConfig field -> its flags (``--step`` is the old name of ``--alpha``)."""
 

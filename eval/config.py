@@ -22,6 +22,12 @@ class EvalConfig:
     """Consecutive frames whose predicted correction must be below ``eps_m`` before the loop
     stops (each still applies its small step). 1 stops at the first; 2 costs one frame and
     turns one noisy small prediction far from the truth into another look, not a false stop."""
+    step_rule: Literal["constant", "kesten"] = "kesten"
+    """How the step shrinks. constant: every update applies α·c. kesten (Kesten 1958): update
+    k applies α / (1 + n_k)·c, where n_k counts the updates so far whose correction pointed
+    against the one before it (translation inner product < 0). A noise-free loop never
+    reverses (α ≤ 1 does not overshoot), so its steps stay α; a loop whose predictions
+    scatter about the truth averages them instead of chasing each one."""
     max_iters: int = 20
     """At most this many updates per trial."""
     seed: int = 0
@@ -44,6 +50,8 @@ class EvalConfig:
             out.append(("trials", "must be >= 1", self.trials))
         if self.max_iters < 1:
             out.append(("max_iters", "must be >= 1", self.max_iters))
+        if self.step_rule not in ("constant", "kesten"):
+            out.append(("step_rule", "must be constant or kesten", self.step_rule))
         if self.confirm < 1:
             out.append(("confirm", "must be >= 1", self.confirm))
         if not self.eps_m > 0:

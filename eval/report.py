@@ -150,7 +150,7 @@ table{{border-collapse:collapse;margin:8px 0 18px}} td,th{{border:1px solid #bbb
 th{{background:#eee}} td:first-child{{text-align:left}} tr.paper td{{background:#f4f8ff;font-style:italic}}
 figure{{margin:8px 0}} img{{max-width:100%;height:auto}}</style>
 </head><body><h1>procam closed-loop evaluation</h1>
-<p>{len({r.trial for r in results})} trials, renderer <b>{html.escape(str(ev.get('renderer')))}</b>, step α = {ev.get('alpha')},
+<p>{len({r.trial for r in results})} trials, renderer <b>{html.escape(str(ev.get('renderer')))}</b>, step α = {ev.get('alpha')} ({html.escape(str(ev.get('step_rule', 'constant')))}),
 ε = {_fmt(1e3 * ev['eps_m']) if 'eps_m' in ev else '–'} mm, at most {ev.get('max_iters')} iterations, tag pose from
 {html.escape(str(ev.get('tag_pose')))}. Final error: |p_believed − p_true| of the projector centre in the camera frame
 (the paper's L2), in mm; rot: the rotation error (mrad). <b>success</b>: final error below

@@ -269,6 +269,51 @@ def test_the_loop_stops_after_confirm_frames_under_eps():
     assert out[2].errors_m[3] == pytest.approx(out[2].errors_m[2], abs=1e-12)
 
 
+class _Recording(_Scripted):
+    """A scripted policy that also records the believed projector centre of each frame (m)."""
+
+    def __init__(self, preds):
+        super().__init__(preds)
+        self.centres = []
+
+    def __call__(self, ctx):
+        T = ctx.T_believed
+        self.centres.append(-T[:3, :3].T @ T[:3, 3])
+        return super().__call__(ctx)
+
+
+@pytest.mark.parametrize("rule, steps_mm", [
+    # constant: α = 0.5 of every 4 mm correction
+    ("constant", [2.0, 2.0, 2.0, 2.0, 2.0]),
+    # kesten: the 2nd, 3rd and 4th corrections each reverse the one before (1, 2, 3
+    # reversals: α/2, α/3, α/4); the 5th points the same way as the 4th (no new reversal)
+    ("kesten", [2.0, 1.0, 2.0 / 3.0, 0.5, 0.5]),
+])
+def test_kesten_step_shrinks_after_each_reversal(rule, steps_mm):
+    """Corrections of 4 mm along x that alternate in sign (+, -, +, -, -): the believed
+    projector centre moves by exactly step·4 mm per update, where the step is α under the
+    constant rule and α / (1 + reversals so far) under Kesten's."""
+    cfg = cfg_at(128, 4)
+    preds = [(4e-3, 0.0), (-4e-3, 0.0), (4e-3, 0.0), (-4e-3, 0.0), (-4e-3, 0.0), (0.0, 0.0)]
+    ecfg = EvalConfig(trials=1, policies=(), tag_pose="truth", confirm=1, alpha=0.5, step_rule=rule)
+    pol = _Recording(preds)
+    (r,) = run_trial(cfg, ecfg, 0, {"scripted": pol})
+    assert r.converged and r.iterations == 5
+    moved = np.linalg.norm(np.diff(np.array(pol.centres), axis=0), axis=1) * 1e3
+    assert moved == pytest.approx(steps_mm, abs=1e-9)
+
+
+def test_kesten_leaves_a_noise_free_loop_alone():
+    """The oracle never reverses (α ≤ 1 does not overshoot), so Kesten's rule gives it the
+    constant rule's loop, error for error."""
+    cfg = cfg_at(128, 4)
+    out = {}
+    for rule in ("constant", "kesten"):
+        ecfg = EvalConfig(trials=1, policies=("oracle",), tag_pose="truth", step_rule=rule)
+        (out[rule],) = run_trial(cfg, ecfg, 1, make_policies(ecfg.policies, "xy"))
+    assert out["kesten"].errors_m == out["constant"].errors_m and out["kesten"].converged
+
+
 def test_a_tag_nobody_can_see_is_a_tag_miss(tmp_path):
     """A room with no light at all (world strength 0, no lamps): the ambient frame is black
     but for noise, the detector finds no tag, and every policy's trial is lost and counted a

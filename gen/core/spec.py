@@ -389,6 +389,11 @@ class RenderSettings:
     """CPU render threads; 0 = all cores."""
     max_bounces: int = 4
     """Cycles total path bounces."""
+    light_tree: bool = True
+    """Cycles' light tree (many-light sampling). Off, Cycles picks among the scene's few
+    emitters by power: on the default scene with 0-2 lamps a render is about 14 % faster,
+    the highlight's edge band and the unlit rest are less noisy and its lit interior more
+    (docs/design.md, "Cheaper bases")."""
     bases_samples: int = 16
     """Cycles samples of a scene's transport bases render: at most this many (and at most
     ``samples``); 0 = ``samples``."""
