@@ -55,10 +55,10 @@ def cost(cfg):
     # with a policy that stops at its first frame, for the default bases and the fast ones
     setup = {}
     default = dataclasses.replace(cfg, render=dataclasses.replace(
-        cfg.render, bases_samples=16, bases_denoise_quality="balanced", bases_denoise_prefilter=True))
-    fast = dataclasses.replace(cfg, render=dataclasses.replace(
-        cfg.render, bases_samples=4, bases_denoise_quality="fast", bases_denoise_prefilter=False))
-    for name, c in (("default bases", default), ("fast bases", fast)):
+        cfg.render, bases_samples=16, bases_denoise_quality="balanced", bases_denoise_prefilter=True, light_tree=True))
+    fast = dataclasses.replace(cfg, render=dataclasses.replace(  # configs/paper.toml's bases
+        cfg.render, bases_samples=4, bases_denoise_quality="fast", bases_denoise_prefilter=False, light_tree=False))
+    for name, c in (("default bases", default), ("fast bases (paper.toml's: 4 samples, OIDN fast, no light tree)", fast)):
         ecfg = EvalConfig(trials=1, policies=("geometric",))
         ts = []
         for i in range(3):
@@ -68,7 +68,7 @@ def cost(cfg):
         setup[name] = sorted(ts)[1]
         print(f"trial setup, {name} (median of 3 trials, one frame included; each {', '.join(f'{t:.2f}' for t in ts)} s): "
               f"{setup[name]:.2f} s")
-    print(f"ratio default/fast setup: {setup['default bases'] / setup['fast bases']:.2f}x; "
+    print(f"ratio default/fast setup: {setup['default bases'] / setup[list(setup)[1]]:.2f}x; "
           f"share of the geometric trial above: {setup['default bases'] / per['transport'][0]:.0%}")
 
 

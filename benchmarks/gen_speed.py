@@ -6,11 +6,12 @@ side by side: the config's own bases (paper.toml: 4 samples, OIDN fast, guides a
 rendered), the library's default bases (RenderSettings: 16 samples, OIDN balanced, guides
 prefiltered), bases at the config's samples without denoising (the path before issue 15,
 the baseline of the ratios), and one scene with the cycles renderer: s/scene, frames/min,
-ratios, the 100-sequence estimate. The preset's own wall time is `procam gen --config
-configs/paper.toml`.
+ratios, the 100-sequence estimate; with --ray, also the config's bases on a local Ray with 2
+workers of 1 Cycles thread each (one scene's single-threaded phases overlap the other's
+render). The preset's own wall time is `procam gen --config configs/paper.toml`.
 Part 2: 50 scenes at 128x128 in the same process: peak RSS after 5 and after 50 scenes
 (memory growth is about Blender data blocks, which do not depend on the image size).
-Prints an estimate for the 100-sequence preset. Usage: .venv/bin/python benchmarks/gen_speed.py
+Prints an estimate for the 100-sequence preset. Usage: .venv/bin/python benchmarks/gen_speed.py [--scenes 5] [--memory-scenes 50] [--ray]
 """
 from __future__ import annotations
 
@@ -42,6 +43,7 @@ def main():
     ap.add_argument("--config", default="configs/paper.toml")
     ap.add_argument("--scenes", type=int, default=5)
     ap.add_argument("--memory-scenes", type=int, default=50)
+    ap.add_argument("--ray", action="store_true", help="also time the config's bases on a local Ray, 2 workers x 1 thread")
     args = ap.parse_args()
     cfg = load_config(args.config)
     tmp = Path(tempfile.mkdtemp(prefix="procam_bench_gen_"))
@@ -59,18 +61,24 @@ def main():
             if not r.bases_denoise:
                 return f"{b.samples} samples, not denoised"
             return (f"{b.samples} samples, OIDN {r.bases_denoise_quality}, guides "
-                    f"{'prefiltered' if r.bases_denoise_prefilter else 'as rendered'}")
+                    f"{'prefiltered' if r.bases_denoise_prefilter else 'as rendered'}"
+                    f"{'' if r.light_tree else ', no light tree'}")
 
         fidelity = bases(bases_samples=16, bases_denoise=True, bases_denoise_quality="balanced",
-                         bases_denoise_prefilter=True)
-        before = bases(bases_samples=0, bases_denoise=False)
+                         bases_denoise_prefilter=True, light_tree=True)
+        before = bases(bases_samples=0, bases_denoise=False, light_tree=True)
         variants = [("the config's bases", cfg)]
         if fidelity.render != cfg.render:
             variants.append(("16-sample bases (the library's default)", fidelity))
         variants.append(("the path before issue 15", before))
+        timed("warm-up", override(cfg, width=64, height=64, samples=1), 1)  # bpy's import and first render, untimed
         times = {}
         for k, (name, c) in enumerate(variants):
             times[name], frames = timed(f"v{k}", c, args.scenes)
+        if args.ray:  # the same scenes as 2 Ray tasks of 1 Cycles thread each (Ray's start-up included)
+            name = "the config's bases, Ray 2 workers x 1 thread"
+            variants.insert(1, (name, cfg))
+            times[name], _ = timed("ray", cfg, args.scenes, executor="ray", workers=2, threads=1)
         t_cy, steps = timed("cycles", cfg, 1, renderer="cycles")
         print(f"{cfg.camera.width}x{cfg.camera.height}, {cfg.render.samples} samples, {cfg.sequence.steps} steps/sequence, "
               f"CPU, {args.scenes} scenes per variant (seed 0)")
