@@ -7,11 +7,11 @@ rendered), the library's default bases (RenderSettings: 16 samples, OIDN balance
 prefiltered), bases at the config's samples without denoising (the path before issue 15,
 the baseline of the ratios), and one scene with the cycles renderer: s/scene, frames/min,
 ratios, the 100-sequence estimate; with --ray, also the config's bases on a local Ray with 2
-workers of 1 Cycles thread each (one scene's single-threaded phases overlap the other's
-render). The preset's own wall time is `procam gen --config configs/paper.toml`.
+workers of 1 Cycles thread each over --ray-scenes (20) scenes, Ray's start-up included (one
+scene's single-threaded phases overlap the other's render). The preset's own wall time is `procam gen --config configs/paper.toml`.
 Part 2: 50 scenes at 128x128 in the same process: peak RSS after 5 and after 50 scenes
 (memory growth is about Blender data blocks, which do not depend on the image size).
-Prints an estimate for the 100-sequence preset. Usage: .venv/bin/python benchmarks/gen_speed.py [--scenes 5] [--memory-scenes 50] [--ray]
+Prints an estimate for the 100-sequence preset. Usage: .venv/bin/python benchmarks/gen_speed.py [--scenes 5] [--memory-scenes 50] [--ray [--ray-scenes 20]]
 """
 from __future__ import annotations
 
@@ -44,6 +44,7 @@ def main():
     ap.add_argument("--scenes", type=int, default=5)
     ap.add_argument("--memory-scenes", type=int, default=50)
     ap.add_argument("--ray", action="store_true", help="also time the config's bases on a local Ray, 2 workers x 1 thread")
+    ap.add_argument("--ray-scenes", type=int, default=20, help="scenes of the Ray run (its start-up is amortized over them)")
     args = ap.parse_args()
     cfg = load_config(args.config)
     tmp = Path(tempfile.mkdtemp(prefix="procam_bench_gen_"))
@@ -75,10 +76,9 @@ def main():
         times = {}
         for k, (name, c) in enumerate(variants):
             times[name], frames = timed(f"v{k}", c, args.scenes)
-        if args.ray:  # the same scenes as 2 Ray tasks of 1 Cycles thread each (Ray's start-up included)
-            name = "the config's bases, Ray 2 workers x 1 thread"
-            variants.insert(1, (name, cfg))
-            times[name], _ = timed("ray", cfg, args.scenes, executor="ray", workers=2, threads=1)
+        ray_t = None
+        if args.ray:  # 2 Ray tasks of 1 Cycles thread each, over --ray-scenes scenes (Ray's start-up included)
+            ray_t, _ = timed("ray", cfg, args.ray_scenes, executor="ray", workers=2, threads=1)
         t_cy, steps = timed("cycles", cfg, 1, renderer="cycles")
         print(f"{cfg.camera.width}x{cfg.camera.height}, {cfg.render.samples} samples, {cfg.sequence.steps} steps/sequence, "
               f"CPU, {args.scenes} scenes per variant (seed 0)")
@@ -88,6 +88,10 @@ def main():
             print(f"transport, {name} ({describe(c.render)}): {t:.1f} s -> {t / args.scenes:.2f} s/scene, "
                   f"{frames / t * 60:.1f} frames/min; ratio to the path before issue 15 {t / t_base:.2f}x; "
                   f"estimate for {cfg.dataset.sequences} sequences {cfg.dataset.sequences * t / args.scenes / 60:.1f} min")
+        if ray_t is not None:
+            print(f"transport, the config's bases on Ray, 2 workers x 1 thread: {args.ray_scenes} scenes in {ray_t:.1f} s "
+                  f"(Ray's start-up included) -> {ray_t / args.ray_scenes:.2f} s/scene; estimate for "
+                  f"{cfg.dataset.sequences} sequences {cfg.dataset.sequences * ray_t / args.ray_scenes / 60:.1f} min")
         t_tr = times["the config's bases"]
         fpm_tr, fpm_cy = frames / t_tr * 60, steps / t_cy * 60
         print(f"cycles (baseline): 1 scene in {t_cy:.1f} s -> {fpm_cy:.1f} frames/min")
