@@ -54,11 +54,13 @@ def cost(cfg):
     # a trial's setup (scene, bases render, metering, ambient frame, tag detection): timed
     # with a policy that stops at its first frame, for the default bases and the fast ones
     setup = {}
-    default = dataclasses.replace(cfg, render=dataclasses.replace(
-        cfg.render, bases_samples=16, bases_denoise_quality="balanced", bases_denoise_prefilter=True, light_tree=True))
-    fast = dataclasses.replace(cfg, render=dataclasses.replace(  # configs/paper.toml's bases
-        cfg.render, bases_samples=4, bases_denoise_quality="fast", bases_denoise_prefilter=False, light_tree=False))
-    for name, c in (("default bases", default), ("fast bases (paper.toml's: 4 samples, OIDN fast, no light tree)", fast)):
+    from gen.config import load_config
+    from gen.core.spec import RenderSettings
+
+    with_bases = lambda r: dataclasses.replace(cfg, render=cfg.render.with_bases_of(r))  # noqa: E731
+    default, fast = "default bases (16 samples, OIDN balanced)", "paper.toml's bases (4 samples, OIDN fast, no light tree)"
+    for name, c in ((default, with_bases(RenderSettings())),
+                    (fast, with_bases(load_config("configs/paper.toml").render))):
         ecfg = EvalConfig(trials=1, policies=("geometric",))
         ts = []
         for i in range(3):
@@ -68,8 +70,8 @@ def cost(cfg):
         setup[name] = sorted(ts)[1]
         print(f"trial setup, {name} (median of 3 trials, one frame included; each {', '.join(f'{t:.2f}' for t in ts)} s): "
               f"{setup[name]:.2f} s")
-    print(f"ratio default/fast setup: {setup['default bases'] / setup[list(setup)[1]]:.2f}x; "
-          f"share of the geometric trial above: {setup['default bases'] / per['transport'][0]:.0%}")
+    print(f"ratio default/fast setup: {setup[default] / setup[fast]:.2f}x; "
+          f"share of the geometric trial above: {setup[default] / per['transport'][0]:.0%}")
 
 
 class _StopAtOnce:

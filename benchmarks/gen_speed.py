@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 from gen.config import load_config, override
+from gen.core.spec import RenderSettings
 from gen.dataset import generate
 
 
@@ -55,7 +56,7 @@ def main():
             return time.perf_counter() - t, man["counts"]["frames"]
 
         def bases(**kw):
-            return dataclasses.replace(cfg, render=dataclasses.replace(cfg.render, **kw))
+            return dataclasses.replace(cfg, render=cfg.render.with_bases_of(dataclasses.replace(RenderSettings(), **kw)))
 
         def describe(r):
             b = r.bases()
@@ -65,9 +66,8 @@ def main():
                     f"{'prefiltered' if r.bases_denoise_prefilter else 'as rendered'}"
                     f"{'' if r.light_tree else ', no light tree'}")
 
-        fidelity = bases(bases_samples=16, bases_denoise=True, bases_denoise_quality="balanced",
-                         bases_denoise_prefilter=True, light_tree=True)
-        before = bases(bases_samples=0, bases_denoise=False, light_tree=True)
+        fidelity = bases()  # RenderSettings' own bases
+        before = bases(bases_samples=0, bases_denoise=False)
         variants = [("the config's bases", cfg)]
         if fidelity.render != cfg.render:
             variants.append(("16-sample bases (the library's default)", fidelity))

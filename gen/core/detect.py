@@ -5,6 +5,7 @@ corner order (top-left, top-right, bottom-right, bottom-left of the marker).
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -53,17 +54,21 @@ def linear_gray(image_rgb_u8: np.ndarray) -> np.ndarray:
 
 
 def detect_tags(image_rgb: np.ndarray, family: str = "tag36h11", refine: str = "apriltag",
-                linear: bool = True) -> list[Detection]:
+                linear: bool = True, until: Callable[[list[Detection]], bool] | None = None) -> list[Detection]:
     """Detect AprilTags in an (H, W, 3) uint8 sRGB image with cv2.aruco.
 
     ``refine``: "apriltag" (CORNER_REFINE_APRILTAG, edge fits, corrected to OpenCV's
     pixel origin), "subpix" (CORNER_REFINE_SUBPIX; biased on a tag's L-shaped corners,
     about 1 px here) or "none". ``linear``: detect on :func:`linear_gray` (default), adding
-    the tags that only the sRGB grey shows.
+    the tags that only the sRGB grey shows. ``until``: when it holds for the linear grey's
+    detections, those are returned without the sRGB pass (the same first detections, one
+    detector run fewer).
     """
     srgb_gray = cv2.cvtColor(np.asarray(image_rgb), cv2.COLOR_RGB2GRAY)
     if linear:
         found = _detect(linear_gray(image_rgb), family, refine)
+        if until is not None and until(found):
+            return found
         have = {d.tag_id for d in found}
         # small or dark tags: the sRGB grey finds some that the linear one misses
         return found + [d for d in _detect(srgb_gray, family, refine) if d.tag_id not in have]
@@ -363,10 +368,7 @@ def find_tag(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: boo
                 return Detection(d.tag_id, (d.corners_px + 0.5) / s - 0.5)
         return None
 
-    # detect_tags' order (the linear grey, then the sRGB grey), stopping at the first hit
-    det = hit(_detect(linear_gray(image_rgb_u8), family, "apriltag"), 1.0)
-    if det is None:
-        det = hit(_detect(cv2.cvtColor(np.asarray(image_rgb_u8), cv2.COLOR_RGB2GRAY), family, "apriltag"), 1.0)
+    det = hit(detect_tags(image_rgb_u8, family, until=lambda dets: hit(dets, 1.0) is not None), 1.0)
     if det is None:
         grays = _metered_grays(image_rgb_u8)
         for s, g in ((s, g) for s in scales for g in grays):

@@ -413,6 +413,15 @@ class RenderSettings:
         n = self.samples if self.bases_samples <= 0 else min(self.samples, self.bases_samples)
         return dataclasses.replace(self, samples=n, denoise=False)
 
+    BASES_FIELDS = ("bases_samples", "bases_denoise", "bases_denoise_quality", "bases_denoise_prefilter", "light_tree")
+    """The fields that choose how a scene's bases are rendered and denoised (benchmarks swap them)."""
+
+    def with_bases_of(self, other: "RenderSettings") -> "RenderSettings":
+        """These settings with ``other``'s way of rendering the bases (BASES_FIELDS)."""
+        import dataclasses
+
+        return dataclasses.replace(self, **{k: getattr(other, k) for k in self.BASES_FIELDS})
+
     def check(self):
         out = positive_fields(self, ["samples"])
         if self.bases_samples < 0:
