@@ -10,6 +10,7 @@ import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 from gen.commands import add_size_overrides, load_overridden
 from gen.core.serde import add_field_flag, flag_values
@@ -17,10 +18,11 @@ from gen.core.serde import add_field_flag, flag_values
 
 @dataclass(frozen=True)
 class DemoConfig:
-    sequences: int = 6
-    """Sequences generated (one scene each)."""
-    epochs: int = 4
-    """Training epochs."""
+    sequences: int = 12
+    """Sequences generated (one scene each), all in the training split: the closed loop
+    draws new scenes of its own, so the demo keeps no test split (85 % fit, 15 % validate)."""
+    epochs: int = 6
+    """Training epochs (about 65 s each here, so the whole demo stays under 10 minutes on 2 cores)."""
     frames_per_epoch: int = 512
     """On-the-fly training items per epoch."""
     val_frames: int = 32
@@ -29,6 +31,21 @@ class DemoConfig:
     """Closed-loop trials, every policy on the same ones."""
     policies: tuple[str, ...] = ("model", "geometric", "structured-light", "oracle")
     """Policies in the report."""
+    bases: Literal["throughput", "config"] = "throughput"
+    """How the scenes' transport bases are rendered, for the dataset and the trials alike.
+    throughput: RenderSettings.throughput_bases (configs/paper.toml's: 4 samples, OIDN fast,
+    no light tree; about 3x faster, the highlight's edges at the Cycles floor); config: the
+    config's own [render] settings."""
+
+
+def demo_scene_config(cfg, demo: DemoConfig):
+    """The scene config the demo generates and evaluates with: ``cfg`` with ``demo.bases``
+    applied to its [render] bases and no test split."""
+    if demo.bases == "throughput":
+        from gen.core.spec import RenderSettings
+
+        cfg = dataclasses.replace(cfg, render=dataclasses.replace(cfg.render, **RenderSettings.throughput_bases()))
+    return dataclasses.replace(cfg, dataset=dataclasses.replace(cfg.dataset, test_fraction=0.0))
 
 
 def run_demo(args) -> int:
@@ -45,7 +62,7 @@ def run_demo(args) -> int:
 
     demo = DemoConfig(**flag_values(args, [f.name for f in dataclasses.fields(DemoConfig)]))
     out = Path(args.out)
-    cfg = load_overridden(args)
+    cfg = demo_scene_config(load_overridden(args), demo)
     t0 = time.perf_counter()
     print(f"[1/3] generating {demo.sequences} sequences -> {out / 'dataset'}", flush=True)
     generate(cfg, out / "dataset", seed=cfg.seed, sequences=demo.sequences)
@@ -71,7 +88,7 @@ def register(sub) -> None:
     p = sub.add_parser("demo", help="end to end on the default config: generate, train briefly, evaluate, report")
     p.add_argument("--config", default="configs/default.toml", help="scene config (default: configs/default.toml)")
     p.add_argument("--out", default="out/demo", help="folder for dataset/, run/ and report/ (default: out/demo)")
-    for name in ("sequences", "epochs", "frames_per_epoch", "trials"):
+    for name in ("sequences", "epochs", "frames_per_epoch", "trials", "bases"):
         add_field_flag(p, DemoConfig, name)
     add_size_overrides(p)
     p.set_defaults(func=run_demo)

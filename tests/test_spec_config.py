@@ -84,6 +84,26 @@ def test_paper_preset_extends_default():
     assert (cfg.camera.width, cfg.camera.height) == (700, 700)
     assert cfg.sequence.steps == 5 and cfg.sequence.offset_range_m == 0.04
     assert cfg.tag == base.tag and cfg.randomize == base.randomize  # inherited
+    # the preset's bases are the library's named throughput bases (the demo uses them too)
+    from gen.core.spec import RenderSettings
+
+    assert {k: getattr(cfg.render, k) for k in RenderSettings.BASES_FIELDS} == RenderSettings.throughput_bases()
+    assert base.render.with_bases_of(cfg.render).bases_samples == 4 and base.render.bases_samples == 16
+
+
+def test_demo_scene_config_changes_only_the_bases_and_the_split():
+    """The demo renders its bases (dataset and trials) with the throughput bases unless told
+    otherwise, and keeps no test split; the scene draws themselves are default.toml's."""
+    from gen.core.spec import RenderSettings
+    from procam.demo import DemoConfig, demo_scene_config
+
+    base = load_config(DEFAULT_CONFIG)
+    fast = demo_scene_config(base, DemoConfig())
+    assert {k: getattr(fast.render, k) for k in RenderSettings.BASES_FIELDS} == RenderSettings.throughput_bases()
+    assert fast.dataset.test_fraction == 0.0 and base.dataset.test_fraction > 0
+    assert fast.render.samples == base.render.samples and fast.randomize == base.randomize and fast.camera == base.camera
+    own = demo_scene_config(base, DemoConfig(bases="config"))
+    assert own.render == base.render
 
 
 def test_extends_bad_parent(tmp_path):

@@ -256,7 +256,7 @@ def evaluate_tagplane(model, loader, device, inp: TagPlaneInput, tag_size_m_nomi
     """Validation of a tag-plane model on items through the detector.
 
     Reports, on fine-view items whose highlight is visible, the displacement error in tag
-    sides x 1000 ("per mille", = mm on a 0.10 m tag): mean, median and p95; the visibility
+    sides x 1000 ("per mille"; 1 ‰ is 0.1 mm on a 0.10 m tag): mean, median and p95; the visibility
     accuracy over all items; and the detector's misses (left out)."""
     model.eval()
     errs, vis_ok, n_vis, misses = [], 0, 0, 0

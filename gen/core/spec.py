@@ -422,6 +422,15 @@ class RenderSettings:
 
         return dataclasses.replace(self, **{k: getattr(other, k) for k in self.BASES_FIELDS})
 
+    @classmethod
+    def throughput_bases(cls) -> dict:
+        """BASES_FIELDS for throughput (configs/paper.toml's [render] lines, the demo's bases):
+        4 samples, OIDN fast without prefiltered guides, no light tree. About 3x faster than
+        the default bases; the edge band stays at the Cycles floor, the lit interior is about
+        3x it (docs/design.md, "Cheaper bases")."""
+        return {"bases_samples": 4, "bases_denoise": True, "bases_denoise_quality": "fast",
+                "bases_denoise_prefilter": False, "light_tree": False}
+
     def check(self):
         out = positive_fields(self, ["samples"])
         if self.bases_samples < 0:
