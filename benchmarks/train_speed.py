@@ -5,6 +5,11 @@ For each backbone and input size, side by side in one run:
 - loader: the on-the-fly pipeline (composite + camera pipeline + ROI/resize + augment)
   through a DataLoader with the given workers, frames/s.
 The ratio loader/model must be >= 2 (the pipeline feeds twice what the model eats).
+Input ``tagplane`` (the default recipe) times TagPlaneNet on 6 channels and the tag-plane
+items (frame and ambient frame, the recipe's camera re-draw, rectified, augmented); its loader
+is timed three ways: the recipe's mix of views, fine views only and coarse views only (a
+coarse item's window is 6 tag sides wide). Both sides share the machine's cores in
+training, so the step time is about the sum of the two costs, not the slower one.
 Usage: .venv/bin/python benchmarks/train_speed.py --data DATASET [--workers 2] [--seconds 20]
 """
 from __future__ import annotations
@@ -16,16 +21,17 @@ import torch
 from torch.utils.data import DataLoader
 
 from train.data import InputTransform, OnTheFlyDataset
-from train.model import OffsetRegressor
+from train.model import OffsetRegressor, TagPlaneNet
 
 
-def model_rate(backbone, size, seconds, batch=8):
-    m = OffsetRegressor(backbone, 2)
+def model_rate(backbone, size, seconds, batch=8, mode="roi"):
+    tp = mode == "tagplane"
+    m = TagPlaneNet(backbone) if tp else OffsetRegressor(backbone, 2)
     opt = torch.optim.AdamW(m.parameters(), 1e-3)
-    x, y = torch.rand(batch, 3, size, size), torch.rand(batch, 2)
+    x, y = torch.rand(batch, 6 if tp else 3, size, size), torch.rand(batch, 2)
     n, t0 = 0, None
     while True:
-        loss = torch.nn.functional.smooth_l1_loss(m(x), y)
+        loss = torch.nn.functional.smooth_l1_loss(m(x)[:, :2], y)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -37,12 +43,23 @@ def model_rate(backbone, size, seconds, batch=8):
             return n / (time.perf_counter() - t0)
 
 
-def loader_rate(data, mode, size, workers, seconds, batch=8):
-    tf = InputTransform(mode, full_size=size, roi_size=size, corners="label", jitter_px=0.5)
-    ds = OnTheFlyDataset(data, "train", 100000, 0, tf, 1000.0, True)
+def loader_rate(data, mode, size, workers, seconds, batch=8, coarse_fraction=None):
+    if mode == "tagplane":
+        from train.config import TrainConfig
+        from train.data import train_val_scenes
+        from train.tagplane import CameraRedraw, TagPlaneDataset, TagPlaneInput
+
+        rc = TrainConfig()  # the recipe's defaults
+        cf = rc.tp_coarse_fraction if coarse_fraction is None else coarse_fraction
+        ds = TagPlaneDataset(data, train_val_scenes(data, rc.val_fraction)[0], 100000, 0,
+                             TagPlaneInput(size, rc.tp_span, rc.tp_coarse_span), cf, rc.tp_corner_noise_px,
+                             camera=CameraRedraw.from_config(rc))
+    else:
+        tf = InputTransform(mode, full_size=size, roi_size=size, corners="label", jitter_px=0.5)
+        ds = OnTheFlyDataset(data, "train", 100000, 0, tf, 1000.0, True)
     dl = DataLoader(ds, batch_size=batch, num_workers=workers)
     n, t0 = 0, None
-    for x, _ in dl:
+    for x, *_ in dl:
         if t0 is None:
             t0 = time.perf_counter()
             continue
@@ -57,16 +74,22 @@ def main():
     ap.add_argument("--data", required=True)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seconds", type=float, default=20)
-    ap.add_argument("--cases", default="resnet18:roi:128,resnet18:roi:224,resnet50:roi:128,resnet50:full:448")
+    ap.add_argument("--cases", default="resnet18:tagplane:160,resnet18:roi:128,resnet18:roi:224,resnet50:roi:128,"
+                                       "resnet50:full:448")
     args = ap.parse_args()
     print(f"CPU, torch threads {torch.get_num_threads()}, loader workers {args.workers}, batch 8")
     print(f"{'backbone':>9} {'input':>5} {'size':>5} {'model img/s':>12} {'loader fr/s':>12} {'loader/model':>13}")
     for case in args.cases.split(","):
         bb, mode, size = case.split(":")
         size = int(size)
-        mr = model_rate(bb, size, args.seconds)
+        mr = model_rate(bb, size, args.seconds, mode=mode)
         lr = loader_rate(args.data, mode, size, args.workers, args.seconds)
-        print(f"{bb:>9} {mode:>5} {size:>5} {mr:>12.1f} {lr:>12.1f} {lr / mr:>13.2f}")
+        print(f"{bb:>9} {mode:>5} {size:>5} {mr:>12.1f} {lr:>12.1f} {lr / mr:>13.2f}", flush=True)
+        if mode == "tagplane":
+            for name, cf in (("fine", 0.0), ("coarse", 1.0)):
+                r = loader_rate(args.data, mode, size, args.workers, args.seconds, coarse_fraction=cf)
+                print(f"{'':>9} {name:>5} {'':>5} {'':>12} {r:>12.1f} {r / mr:>13.2f}   ({name} views only)", flush=True)
+            print(f"{'':>9} step of 32 items (model + items, one after the other): {32 / mr + 32 / lr:.2f} s", flush=True)
 
 
 if __name__ == "__main__":
