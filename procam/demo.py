@@ -20,7 +20,8 @@ from gen.core.serde import add_field_flag, flag_values
 class DemoConfig:
     sequences: int = 12
     """Sequences generated (one scene each), all in the training split: the closed loop
-    draws new scenes of its own, so the demo keeps no test split (85 % fit, 15 % validate)."""
+    draws new scenes of its own, so the demo keeps no test split (TrainConfig.val_fraction of
+    them validate: 2 of 12)."""
     epochs: int = 6
     """Training epochs (about 65 s each here, so the whole demo stays under 10 minutes on 2 cores)."""
     frames_per_epoch: int = 512
