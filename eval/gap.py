@@ -115,7 +115,6 @@ def _tagplane_preds(predictor, dom: Domain, ambients: list) -> tuple[np.ndarray,
     and the network inputs (for the feature statistics)."""
     from gen.core.geometry import correction_from_displacement
     from gen.core.detect import tag_pose_from_corners
-    from train.tagplane import to_tensor6
 
     preds, xs = [], []
     for img, amb, r, c in zip(dom.images, ambients, dom.rows, dom.corners):
@@ -126,7 +125,7 @@ def _tagplane_preds(predictor, dom: Domain, ambients: list) -> tuple[np.ndarray,
         T_cam_from_tag = tag_pose_from_corners(c, np.asarray(r["K_cam"], float), size)
         preds.append(correction_from_displacement(d * size, T_cam_from_tag, np.asarray(r["T_proj_from_cam_believed"],
                                                                                        float), predictor.axes))
-        xs.append(to_tensor6(predictor.inp.crop_pair(img, amb, c)))
+        xs.append(predictor.inp.tensor(predictor.inp.crop_pair(img, amb, c)))
     return np.array(preds), xs
 
 

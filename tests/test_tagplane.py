@@ -228,3 +228,60 @@ def test_camera_redraw_ranges_and_stream():
     assert min(seen) <= 50 and max(seen) >= 95  # the range is used, not a point
     p1, p2 = redraw(pipe, np.random.default_rng(3)), redraw(pipe, np.random.default_rng(3))
     assert p1 == p2
+
+
+@pytest.mark.parametrize("offset,jitter_px", [((0.006, 0.004), 0.0), ((-0.03, 0.02), 0.0), ((0.004, -0.002), 0.5)])
+def test_footprints_centroids_are_the_true_quads(small_spec, offset, jitter_px):
+    """Known answer (geometry, no rendering): the centroid head's training masks
+    (train.tagplane.footprints) read back through its readout (train.model.footprint_displacement)
+    give the area centroid of the true highlight quad minus the true tag's centre, both mapped
+    into the crop through the homography of the corners the crop was rectified with (the
+    true ones, or ones moved by ``jitter_px``, as in training). Tolerance 0.01 crop px: the
+    coverage is exact for an axis-aligned edge, these edges turn by under a degree, and
+    coverage is stored in 1/255 steps (a pixel-centre rasteriser is off by up to 0.5 px)."""
+    from train.model import footprint_displacement
+    from train.tagplane import footprints
+
+    inp = TagPlaneInput()
+    T_b = geo.apply_offset(small_spec.projector.T, np.array(offset))
+    row = {"highlight_corners_px": highlight_corners_px(small_spec, T_b), "tag_corners_px": tag_corners_px(small_spec)}
+    c = row["tag_corners_px"] + np.random.default_rng(3).normal(0.0, jitter_px, (4, 2))
+    m = footprints(row, c, inp.span, inp.size)
+    assert m.shape == (2, inp.size, inp.size) and m.dtype == np.uint8
+    got = footprint_displacement(torch.logit(torch.from_numpy(m).float()[None] / 255.0, eps=1e-7))[0].numpy()
+    Minv = np.linalg.inv(tag_plane_crop_matrix(c, inp.span, inp.size))
+
+    def centroid_in_crop(px):  # shoelace area centroid of the quad in crop px
+        q = np.c_[px, np.ones(4)] @ Minv.T
+        x, y = q[:, 0] / q[:, 2], q[:, 1] / q[:, 2]
+        cr = x * np.roll(y, -1) - np.roll(x, -1) * y
+        return np.array([((x + np.roll(x, -1)) * cr).sum(), ((y + np.roll(y, -1)) * cr).sum()]) / (3 * cr.sum())
+
+    d_px = centroid_in_crop(row["highlight_corners_px"]) - centroid_in_crop(row["tag_corners_px"])
+    want = np.array([d_px[0], -d_px[1]]) / inp.size * 100.0  # percent of the crop, y up
+    np.testing.assert_allclose(got, want, atol=0.01 / inp.size * 100.0)
+    assert np.abs(want).max() > 0.5  # the highlight is off the tag, so this is not 0 = 0
+
+
+def test_added_light_is_the_same_on_ink_and_paper_in_any_colour():
+    """Known answer: ambient light 0.3 on ink (albedo 0.1) and paper (0.8), the projector adds
+    P = A (g = 1) or 2 A (g = 2) in its colour's channels (none saturates); the channel reads
+    255 g / (1 + g) = 127.5 and 170 on both, and 0 where the projector adds nothing.
+    Tolerance 3.3 levels: 8-bit sRGB rounds ink's linear 0.03 by up to 1.3 %, which moves g by
+    up to (1 + g) x 2.6 % and the channel by 255 x that / (1 + g)^2 = 3.3 (g = 1) or 2.2 levels."""
+    from gen.core.camera_pipeline import linear_to_srgb, to_u8
+    from train.tagplane import added_light
+
+    S = 40
+    albedo = np.where(np.arange(S)[None, :] < S // 2, 0.1, 0.8) * np.ones((S, 1))
+    lit = np.zeros((S, S), bool)
+    lit[10:30, 5:35] = True
+    for colour, g in (((1.0, 0.0, 0.0), 1.0), ((0.0, 1.0, 1.0), 2.0)):
+        amb = np.repeat((albedo * 0.3)[..., None], 3, axis=2)
+        frame = amb * (1.0 + g * np.asarray(colour) * lit[..., None])
+        x6 = np.concatenate([to_u8(linear_to_srgb(frame)), to_u8(linear_to_srgb(amb))], axis=2)
+        a = added_light(x6).astype(float)
+        want = 255.0 * g / (1.0 + g)
+        err = [float(np.abs(a[lit & m] - want).max()) for m in (albedo < 0.5, albedo > 0.5)]
+        assert max(err) <= 3.3, (colour, err)
+        assert a[~lit].max() == 0

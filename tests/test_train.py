@@ -115,12 +115,15 @@ def _kill_and_resume(args, tmp_path):
 def test_tagplane_kill_and_resume_with_persistent_workers(tiny_ds, tmp_path):
     """The tag-plane path (the default input) with a persistent DataLoader worker: epoch e's
     items are global indices e * n + i, so a SIGKILLed run resumed gives the uninterrupted
-    run's weights (the workers' scene caches change nothing drawn)."""
+    run's weights (the workers' scene caches change nothing drawn). With the centroid head
+    and the added-light channel, whose footprint masks ride in every batch."""
     args = ["--data", tiny_ds, "--backbone", "resnet18", "--weights", "none", "--tp-size", "48",
+            "--tp-head", "centroid", "--tp-added-light",
             "--frames-per-epoch", "64", "--epochs", "3", "--batch-size", "8", "--workers", "1", "--threads", "2",
             "--val-frames", "4"]
     ck = _kill_and_resume(args, tmp_path)
     assert ck["meta"]["input"] == "tagplane" and ck["meta"]["tp_span"] == 2.0 and ck["meta"]["backbone"] == "resnet18"
+    assert ck["meta"]["tp_head"] == "centroid" and ck["meta"]["in_channels"] == 7
     # resuming with another crop would change the targets' units under the model: refused
     r = run_cli("train", *args, "--tp-span", "3.0", "--epochs", "4", "--out", tmp_path / "b", "--resume")
     assert r.returncode == 2 and "tp_span" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr

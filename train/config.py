@@ -29,6 +29,18 @@ class TrainConfig:
     """tagplane: fine view's side in tag sides (2.0 at 160 px = 80 px per tag side)."""
     tp_coarse_span: float = 6.0
     """tagplane: coarse view's side in tag sides (the recovery step's wider view)."""
+    tp_head: Literal["pooled", "centroid"] = "pooled"
+    """tagplane: pooled: the displacement regressed from the globally pooled last stage (the
+    60-minute recipe's head); centroid: read from the highlight's and the tag's footprints,
+    segmented per pixel (train.model.TagPlaneNet; trained with their true masks), which
+    learns in far fewer steps (the demo's head)."""
+    tp_added_light: bool = False
+    """tagplane: a seventh input channel, the projector's light over the ambient's per pixel
+    (train.tagplane.added_light: albedo- and colour-invariant), computed from the two crops."""
+    tp_beta: float = 0.5
+    """tagplane: where the displacement loss turns from quadratic to linear (SmoothL1 beta,
+    percent of the crop side; 0.5 = 1 mm on a 0.10 m tag at span 2). Smaller keeps the full
+    L1 pull on sub-millimetre errors."""
     tp_coarse_fraction: float = 0.2
     """tagplane: fraction of training items drawn in the coarse view."""
     tp_corner_noise_px: float = 0.5
@@ -89,7 +101,7 @@ class TrainConfig:
         for n in ("epochs", "batch_size", "roi_size", "full_size", "frames_per_epoch", "tp_size", "val_frames"):
             if getattr(self, n) < 1:
                 out.append((n, "must be >= 1", getattr(self, n)))
-        for n in ("lr", "label_scale", "roi_side_m", "tp_span", "tp_coarse_span"):
+        for n in ("lr", "label_scale", "roi_side_m", "tp_span", "tp_coarse_span", "tp_beta"):
             if not getattr(self, n) > 0:
                 out.append((n, "must be positive", getattr(self, n)))
         if not 0 <= self.tp_coarse_fraction < 1:

@@ -39,7 +39,9 @@ def make_meta(cfg: TrainConfig, backbone: str | None = None, weights: str | None
             "selection": f"best.pt: lowest {'val_l2_mean_permille' if tp else 'val_l2_mean_mm'} on val_scenes "
                          "(held-out training scenes); the test split is never read in training"}
     if tp:
-        meta.update(tp_size=cfg.tp_size, tp_span=cfg.tp_span, tp_coarse_span=cfg.tp_coarse_span, in_channels=6,
+        meta.update(tp_size=cfg.tp_size, tp_span=cfg.tp_span, tp_coarse_span=cfg.tp_coarse_span,
+                    in_channels=7 if cfg.tp_added_light else 6,
+                    tp_head=cfg.tp_head,
                     output="[dx, dy] displacement of the highlight from the tag centre in the tag plane, percent "
                            "of the crop side (x right, y up); vis logit; log_sigma")
     return meta
@@ -119,7 +121,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
         old = ck["meta"]
         if old["dof"] != meta["dof"]:
             raise ProcamError("--data", f"dof {meta['dof']!r} does not match the run's model ({old['dof']!r})", cfg.data)
-        for k in ("input", "backbone", "tp_size", "tp_span", "tp_coarse_span", "in_channels"):
+        for k in ("input", "backbone", "tp_size", "tp_span", "tp_coarse_span", "in_channels", "tp_head"):
             if old.get(k) != meta.get(k):  # the model or its targets' units would change under it
                 raise ProcamError("--resume", f"the run was trained with {k} = {old.get(k)!r}, this command asks "
                                               f"for {meta.get(k)!r}", str(out), hint="resume with the run's settings")
@@ -155,7 +157,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
 
         inp = TagPlaneInput.from_meta(meta)
         train_ds = TagPlaneDataset(cfg.data, fit_scenes, cfg.frames_per_epoch, cfg.seed, inp, cfg.tp_coarse_fraction,
-                                   cfg.tp_corner_noise_px, cfg.augment, camera=CameraRedraw.from_config(cfg))
+                                   cfg.tp_corner_noise_px, cfg.augment, camera=CameraRedraw.from_config(cfg),
+                                   masks=cfg.tp_head == "centroid")
         # validation items: drawn once (epoch 0 of a seed of their own), tag found by the detector
         val_ds = TagPlaneDataset(cfg.data, val_scenes, cfg.val_frames, cfg.seed + 7919, inp, cfg.tp_coarse_fraction,
                                  do_augment=False, corners="detect") if val_scenes else None
@@ -241,11 +244,17 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
             x, y = batch[0].to(device, non_blocking=True), batch[1].to(device, non_blocking=True)
             if cuda:
                 x = x.contiguous(memory_format=torch.channels_last)
+            logits = masks = None
             with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=cuda):
-                o = net(x).float()
+                if tp and cfg.tp_head == "centroid":
+                    o, logits = net(x, with_maps=True)  # through the DDP wrapper, so its hooks see it
+                    o, masks = o.float(), batch[5].to(device, non_blocking=True)
+                else:
+                    o = net(x).float()
             if tp:
                 loss, _ = tagplane_loss(o, y, batch[2].to(device), batch[3].to(device),
-                                        cfg.tp_coarse_span / cfg.tp_span)
+                                        cfg.tp_coarse_span / cfg.tp_span, logits=logits, masks=masks,
+                                        beta=cfg.tp_beta)
             else:
                 loss = loss_fn(o, y)
             opt.zero_grad(set_to_none=True)

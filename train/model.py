@@ -60,33 +60,99 @@ class TagPlaneNet(nn.Module):
     (percent of the crop's side; x right, y up), ``vis`` a logit that the highlight's
     centre is in the crop, ``log_sigma`` the log of the expected absolute error of
     ``[dx, dy]`` (same units). docs/design.md#the-learned-corrector.
+
+    ``head``: ``pooled`` regresses all four from the globally pooled last stage.
+    ``centroid`` adds a small feature-pyramid decoder (layers 1-3 to stride 4, upsampled and
+    joined with a two-layer full-resolution branch on the input) that segments the
+    highlight's and the tag's footprints in the crop (:meth:`maps`, logits at (S, S));
+    ``[dx, dy]`` is then the difference of the two footprints' centroids plus the pooled
+    head's residual (which carries the highlight clipped by the crop's edge), so the
+    position is read where it is seen instead of being regressed through global pooling.
     """
 
     OUT = 4
+    HEADS = ("pooled", "centroid")
 
-    def __init__(self, backbone: str, in_channels: int = 6):
+    def __init__(self, backbone: str, in_channels: int = 6, head: str = "pooled"):
         super().__init__()
+        if head not in self.HEADS:
+            raise ValueError(f"head must be one of {self.HEADS}, not {head!r}")
         net = getattr(torchvision.models, backbone)(weights=None)
         net.conv1 = nn.Conv2d(in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False)
         net.fc = nn.Linear(net.fc.in_features, self.OUT)
         nn.init.zeros_(net.fc.bias)
         nn.init.normal_(net.fc.weight, std=1e-3)
-        self.net = net
-        reps = in_channels // 3
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN * reps).view(1, -1, 1, 1))
-        self.register_buffer("std", torch.tensor(IMAGENET_STD * reps).view(1, -1, 1, 1))
+        self.net, self.head = net, head
+        reps, extra = divmod(in_channels, 3)  # frame, ambient (ImageNet statistics), added light (0.25 +- 0.25)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN * reps + (0.25,) * extra).view(1, -1, 1, 1))
+        self.register_buffer("std", torch.tensor(IMAGENET_STD * reps + (0.25,) * extra).view(1, -1, 1, 1))
+        if head == "centroid":
+            chans = [getattr(net, f"layer{k}")[-1].conv1.in_channels for k in (1, 2, 3)]  # what layers 1-3 put out
+            w = 64
+            self.lat = nn.ModuleList(nn.Conv2d(c, w, 1) for c in chans)
+            self.seg = nn.Sequential(nn.Conv2d(w, w, 3, padding=1, bias=False), nn.BatchNorm2d(w), nn.ReLU(inplace=True),
+                                     nn.Conv2d(w, w // 4, 1))
+            f = w // 4  # a full-resolution branch on the input, so edges land to a fraction of a pixel
+            self.full = nn.Sequential(nn.Conv2d(in_channels, f, 3, padding=1, bias=False), nn.BatchNorm2d(f),
+                                      nn.ReLU(inplace=True), nn.Conv2d(f, f, 3, padding=1, bias=False),
+                                      nn.BatchNorm2d(f), nn.ReLU(inplace=True))
+            self.out = nn.Conv2d(2 * f, 2, 3, padding=1)
 
-    def forward(self, x):
-        return self.net((x - self.mean) / self.std)
+    def _trunk(self, x):
+        n = self.net
+        x = n.maxpool(n.relu(n.bn1(n.conv1(x))))
+        f1 = n.layer1(x)
+        f2 = n.layer2(f1)
+        f3 = n.layer3(f2)
+        return f1, f2, f3, n.layer4(f3)
+
+    def maps(self, x) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(out (B, 4), logits (B, 2, S, S) or None): the output and, for ``centroid``, the
+        highlight's (channel 0) and the tag's (channel 1) footprint logits per crop pixel."""
+        import torch.nn.functional as F
+
+        x = (x - self.mean) / self.std
+        f1, f2, f3, f4 = self._trunk(x)
+        o = self.net.fc(torch.flatten(self.net.avgpool(f4), 1))
+        if self.head == "pooled":
+            return o, None
+        p = self.lat[2](f3)
+        p = F.interpolate(p, size=f2.shape[-2:], mode="bilinear", align_corners=False) + self.lat[1](f2)
+        p = F.interpolate(p, size=f1.shape[-2:], mode="bilinear", align_corners=False) + self.lat[0](f1)
+        p = F.interpolate(self.seg(p), size=x.shape[-2:], mode="bilinear", align_corners=False)
+        logits = self.out(torch.cat([p, self.full(x)], dim=1))
+        return torch.cat([o[:, :2] + footprint_displacement(logits), o[:, 2:]], dim=1), logits
+
+    def forward(self, x, with_maps: bool = False):
+        """(B, 4); with ``with_maps``, :meth:`maps`'s pair (for training through DDP)."""
+        if with_maps:
+            return self.maps(x)
+        if self.head == "pooled":
+            return self.net((x - self.mean) / self.std)
+        return self.maps(x)[0]
 
     def features(self, x):
         return _pooled_features(self, x)
 
 
+def footprint_displacement(logits: torch.Tensor) -> torch.Tensor:
+    """(B, 2): centroid of footprint 0 minus centroid of footprint 1, percent of the crop
+    (x right, y up), from logits (B, 2, S, S) weighted by their sigmoid. Crop pixel
+    (c, r) sits at ``x = ((c + 0.5) / S - 0.5) * 100``, ``y = (0.5 - (r + 0.5) / S) * 100``
+    (train.roi.tag_plane_crop_matrix)."""
+    S = logits.shape[-1]
+    t = (torch.arange(S, device=logits.device, dtype=torch.float32) + 0.5) / S - 0.5
+    p = torch.sigmoid(logits.float())
+    m = p.sum((2, 3)).clamp(min=1e-3)  # (B, 2)
+    cx = (p * t.view(1, 1, 1, S)).sum((2, 3)) / m
+    cy = -(p * t.view(1, 1, S, 1)).sum((2, 3)) / m
+    return torch.stack([cx[:, 0] - cx[:, 1], cy[:, 0] - cy[:, 1]], dim=1) * 100.0
+
+
 def build_model(meta: dict) -> nn.Module:
     """The (untrained) network a checkpoint's meta describes."""
     if meta["input"] == "tagplane":
-        return TagPlaneNet(meta["backbone"], int(meta.get("in_channels", 6)))
+        return TagPlaneNet(meta["backbone"], int(meta.get("in_channels", 6)), meta.get("tp_head", "pooled"))
     return OffsetRegressor(meta["backbone"], len(meta["axes"]))
 
 
@@ -119,10 +185,11 @@ def load_backbone_weights(model: nn.Module, backbone: str, weights: str, field: 
             raise ProcamError(field, "not a state dict (names -> tensors) or a procam checkpoint", weights)
     state = {k: v for k, v in state.items() if not k.startswith("fc.")}
     w1 = model.net.conv1.weight
-    if "conv1.weight" in state and state["conv1.weight"].shape[1] != w1.shape[1] and w1.shape[1] % 3 == 0 \
+    if "conv1.weight" in state and state["conv1.weight"].shape[1] != w1.shape[1] and w1.shape[1] >= 6 \
             and state["conv1.weight"].shape[1] == 3:  # RGB filters onto (frame, ambient): halved on each
-        reps = w1.shape[1] // 3
-        state["conv1.weight"] = state["conv1.weight"].repeat(1, reps, 1, 1) / reps
+        reps, extra = divmod(w1.shape[1], 3)
+        w = state["conv1.weight"].repeat(1, reps, 1, 1) / reps
+        state["conv1.weight"] = torch.cat([w, torch.zeros(w.shape[0], extra, *w.shape[2:])], 1)  # added light: from 0
     try:
         missing, unexpected = model.net.load_state_dict(state, strict=False)
     except RuntimeError:  # a key of the right name with the wrong shape
@@ -223,8 +290,10 @@ def check_checkpoint(ck, field: str, path) -> dict:
             raise bad("meta.tp_size missing or not an integer >= 8")
         if meta["tp_coarse_span"] < meta["tp_span"]:
             raise bad("meta.tp_coarse_span is smaller than meta.tp_span")
-        if meta.get("in_channels") != 6:
-            raise bad("meta.in_channels must be 6 (frame and ambient frame)")
+        if meta.get("in_channels") not in (6, 7):
+            raise bad("meta.in_channels must be 6 (frame and ambient frame) or 7 (and the added light)")
+        if meta.get("tp_head", "pooled") not in TagPlaneNet.HEADS:
+            raise bad(f"meta.tp_head must be one of {', '.join(TagPlaneNet.HEADS)}")
     with torch.device("meta"):
         want = {k: v.shape for k, v in build_model(meta).state_dict().items()}
     got = {k: v.shape for k, v in ck["model"].items()}

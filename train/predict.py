@@ -39,11 +39,9 @@ class Predictor:
         the tag's centre in the tag plane in tag sides (x right, y up), the probability that
         its centre is in the view, and the expected absolute error of ``d`` (tag sides).
         ``coarse``: the wider view (recovery step)."""
-        from .tagplane import to_tensor6
-
         if not self.tagplane:
             raise ProcamError("--model", "is not a tag-plane model (input tagplane)", self.meta["input"])
-        x = to_tensor6(self.inp.crop_pair(img_rgb, ambient_rgb, tag_corners_px, coarse))[None].to(self.device)
+        x = self.inp.tensor(self.inp.crop_pair(img_rgb, ambient_rgb, tag_corners_px, coarse))[None].to(self.device)
         o = self.model(x)[0].float().cpu().numpy().astype(np.float64)
         span = self.inp.coarse_span if coarse else self.inp.span
         return o[:2] / 100.0 * span, float(1.0 / (1.0 + np.exp(-o[2]))), float(np.exp(o[3]) / 100.0 * self.inp.span)

@@ -39,11 +39,27 @@ class TagPlaneInput:
     default camera's own resolution at 1 m)."""
     coarse_span: float = 6.0
     """Coarse view, for the recovery step when the highlight is outside the fine view (tag sides)."""
+    added_light: bool = False
+    """Append a seventh channel, :func:`added_light` (the projector's light over the ambient's,
+    albedo- and colour-invariant), computed from the two rectified crops."""
 
     @classmethod
     def from_meta(cls, meta: dict) -> "TagPlaneInput":
         """The input a tag-plane checkpoint's meta describes."""
-        return cls(int(meta["tp_size"]), float(meta["tp_span"]), float(meta["tp_coarse_span"]))
+        return cls(int(meta["tp_size"]), float(meta["tp_span"]), float(meta["tp_coarse_span"]),
+                   int(meta.get("in_channels", 6)) == 7)
+
+    @property
+    def channels(self) -> int:
+        """The network's input channels: frame, ambient frame (3 + 3), and added light (1)."""
+        return 7 if self.added_light else 6
+
+    def tensor(self, x6: np.ndarray) -> torch.Tensor:
+        """(channels, S, S) float32 in [0, 1]: the network's input from a :meth:`crop_pair`
+        (after any augmentation, so the added light sees the same pixels)."""
+        if self.added_light:
+            x6 = np.concatenate([x6, added_light(x6)[..., None]], axis=2)
+        return to_tensor6(x6)
 
     def crop_pair(self, img: np.ndarray, amb: np.ndarray, corners_px: np.ndarray, coarse: bool = False,
                   origin=(0, 0)) -> np.ndarray:
@@ -66,6 +82,53 @@ def is_visible(d_tag: np.ndarray, span: float, highlight_ratio: float) -> bool:
     """Whether a highlight displaced by ``d_tag`` (tag sides) is in a crop of ``span`` tag sides:
     its centre at least VIS_INSET highlight sides inside the crop's edge."""
     return bool(np.max(np.abs(d_tag)) <= 0.5 * span - VIS_INSET * highlight_ratio)
+
+
+def footprints(row: dict, corners_px: np.ndarray, span: float, size: int) -> np.ndarray:
+    """(2, size, size) uint8: the highlight's (0) and the tag's (1) footprint in a crop
+    rectified with ``corners_px`` (frame px), as pixel coverage x 255, from a labels row's
+    true corners (train.roi.tag_plane_crop_matrix). Coverage is the product over the quad's
+    edges of ``clip(0.5 + signed distance of the pixel centre, 0, 1)``: exact for an
+    axis-aligned rectangle, so the footprint's centroid is the quad's to well under 0.01 px
+    (a pixel-centre rasteriser is off by up to half its pixel)."""
+    from .roi import tag_plane_crop_matrix
+
+    Minv = np.linalg.inv(tag_plane_crop_matrix(corners_px, span, size))
+    g = np.arange(size, dtype=np.float64)
+    out = np.empty((2, size, size), np.uint8)
+    for k, key in enumerate(("highlight_corners_px", "tag_corners_px")):
+        q = np.c_[np.asarray(row[key], float), np.ones(4)] @ Minv.T
+        q = q[:, :2] / q[:, 2:]
+        e = np.roll(q, -1, axis=0) - q  # edges (4, 2)
+        if np.sum(q[:, 0] * np.roll(q[:, 1], -1) - np.roll(q[:, 0], -1) * q[:, 1]) < 0:
+            e = -e  # inside on the left of every edge: flip a clockwise quad's normals
+        n = np.stack([-e[:, 1], e[:, 0]], axis=1) / np.linalg.norm(e, axis=1, keepdims=True)  # inward normals
+        cov = np.ones((size, size))
+        for j in range(4):
+            d = n[j, 0] * (g[None, :] - q[j, 0]) + n[j, 1] * (g[:, None] - q[j, 1])
+            cov *= np.clip(0.5 + d, 0.0, 1.0)
+        out[k] = np.round(cov * 255.0)
+    return out
+
+
+def added_light(x6: np.ndarray) -> np.ndarray:
+    """(S, S) uint8: how much light the projector adds over the ambient, ``255 g / (1 + g)``.
+
+    ``x6`` (S, S, 6) uint8: frame and ambient frame (sRGB). In linear light a surface of
+    albedo a under ambient A and projector light P reads a (A + P) in the frame and a A in
+    the ambient one, so per channel g_c = (I_c - A_c) / A_c = P_c / A_c is the same on ink
+    and paper (the quantity gen.core.detect.redness thresholds); g is its largest channel,
+    so any highlight colour counts. Where the ambient is darker than the difference's noise
+    the denominator is 3 sigma of that noise (per channel, 1.4826 MAD over the crop).
+    ``g / (1 + g)`` keeps every ratio of projector to room light in [0, 1)."""
+    from gen.core.camera_pipeline import srgb_to_linear
+
+    lin, amb = srgb_to_linear(x6[..., :3]), srgb_to_linear(x6[..., 3:])
+    d = lin - amb
+    med = np.median(d.reshape(-1, 3), axis=0)
+    sigma = 1.4826 * np.median(np.abs(d.reshape(-1, 3) - med), axis=0)
+    g = np.max(d / np.maximum(amb, np.maximum(2e-3, 3.0 * sigma)), axis=2).clip(min=0.0)
+    return np.round(255.0 * g / (1.0 + g)).astype(np.uint8)
 
 
 def to_tensor6(x: np.ndarray) -> torch.Tensor:
@@ -120,7 +183,8 @@ class TagPlaneDataset(SceneItems):
     (the detector's error, so the network learns to read the tag's own position in the
     crop); ``"detect"`` finds the tag in the ambient frame as a rig does (validation).
 
-    Returns ``(x (6, S, S), target (2,) crop units x 100, visible (), coarse (), found ())``.
+    Returns ``(x (6, S, S), target (2,) crop units x 100, visible (), coarse (), found ())``,
+    and with ``masks`` the true footprints (2, S, S) uint8 of :func:`footprints` last.
     """
 
     #: Offset sizes of fine items (tag sides, uniform per axis) and their probabilities.
@@ -129,7 +193,7 @@ class TagPlaneDataset(SceneItems):
 
     def __init__(self, root, scenes, n: int, seed: int, inp: TagPlaneInput, coarse_fraction: float = 0.2,
                  corner_noise_px: float = 0.5, do_augment: bool = True, corners: str = "jitter",
-                 relight: bool = True, camera: CameraRedraw | None = None):
+                 relight: bool = True, camera: CameraRedraw | None = None, masks: bool = False):
         from gen.core.dataset_format import load_manifest, read_labels
 
         self.root = Path(root)
@@ -152,7 +216,7 @@ class TagPlaneDataset(SceneItems):
         self.n, self.seed, self.inp = n, seed, inp
         self.coarse_fraction, self.corner_noise_px = coarse_fraction, corner_noise_px
         self.do_augment, self.corners = do_augment, corners
-        self.camera = camera
+        self.camera, self.masks = camera, masks
         self.epoch = 0
 
     def draw(self, i, epoch: int | None = None):
@@ -207,7 +271,10 @@ class TagPlaneDataset(SceneItems):
         span = inp.coarse_span if coarse else inp.span
         vis = is_visible(d, span, row["highlight_size_m"] / row["tag_size_m"])
         t = torch.tensor(d / span * 100.0, dtype=torch.float32)
-        return to_tensor6(x), t, torch.tensor(float(vis)), torch.tensor(float(coarse)), torch.tensor(found)
+        item = (inp.tensor(x), t, torch.tensor(float(vis)), torch.tensor(float(coarse)), torch.tensor(found))
+        if self.masks:
+            item += (torch.from_numpy(footprints(row, c, span, inp.size)),)
+        return item
 
 
 class EpochSampler(torch.utils.data.Sampler):
@@ -232,23 +299,31 @@ class EpochSampler(torch.utils.data.Sampler):
 
 
 def tagplane_loss(out: torch.Tensor, target: torch.Tensor, vis: torch.Tensor, coarse: torch.Tensor,
-                  span_ratio: float, coarse_weight: float = 0.2) -> tuple[torch.Tensor, dict]:
+                  span_ratio: float, coarse_weight: float = 0.2, logits: torch.Tensor | None = None,
+                  masks: torch.Tensor | None = None, seg_weight: float = 1.0,
+                  beta: float = 0.5) -> tuple[torch.Tensor, dict]:
     """Loss of a batch: SmoothL1 on the displacement of visible items, in fine-view percent
     (coarse items' errors scaled by ``span_ratio`` = coarse_span / span and weighted by
     ``coarse_weight``), BCE on visibility, and a Laplace NLL that fits ``log_sigma`` to the
-    (detached) displacement error."""
+    (detached) displacement error; with footprint ``logits`` (B, 2, S, S) and their true
+    ``masks`` (B, 2, S, S) uint8, plus ``seg_weight`` x their per-pixel BCE."""
     import torch.nn.functional as F
 
     scale = 1.0 + coarse * (span_ratio - 1.0)
     w = vis * (1.0 + coarse * (coarse_weight - 1.0))
     e = (out[:, :2] - target) * scale[:, None]
-    reg = (F.smooth_l1_loss(e, torch.zeros_like(e), beta=0.5, reduction="none").sum(1) * w).sum() / w.sum().clamp(min=1e-6)
+    reg = (F.smooth_l1_loss(e, torch.zeros_like(e), beta=beta, reduction="none").sum(1) * w).sum() / w.sum().clamp(min=1e-6)
     bce = F.binary_cross_entropy_with_logits(out[:, 2], vis)
     ls = out[:, 3]
     err = e.detach().abs().sum(1)
     nll = ((torch.exp(-ls) * err + ls) * w).sum() / w.sum().clamp(min=1e-6)
     loss = reg + 0.5 * bce + 0.05 * nll
-    return loss, {"reg": float(reg.detach()), "bce": float(bce.detach()), "nll": float(nll.detach())}
+    parts = {"reg": float(reg.detach()), "bce": float(bce.detach()), "nll": float(nll.detach())}
+    if logits is not None:  # the centroid head's footprints, per pixel (soft targets: coverage)
+        seg = F.binary_cross_entropy_with_logits(logits.float(), masks.float() / 255.0)
+        loss = loss + seg_weight * seg
+        parts["seg"] = float(seg.detach())
+    return loss, parts
 
 
 @torch.no_grad()
@@ -260,7 +335,7 @@ def evaluate_tagplane(model, loader, device, inp: TagPlaneInput, tag_size_m_nomi
     accuracy over all items; and the detector's misses (left out)."""
     model.eval()
     errs, vis_ok, n_vis, misses = [], 0, 0, 0
-    for x, t, vis, coarse, found in loader:
+    for x, t, vis, coarse, found, *_ in loader:
         misses += int((~found).sum())
         keep = found
         if not keep.any():

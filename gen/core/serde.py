@@ -6,6 +6,7 @@ Unknown keys and wrong types raise :class:`ProcamError` naming the dotted field.
 """
 from __future__ import annotations
 
+import argparse
 import ast
 import dataclasses
 import functools
@@ -163,7 +164,7 @@ def field_help(cls, name: str, default: bool = True) -> str:
 def add_field_flag(parser, cls, name: str, *flags: str, default_from: str | None = None, **kw):
     """Add ``--name`` (or ``flags``) for field ``name`` of dataclass ``cls`` to an argparse
     parser: help from the field's docstring, type and choices from its hint (Literal ->
-    choices, tuple[X, ...] -> nargs="+"), default None (the dataclass keeps the default),
+    choices, tuple[X, ...] -> nargs="+", bool -> ``--name``/``--no-name``), default None (the dataclass keeps the default),
     dest the field's name. ``default_from`` names where the value comes from when the flag
     is absent (e.g. "the config's render.device"), instead of the dataclass default.
     ``kw`` overrides any of these."""
@@ -180,6 +181,8 @@ def add_field_flag(parser, cls, name: str, *flags: str, default_from: str | None
         opts.update(choices=list(args), type=type(args[0]))
     elif origin is tuple:
         opts.update(nargs="+", type=args[0])
+    elif hint is bool:  # --name / --no-name
+        opts["action"] = argparse.BooleanOptionalAction
     elif hint in (int, float, str):
         opts["type"] = hint
     opts.update(kw)
