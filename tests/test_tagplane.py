@@ -285,3 +285,22 @@ def test_added_light_is_the_same_on_ink_and_paper_in_any_colour():
         err = [float(np.abs(a[lit & m] - want).max()) for m in (albedo < 0.5, albedo > 0.5)]
         assert max(err) <= 3.3, (colour, err)
         assert a[~lit].max() == 0
+
+
+def test_rgb_weights_onto_seven_channels(tmp_path):
+    """An RGB backbone's first filters (ImageNet's, or any torchvision state dict) go onto the
+    frame and the ambient frame, halved on each so a frame equal to its ambient gives the RGB
+    response, and the added-light channel starts at 0; the centroid decoder stays new."""
+    import torchvision
+
+    from train.model import TagPlaneNet, load_backbone_weights
+
+    rgb = torchvision.models.resnet18(weights=None).state_dict()
+    torch.save(rgb, tmp_path / "rgb.pt")
+    m = TagPlaneNet("resnet18", 7, "centroid")
+    seg_before = m.out.weight.clone()
+    load_backbone_weights(m, "resnet18", str(tmp_path / "rgb.pt"))
+    w = m.net.conv1.weight
+    assert w.shape[1] == 7
+    assert torch.equal(w[:, :3], rgb["conv1.weight"] / 2) and torch.equal(w[:, 3:6], rgb["conv1.weight"] / 2)
+    assert torch.count_nonzero(w[:, 6]) == 0 and torch.equal(m.out.weight, seg_before)
