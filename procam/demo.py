@@ -37,6 +37,9 @@ class DemoConfig:
     tp_beta = 0.05, which learns the highlight's position from its footprint per pixel and
     so needs far fewer steps (docs/design.md, "The demo's recipe"); pooled: TrainConfig's
     own defaults (the 60-minute recipe's head)."""
+    lr: float = 2e-3
+    """Peak AdamW learning rate of the demo's 96-step cosine schedule (TrainConfig's 1e-3 is
+    for its 1024 steps; on trial seed 7, 2e-3 beat 1e-3 and 3e-3, docs/design.md)."""
     bases: Literal["throughput", "config"] = "throughput"
     """How the scenes' transport bases are rendered, for the dataset and the trials alike.
     throughput: RenderSettings.throughput_bases (configs/paper.toml's: 4 samples, OIDN fast,
@@ -77,7 +80,7 @@ def run_demo(args) -> int:
     head = dict(tp_head="centroid", tp_added_light=True, tp_beta=0.05) if demo.head == "centroid" else {}
     tcfg = TrainConfig(data=str(out / "dataset"), out=str(run), epochs=demo.epochs,
                        frames_per_epoch=demo.frames_per_epoch, val_frames=demo.val_frames, device="cpu", seed=cfg.seed,
-                       **head)
+                       lr=demo.lr, **head)
     train(tcfg, resume=(run / "last.pt").exists())
     print(f"[3/3] closed loop, {demo.trials} trials x {len(demo.policies)} policies -> {out / 'report'}", flush=True)
     ecfg = from_dict(EvalConfig, {"trials": demo.trials, "seed": cfg.seed, "policies": list(demo.policies)})
@@ -96,7 +99,7 @@ def register(sub) -> None:
     p = sub.add_parser("demo", help="end to end on the default config: generate, train briefly, evaluate, report")
     p.add_argument("--config", default="configs/default.toml", help="scene config (default: configs/default.toml)")
     p.add_argument("--out", default="out/demo", help="folder for dataset/, run/ and report/ (default: out/demo)")
-    for name in ("sequences", "epochs", "frames_per_epoch", "trials", "head", "bases"):
+    for name in ("sequences", "epochs", "frames_per_epoch", "trials", "head", "lr", "bases"):
         add_field_flag(p, DemoConfig, name)
     add_size_overrides(p)
     p.set_defaults(func=run_demo)
