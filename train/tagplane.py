@@ -302,8 +302,8 @@ def tagplane_loss(out: torch.Tensor, target: torch.Tensor, vis: torch.Tensor, co
                   span_ratio: float, coarse_weight: float = 0.2, logits: torch.Tensor | None = None,
                   masks: torch.Tensor | None = None, seg_weight: float = 1.0,
                   beta: float = 0.5) -> tuple[torch.Tensor, dict]:
-    """Loss of a batch: SmoothL1 on the displacement of visible items, in fine-view percent
-    (coarse items' errors scaled by ``span_ratio`` = coarse_span / span and weighted by
+    """Loss of a batch: SmoothL1 (``beta``, TrainConfig.tp_beta) on the displacement of visible
+    items, in fine-view percent (coarse items' errors scaled by ``span_ratio`` = coarse_span / span and weighted by
     ``coarse_weight``), BCE on visibility, and a Laplace NLL that fits ``log_sigma`` to the
     (detached) displacement error; with footprint ``logits`` (B, 2, S, S) and their true
     ``masks`` (B, 2, S, S) uint8, plus ``seg_weight`` x their per-pixel BCE."""
