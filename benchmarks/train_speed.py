@@ -25,16 +25,15 @@ from torch.utils.data import DataLoader
 
 from train.data import InputTransform, OnTheFlyDataset
 from train.model import OffsetRegressor, TagPlaneNet
+from train.tagplane import TagPlaneInput
 
 
 def model_rate(backbone, size, seconds, batch=8, mode="roi"):
     tp, centroid = mode.startswith("tagplane"), mode == "tagplane-centroid"
-    if centroid:
-        m = TagPlaneNet(backbone, 7, "centroid")
-    else:
-        m = TagPlaneNet(backbone) if tp else OffsetRegressor(backbone, 2)
+    channels = TagPlaneInput(size, added_light=centroid).channels if tp else 3
+    m = TagPlaneNet(backbone, channels, "centroid" if centroid else "pooled") if tp else OffsetRegressor(backbone, 2)
     opt = torch.optim.AdamW(m.parameters(), 1e-3)
-    x, y = torch.rand(batch, 7 if centroid else 6 if tp else 3, size, size), torch.rand(batch, 2)
+    x, y = torch.rand(batch, channels, size, size), torch.rand(batch, 2)
     masks = torch.rand(batch, 2, size, size)
     n, t0 = 0, None
     while True:
@@ -59,7 +58,7 @@ def loader_rate(data, mode, size, workers, seconds, batch=8, coarse_fraction=Non
     if mode.startswith("tagplane"):
         from train.config import TrainConfig
         from train.data import train_val_scenes
-        from train.tagplane import CameraRedraw, TagPlaneDataset, TagPlaneInput
+        from train.tagplane import CameraRedraw, TagPlaneDataset
 
         rc = TrainConfig()  # the recipe's defaults
         cf = rc.tp_coarse_fraction if coarse_fraction is None else coarse_fraction

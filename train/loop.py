@@ -39,8 +39,10 @@ def make_meta(cfg: TrainConfig, backbone: str | None = None, weights: str | None
             "selection": f"best.pt: lowest {'val_l2_mean_permille' if tp else 'val_l2_mean_mm'} on val_scenes "
                          "(held-out training scenes); the test split is never read in training"}
     if tp:
+        from .tagplane import TagPlaneInput
+
         meta.update(tp_size=cfg.tp_size, tp_span=cfg.tp_span, tp_coarse_span=cfg.tp_coarse_span,
-                    in_channels=7 if cfg.tp_added_light else 6,
+                    in_channels=TagPlaneInput(cfg.tp_size, cfg.tp_span, cfg.tp_coarse_span, cfg.tp_added_light).channels,
                     tp_head=cfg.tp_head,
                     output="[dx, dy] displacement of the highlight from the tag centre in the tag plane, percent "
                            "of the crop side (x right, y up); vis logit; log_sigma")

@@ -183,7 +183,7 @@ class TagPlaneDataset(SceneItems):
     (the detector's error, so the network learns to read the tag's own position in the
     crop); ``"detect"`` finds the tag in the ambient frame as a rig does (validation).
 
-    Returns ``(x (6, S, S), target (2,) crop units x 100, visible (), coarse (), found ())``,
+    Returns ``(x (inp.channels, S, S), target (2,) crop units x 100, visible (), coarse (), found ())``,
     and with ``masks`` the true footprints (2, S, S) uint8 of :func:`footprints` last.
     """
 
@@ -303,8 +303,8 @@ def tagplane_loss(out: torch.Tensor, target: torch.Tensor, vis: torch.Tensor, co
                   masks: torch.Tensor | None = None, seg_weight: float = 1.0,
                   beta: float = 0.5) -> tuple[torch.Tensor, dict]:
     """Loss of a batch: SmoothL1 (``beta``, TrainConfig.tp_beta) on the displacement of visible
-    items, in fine-view percent (coarse items' errors scaled by ``span_ratio`` = coarse_span / span and weighted by
-    ``coarse_weight``), BCE on visibility, and a Laplace NLL that fits ``log_sigma`` to the
+    items, in fine-view percent (coarse items' errors scaled by ``span_ratio`` = coarse_span /
+    span and weighted by ``coarse_weight``), BCE on visibility, and a Laplace NLL that fits ``log_sigma`` to the
     (detached) displacement error; with footprint ``logits`` (B, 2, S, S) and their true
     ``masks`` (B, 2, S, S) uint8, plus ``seg_weight`` x their per-pixel BCE."""
     import torch.nn.functional as F
