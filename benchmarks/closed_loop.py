@@ -6,7 +6,8 @@ time of a 30-trial evaluation for each.
 
 Part 2 (--model RUN/best.pt): every policy on the same trials of each domain (default,
 paper, degraded, the pseudo-real proxy's domain, a held-out rig), with the tag pose from
-the detector (and from truth with --tag-pose detector truth): the learned corrector (and,
+the detector (and from truth with --tag-pose detector truth; ``plane``: the detector's corners
+with the depth from a calibrated table plane, its offset error --plane-sigma): the learned corrector (and,
 with --paper-model, the paper's formulation), geometric, structured light and oracle. The
 ratio printed per domain is the model's median final error over the geometric baseline's,
 measured on the same trials in the same run. Trials use --seed (default 100), a stream no
@@ -19,8 +20,8 @@ so the highlight starts half or wholly off the tag. Its records go to
 --out/<domain>_offset<M>.jsonl, apart from the domain's own.
 
 Usage: .venv/bin/python benchmarks/closed_loop.py --model RUN/best.pt [--paper-model P.pt]
-       [--domains default paper ...] [--trials N] [--tag-pose detector truth] [--out DIR]
-       [--offset-range M]
+       [--domains default paper ...] [--trials N] [--tag-pose detector truth plane] [--out DIR]
+       [--offset-range M] [--plane-sigma S]
 """
 from __future__ import annotations
 
@@ -91,7 +92,8 @@ def _record(r) -> dict:
     return d
 
 
-def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int, offset_range_m=None):
+def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int, offset_range_m=None,
+                 plane_sigma_m: float = 3e-4):
     from tqdm import tqdm
 
     from eval.closed_loop import EvalConfig, TrialResult, run_trial, summarize
@@ -99,7 +101,7 @@ def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int
 
     cfg = load_config(config)
     stem = name.replace(' ', '_')
-    ecfg = EvalConfig(trials=trials, seed=seed, policies=())
+    ecfg = EvalConfig(trials=trials, seed=seed, policies=(), plane_sigma_m=plane_sigma_m)
     head = {"seed": seed, "tag_poses": list(tag_poses), "policies": list(policies), "config": str(config),
             "eps_m": ecfg.eps_m, "confirm": ecfg.confirm, "alpha": ecfg.alpha,
             "step_rule": ecfg.step_rule}
@@ -107,6 +109,8 @@ def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int
         cfg = dataclasses.replace(cfg, sequence=dataclasses.replace(cfg.sequence, offset_range_m=offset_range_m))
         stem += f"_offset{offset_range_m:g}"
         head["offset_range_m"] = offset_range_m
+    if "plane" in tag_poses:
+        head["plane_sigma_m"] = plane_sigma_m
     path = out / f"{stem}.jsonl"
     done = {}
     if path.is_file():
@@ -149,7 +153,9 @@ def main():
     ap.add_argument("--paper-model", help="an offset-regression checkpoint (input full, the paper's formulation, or roi) for its own row, \"model (offset)\"")
     ap.add_argument("--domains", nargs="+", default=[d[0] for d in DOMAINS])
     ap.add_argument("--trials", type=int, help="trials per domain (default: 30 on paper, 20 elsewhere)")
-    ap.add_argument("--tag-pose", nargs="+", default=["detector"], choices=["detector", "truth"])
+    ap.add_argument("--tag-pose", nargs="+", default=["detector"], choices=["detector", "truth", "plane"])
+    ap.add_argument("--plane-sigma", type=float, default=3e-4,
+                    help="--tag-pose plane: the calibrated table plane's offset error, standard deviation (m)")
     ap.add_argument("--policies", nargs="+", default=["geometric", "structured-light", "oracle"])
     ap.add_argument("--seed", type=int, default=100)
     ap.add_argument("--out", default="benchmarks/out/closed_loop")
@@ -158,6 +164,8 @@ def main():
     args = ap.parse_args()
     if args.offset_range is not None and not args.offset_range > 0:
         ap.error(f"--offset-range: must be > 0 (m), got {args.offset_range}")
+    if not args.plane_sigma >= 0:
+        ap.error(f"--plane-sigma: must be >= 0 (m), got {args.plane_sigma}")
     from gen.config import load_config
 
     if not args.skip_cost:
@@ -182,7 +190,7 @@ def main():
             policies["model (offset)"] = ModelPolicy(Predictor(args.paper_model), "model (offset)")
         policies.update(make_policies(args.policies, dof))
         tables, wall = domain_table(name, config, args.trials or n, policies, tuple(args.tag_pose), out, args.seed,
-                                    args.offset_range)
+                                    args.offset_range, args.plane_sigma)
         if args.offset_range is not None:
             name = f"{name}, offsets ±{args.offset_range:g} m"
         report[name] = tables

@@ -18,7 +18,7 @@ import numpy as np
 
 from gen.core import geometry as geo
 from gen.core.camera_pipeline import apply
-from gen.core.detect import find_tag, tag_pose_from_corners
+from gen.core.detect import find_tag, tag_pose_from_corners, tag_pose_on_plane
 from gen.core.errors import ProcamError
 
 from eval.config import POLICIES, EvalConfig
@@ -93,6 +93,16 @@ def trial_rng(seed: int, i: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(1, i)))
 
 
+def calibrated_plane(spec, ecfg: EvalConfig, i: int) -> tuple[np.ndarray, float]:
+    """The table plane (n (3,), d m; ``n · X = d`` in the camera frame) that trial ``i``'s rig
+    calibrated: the tag's true plane, offset along its normal by N(0, ``ecfg.plane_sigma_m``)
+    from a stream of its own (``spawn_key=(2, i)``), so the trial's draws are unchanged."""
+    T = spec.T_cam_from_tag
+    n = T[:3, 2]
+    rng = np.random.default_rng(np.random.SeedSequence(entropy=ecfg.seed, spawn_key=(2, i)))
+    return n, float(n @ T[:3, 3]) + ecfg.plane_sigma_m * float(rng.standard_normal())
+
+
 def _err(T_b, T_true):
     e = geo.extrinsic_error(T_b, T_true)
     return float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
@@ -131,9 +141,15 @@ def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool =
             from gen.core.pattern import tag_corners_px
 
             T_cam_from_tag, tag_px = spec.T_cam_from_tag, tag_corners_px(spec)
+        elif tag_det is None:
+            T_cam_from_tag, tag_px = None, None
+        elif pose == "plane":  # the detector's corners, the depth from the rig's table plane
+            tag_px = tag_det
+            T_cam_from_tag = tag_pose_on_plane(tag_px, view.camera.K, view.tag.size_m,
+                                               calibrated_plane(spec, ecfg, i))
         else:
             tag_px = tag_det
-            T_cam_from_tag = None if tag_px is None else tag_pose_from_corners(tag_px, view.camera.K, view.tag.size_m)
+            T_cam_from_tag = tag_pose_from_corners(tag_px, view.camera.K, view.tag.size_m)
         for name, policy in policies.items():
             res = TrialResult(i, name, factors=dict(factors, dof=seq.dof), tag_pose=pose)
             _run_policy(res, policy, ecfg, fr, pipe, spec, view, amb, tag_px, T_cam_from_tag,

@@ -38,9 +38,15 @@ class EvalConfig:
     """Policies to compare on the same trials."""
     success_m: float = 1e-3
     """A trial succeeds when its final error is below this (m)."""
-    tag_pose: Literal["detector", "truth"] = "detector"
+    tag_pose: Literal["detector", "truth", "plane"] = "detector"
     """Tag pose (and corners) for the pattern and policies: OpenCV's detector on an ambient
-    frame (as a rig), or ground truth (isolates the policy's own error)."""
+    frame (as a rig), ground truth (isolates the policy's own error), or plane: the
+    detector's corners with the depth from a table plane the rig calibrated once
+    (gen.core.detect.tag_pose_on_plane; its error is ``plane_sigma_m``)."""
+    plane_sigma_m: float = 3e-4
+    """``tag_pose = "plane"``: standard deviation of the calibrated table plane's offset along
+    its normal (m), drawn once per trial from its own stream (the trial's draws do not
+    change). 0 is a perfect plane."""
 
     def check(self):
         out = []
@@ -48,6 +54,8 @@ class EvalConfig:
             out.append(("alpha", "must lie in (0, 1]", self.alpha))
         if self.trials < 1:
             out.append(("trials", "must be >= 1", self.trials))
+        if not self.plane_sigma_m >= 0:
+            out.append(("plane_sigma_m", "must be >= 0 (m)", self.plane_sigma_m))
         if self.max_iters < 1:
             out.append(("max_iters", "must be >= 1", self.max_iters))
         if self.step_rule not in ("constant", "kesten"):

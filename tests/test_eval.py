@@ -372,3 +372,47 @@ def test_geometric_steps_towards_a_highlight_cut_by_an_object():
     cos = float(c @ want / np.linalg.norm(c) / np.linalg.norm(want))
     assert cos > np.cos(np.radians(45)), (c, want)
     assert pol(Context(ctx.rig, amb, T_b, amb, tag_px, spec.T_cam_from_tag)) is None  # nothing lit: lost
+
+
+class _Recorder:
+    """A policy that keeps the Context it was handed and says it cannot measure."""
+
+    def __call__(self, ctx):
+        self.ctx = ctx
+        return None
+
+
+def test_plane_tag_pose_puts_the_detected_tag_on_the_calibrated_plane():
+    """tag_pose = "plane" hands the policy the detector's own corners and a pose on the
+    calibrated plane: with plane_sigma_m = 0 the tag's centre lies on its true plane (to
+    1e-9 m) and on the camera ray through the detected corners' diagonal crossing; the
+    detector's pose, from the same corners, is off that plane by its depth error. The
+    plane's offsets are N(0, σ): over 400 trials their standard deviation is σ within 15 %
+    (4 standard errors of a sample std, 1/sqrt(2 · 400) = 3.5 %), and the same trial draws
+    the same offset again."""
+    from eval.closed_loop import calibrated_plane
+
+    cfg = cfg_at(700, 4)
+    ecfg = EvalConfig(trials=1, policies=(), plane_sigma_m=0.0)
+    rec = {}
+    for pose in ("detector", "plane"):
+        rec[pose] = _Recorder()
+        (r,) = run_trial(cfg, ecfg, 0, {"rec": rec[pose]}, tag_poses=(pose,))
+        assert r.lost and not r.tag_missed
+    a, b = rec["detector"].ctx, rec["plane"].ctx
+    assert np.array_equal(a.tag_corners_px, b.tag_corners_px)
+    from gen.randomize import sample_config
+    from eval.closed_loop import trial_rng
+
+    spec = sample_config(cfg, trial_rng(ecfg.seed, 0))[0]
+    n, d = calibrated_plane(spec, ecfg, 0)
+    assert abs(float(n @ b.T_cam_from_tag[:3, 3]) - d) < 1e-9
+    h = np.c_[b.tag_corners_px, np.ones(4)]
+    c = np.cross(np.cross(h[0], h[2]), np.cross(h[1], h[3]))
+    uv = b.T_cam_from_tag[:3, 3] @ spec.camera.K.T
+    assert np.allclose(uv[:2] / uv[2], c[:2] / c[2], atol=1e-6)
+    assert abs(float(n @ a.T_cam_from_tag[:3, 3]) - d) > 1e-6  # the detector's depth is its own
+    e = EvalConfig(plane_sigma_m=3e-4)
+    offs = np.array([calibrated_plane(spec, e, i)[1] - d for i in range(400)])
+    assert np.std(offs) == pytest.approx(3e-4, rel=0.15) and abs(np.mean(offs)) < 4 * 3e-4 / 20
+    assert calibrated_plane(spec, e, 7)[1] == calibrated_plane(spec, e, 7)[1]

@@ -68,3 +68,29 @@ def test_projector_response():
     p = ProjectorSpec(black_level=0.1, gamma=2.0)
     e = pat.projector_emission(p, np.array([[[0.0, 0.5, 1.0]]]))
     assert np.allclose(e, [[[0.1, 0.1 + 0.9 * 0.25, 1.0]]])
+
+
+def test_tag_pose_on_plane_takes_the_depth_from_the_plane(small_spec):
+    """Corners of the tag drawn 0.1 % smaller than it is (an edge fit biased inwards).
+    Shrinking the tag about its centre gives the image of the full tag at t / 0.999, so
+    from the corners alone (IPPE) it sits exactly 0.1 % farther along its ray. On the
+    plane it lies on, its pose is the true one. A plane offset by δd along its normal
+    moves the tag along the ray through its centre by δd / (n · r̂). The normal's sign does
+    not matter."""
+    from gen.core.detect import tag_pose_from_corners, tag_pose_on_plane
+
+    s = small_spec
+    T, K, size = s.T_cam_from_tag, s.camera.K, s.tag.size_m
+    k = 1 - 1e-3
+    px = geo.project(K, geo.square_corners(size * k) @ T[:3, :3].T + T[:3, 3])
+    t = T[:3, 3]
+    assert np.allclose(tag_pose_from_corners(px, K, size)[:3, 3], t / k, atol=1e-7)
+    n, d = T[:3, 2], float(T[:3, 2] @ t)
+    Tp = tag_pose_on_plane(px, K, size, (n, d))
+    assert np.allclose(Tp, T, atol=1e-9)
+    r = t / np.linalg.norm(t)
+    dd = 5e-4
+    assert np.allclose(tag_pose_on_plane(px, K, size, (n, d + dd))[:3, 3], t + r * dd / float(n @ r), atol=1e-9)
+    assert np.allclose(tag_pose_on_plane(px, K, size, (-2 * n, -2 * d)), Tp, atol=1e-12)
+    with pytest.raises(ValueError, match="plane_cam"):
+        tag_pose_on_plane(px, K, size, (np.zeros(3), d))

@@ -105,6 +105,39 @@ def tag_pose_from_corners(corners_px: np.ndarray, K: np.ndarray, size_m: float,
     return geo.make_T(cv2.Rodrigues(rvec)[0], tvec.ravel())
 
 
+def tag_pose_on_plane(corners_px: np.ndarray, K: np.ndarray, size_m: float,
+                      plane_cam: tuple[np.ndarray, float]) -> np.ndarray:
+    """T_cam_from_tag (4x4, m) of a tag lying on a known plane: its depth from the plane,
+    not from its apparent size.
+
+    ``plane_cam`` (n (3,), d): the table's plane in the camera frame, ``n · X = d`` (m), as a
+    rig calibrates it once (a board lying on the table, e.g. the last view of the camera's
+    own intrinsic calibration). The tag's centre is where the camera ray through its image,
+    the crossing of the corners' diagonals (exact under perspective), meets the plane; its
+    z axis is the plane's normal, on the side of the IPPE pose's; its x axis is the IPPE
+    pose's, projected onto the plane. One tag seen by one camera gives its depth only from
+    its size, so a corner fit that shrinks it by δs/s puts it δs/s · Z farther
+    (docs/design.md, "The closed loop's error budget", term 2); here that term becomes the
+    plane's own error. Corners (4, 2) px in aruco order; ``size_m`` the tag's side (m).
+    """
+    T = tag_pose_from_corners(corners_px, K, size_m)
+    n = np.asarray(plane_cam[0], np.float64)
+    n_norm = float(np.linalg.norm(n))
+    if not n_norm > 0:
+        raise ValueError("plane_cam: the normal must be non-zero")
+    n, d = n / n_norm, float(plane_cam[1]) / n_norm
+    h = np.c_[np.asarray(corners_px, np.float64), np.ones(4)]
+    c = np.cross(np.cross(h[0], h[2]), np.cross(h[1], h[3]))  # the diagonals' crossing
+    ray = np.linalg.solve(K, c / c[2])
+    if abs(float(n @ ray)) < 1e-9:
+        raise ValueError("plane_cam: the tag's ray is parallel to the plane")
+    t = ray * d / float(n @ ray)
+    z = n if float(n @ T[:3, 2]) >= 0 else -n
+    x = T[:3, 0] - float(T[:3, 0] @ z) * z
+    x /= np.linalg.norm(x)
+    return geo.make_T(np.stack([x, np.cross(z, x), z], axis=1), t)
+
+
 def tag_plane_points(points_px: np.ndarray, tag_corners_px: np.ndarray, tag_size_m: float) -> np.ndarray:
     """Image points (N, 2) px -> the tag plane (N, 2), metres in the tag's own frame (x right,
     y up, origin at its centre; :func:`gen.core.geometry.square_corners`), through the homography
