@@ -156,7 +156,8 @@ def main():
     ap.add_argument("--tag-pose", nargs="+", default=["detector"], choices=["detector", "truth", "plane"])
     ap.add_argument("--plane-sigma", type=float, default=3e-4,
                     help="--tag-pose plane: the calibrated table plane's offset error, standard deviation (m)")
-    ap.add_argument("--policies", nargs="+", default=["geometric", "structured-light", "oracle"])
+    ap.add_argument("--policies", nargs="*", default=["geometric", "structured-light", "oracle"],
+                    help="baselines beside --model (none: the model alone)")
     ap.add_argument("--seed", type=int, default=100)
     ap.add_argument("--out", default="benchmarks/out/closed_loop")
     ap.add_argument("--skip-cost", action="store_true")

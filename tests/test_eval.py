@@ -375,10 +375,13 @@ def test_geometric_steps_towards_a_highlight_cut_by_an_object():
 
 
 class _Recorder:
-    """A policy that keeps the Context it was handed and says it cannot measure."""
+    """A policy that keeps each Context it is handed and says it cannot measure."""
+
+    def __init__(self):
+        self.ctxs = []
 
     def __call__(self, ctx):
-        self.ctx = ctx
+        self.ctxs.append(ctx)
         return None
 
 
@@ -394,12 +397,10 @@ def test_plane_tag_pose_puts_the_detected_tag_on_the_calibrated_plane():
 
     cfg = cfg_at(700, 4)
     ecfg = EvalConfig(trials=1, policies=(), plane_sigma_m=0.0)
-    rec = {}
-    for pose in ("detector", "plane"):
-        rec[pose] = _Recorder()
-        (r,) = run_trial(cfg, ecfg, 0, {"rec": rec[pose]}, tag_poses=(pose,))
-        assert r.lost and not r.tag_missed
-    a, b = rec["detector"].ctx, rec["plane"].ctx
+    rec = _Recorder()
+    rs = run_trial(cfg, ecfg, 0, {"rec": rec}, tag_poses=("detector", "plane"))  # one render, both poses
+    assert [r.tag_pose for r in rs] == ["detector", "plane"] and all(r.lost and not r.tag_missed for r in rs)
+    a, b = rec.ctxs
     assert np.array_equal(a.tag_corners_px, b.tag_corners_px)
     from gen.randomize import sample_config
     from eval.closed_loop import trial_rng
