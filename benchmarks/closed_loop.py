@@ -31,6 +31,8 @@ import json
 import time
 from pathlib import Path
 
+from eval.config import EvalConfig
+
 #: (name, config, trials): issue 14's table (30 trials on paper.toml, 20 on each other).
 DOMAINS = (("default", "configs/default.toml", 20), ("paper", "configs/paper.toml", 30),
            ("degraded", "configs/degraded.toml", 20), ("pseudo-real", "configs/pseudo_real.toml", 20),
@@ -38,7 +40,7 @@ DOMAINS = (("default", "configs/default.toml", 20), ("paper", "configs/paper.tom
 
 
 def cost(cfg):
-    from eval.closed_loop import EvalConfig, make_policies, run_trial
+    from eval.closed_loop import make_policies, run_trial
 
     per = {}
     for renderer in ("transport", "cycles"):
@@ -93,10 +95,10 @@ def _record(r) -> dict:
 
 
 def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int, offset_range_m=None,
-                 plane_sigma_m: float = 3e-4):
+                 plane_sigma_m: float = EvalConfig.plane_sigma_m):
     from tqdm import tqdm
 
-    from eval.closed_loop import EvalConfig, TrialResult, run_trial, summarize
+    from eval.closed_loop import TrialResult, run_trial, summarize
     from gen.config import load_config
 
     cfg = load_config(config)
@@ -154,7 +156,7 @@ def main():
     ap.add_argument("--domains", nargs="+", default=[d[0] for d in DOMAINS])
     ap.add_argument("--trials", type=int, help="trials per domain (default: 30 on paper, 20 elsewhere)")
     ap.add_argument("--tag-pose", nargs="+", default=["detector"], choices=["detector", "truth", "plane"])
-    ap.add_argument("--plane-sigma", type=float, default=3e-4,
+    ap.add_argument("--plane-sigma", type=float, default=EvalConfig.plane_sigma_m,
                     help="--tag-pose plane: the calibrated table plane's offset error, standard deviation (m)")
     ap.add_argument("--policies", nargs="*", default=["geometric", "structured-light", "oracle"],
                     help="baselines beside --model (none: the model alone)")

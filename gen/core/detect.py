@@ -128,7 +128,7 @@ def tag_pose_on_plane(corners_px: np.ndarray, K: np.ndarray, size_m: float,
     n, d = n / n_norm, float(plane_cam[1]) / n_norm
     h = np.c_[np.asarray(corners_px, np.float64), np.ones(4)]
     c = np.cross(np.cross(h[0], h[2]), np.cross(h[1], h[3]))  # the diagonals' crossing
-    ray = np.linalg.solve(K, c / c[2])
+    ray = geo.backproject_rays(K, c[:2] / c[2])[0]
     if abs(float(n @ ray)) < 1e-9:
         raise ValueError("plane_cam: the tag's ray is parallel to the plane")
     t = ray * d / float(n @ ray)
