@@ -7,8 +7,9 @@ size; the tag is searched with the plain detector (``detect_tags``, the old path
 Prints the found rates, their ratio, seconds per frame and the corner error of the found
 tags against the true projection, and the tag pose's depth error along the camera ray
 (IPPE on the found corners) with the final-error term it leaves, δz·b/Z (docs/design.md,
-"The closed loop's error budget", term 2), for find_tag's ECC with and without its glare
-mask side by side (the mask changes only tags where a reflection brightened the paper or ink).
+"The closed loop's error budget", term 2), for find_tag's ECC with its image model (blur and
+light fitted) and glare mask, without the image model (the previous release), and without
+either, side by side on the same found tags.
 Part 2 (--recovery N): N geometric closed-loop trials on configs/default.toml and
 configs/paper.toml with initial offsets up to one tag size (±0.07 m per axis, so |o| up to
 0.099 m; tags 0.08-0.12 m), tag pose from the detector: success rate and lost trials.
@@ -38,8 +39,14 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int) -> None:
     cfg = override(load_config(cfg_path), samples=samples)
     found_old = found_new = 0
     t_old = t_new = 0.0
-    errs, misses, depth, term = [], [], [], []
-    errs0, depth0, term0, glared = [], [], [], 0  # the same tags without the glare mask
+    misses = []
+    #: the refinements compared on the same frames: (label, find_tag's keywords); the first is find_tag's default
+    variants = (("find_tag: ECC with the image model and the glare mask", {}),
+                ("without the image model (image_model=False, the previous release)", {"image_model": False}),
+                ("without either (image_model=False, mask_glare=False)", {"image_model": False, "mask_glare": False}))
+    stats = {label: ([], [], []) for label, _ in variants}  # corner error (px), |δz| (m), |δz|·b/Z (m)
+    differs = 0  # tags whose corners the image model moved
+    secs = {label: 0.0 for label, _ in variants}  # find_tag's time on the found tags
     for i in tqdm(range(trials), desc="scenes", unit="scene"):
         rng = trial_rng(seed, i)
         spec, pipe, factors = sample_config(cfg, rng)
@@ -52,20 +59,26 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int) -> None:
         t1 = time.perf_counter()
         new = find_tag(amb, spec.tag.family, spec.tag.tag_id)
         t2 = time.perf_counter()
-        unmasked = find_tag(amb, spec.tag.family, spec.tag.tag_id, mask_glare=False)  # the previous ECC
         t_old, t_new = t_old + t1 - t0, t_new + t2 - t1
         found_old += bool(old)
         found_new += new is not None
         if new is not None:
             t_true = spec.T_cam_from_tag[:3, 3]
             b = float(np.linalg.norm(proj_center_in_cam(spec.projector.T)))  # the camera-projector baseline
-            for c, (e_, d_, t_) in ((new, (errs, depth, term)), (unmasked, (errs0, depth0, term0))):
+            found = {variants[0][0]: new}
+            secs[variants[0][0]] += t2 - t1
+            for label, kw in variants[1:]:
+                t3 = time.perf_counter()
+                found[label] = find_tag(amb, spec.tag.family, spec.tag.tag_id, **kw)
+                secs[label] += time.perf_counter() - t3
+            for label, c in found.items():
+                e_, d_, t_ = stats[label]
                 e_.append(float(np.abs(c - tag_corners_px(spec)).max()))
                 t_est = tag_pose_from_corners(c, spec.camera.K, spec.tag.size_m)[:3, 3]
                 dz = float((t_est - t_true) @ t_true / np.linalg.norm(t_true))
                 d_.append(abs(dz))
                 t_.append(abs(dz) * b / float(np.linalg.norm(t_true)))
-            glared += not np.array_equal(new, unmasked)
+            differs += not np.array_equal(new, found[variants[1][0]])
         else:
             misses.append((i, {k: factors.get(k) for k in ("light_level", "camera_distance_m", "tag_size_m")},
                            float(np.mean(amb))))
@@ -74,20 +87,21 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int) -> None:
     print(f"  detect_tags (old): found {found_old}/{n} = {found_old / n:.1%}, {t_old / n * 1e3:.0f} ms/frame")
     print(f"  find_tag    (new): found {found_new}/{n} = {found_new / n:.1%}, {t_new / n * 1e3:.0f} ms/frame")
     print(f"  ratio new/old found: {found_new / max(found_old, 1):.3f}x; time {t_new / max(t_old, 1e-9):.2f}x")
-    for name, (e_, d_, t_) in (("with the glare mask (find_tag)", (errs, depth, term)),
-                               ("without it (mask_glare=False, before)", (errs0, depth0, term0))):
+    for name, (e_, d_, t_) in stats.items():
         if not e_:
             continue
-        print(f"  {name}:")
-        print(f"    corner error of found tags vs truth: median {np.median(e_):.2f} px, p90 "
-              f"{np.percentile(e_, 90):.2f} px, max {np.max(e_):.2f} px")
+        print(f"  {name}: {secs[name] / len(e_) * 1e3:.0f} ms/tag")
+        print(f"    corner error of found tags vs truth: median {np.median(e_):.3f} px, p90 "
+              f"{np.percentile(e_, 90):.3f} px, max {np.max(e_):.3f} px")
         print(f"    tag pose depth error |δz| along the camera ray: median {np.median(d_) * 1e3:.2f} mm, "
               f"p90 {np.percentile(d_, 90) * 1e3:.2f} mm, max {np.max(d_) * 1e3:.2f} mm; its term δz·b/Z in the final "
               f"error: median {np.median(t_) * 1e3:.3f} mm, p90 {np.percentile(t_, 90) * 1e3:.3f} mm")
-    if errs:
-        print(f"  glare masked on {glared}/{len(errs)} tags; ratio masked/unmasked depth error: median "
-              f"{np.median(depth) / max(np.median(depth0), 1e-12):.2f}x, p90 "
-              f"{np.percentile(depth, 90) / max(np.percentile(depth0, 90), 1e-12):.2f}x")
+    (e1, d1, _), (e0, d0, _) = stats[variants[0][0]], stats[variants[1][0]]
+    if e1:
+        print(f"  the image model moved {differs}/{len(e1)} tags; ratio with/without it: corner error median "
+              f"{np.median(e1) / max(np.median(e0), 1e-12):.2f}x, depth error median "
+              f"{np.median(d1) / max(np.median(d0), 1e-12):.2f}x, p90 {np.percentile(d1, 90) / max(np.percentile(d0, 90), 1e-12):.2f}x; "
+              f"time {secs[variants[0][0]] / max(secs[variants[1][0]], 1e-9):.2f}x")
     for m in misses:
         print(f"  missed: trial {m[0]} {m[1]} mean sRGB {m[2]:.1f}")
 

@@ -105,12 +105,13 @@ def test_non_finite_numbers_are_refused(tmp_path):
     assert not (tmp_path / "o").exists() and not (tmp_path / "e").exists() and not (tmp_path / "d").exists()
 
 
-def _glossy_tag(glare_amp: float, gx: float, gy: float, seed: int = 0):
+def _glossy_tag(glare_amp: float, gx: float, gy: float, seed: int = 0, blur: float = 0.8, falloff: float = 0.0):
     """A synthetic linear-light tag (0.55 white, 0.04 ink, on a 0.15 table) in a 240 px
     frame under a known homography, 8x supersampled (so its edges are box-filtered like a
-    pixel), blurred by sigma 0.8 px, with a Gaussian reflection (sigma 5 px, ``glare_amp`` in
-    linear units) at (gx, gy) and sensor noise 0.004; returns (sRGB uint8 (240, 240, 3),
-    true corners (4, 2) px)."""
+    pixel), blurred by sigma ``blur`` px, lit with a gain of 1 + ``falloff`` * x / (the tag's
+    side) (x from the tag's centre: a lamp off to one side), with a Gaussian reflection (sigma
+    5 px, ``glare_amp`` in linear units) at (gx, gy) and sensor noise 0.004; returns (sRGB
+    uint8 (240, 240, 3), true corners (4, 2) px)."""
     import cv2
 
     from gen.core.camera_pipeline import linear_to_srgb_u8
@@ -124,8 +125,10 @@ def _glossy_tag(glare_amp: float, gx: float, gy: float, seed: int = 0):
     H = cv2.getPerspectiveTransform(src, (corners + 0.5) * ss - 0.5)
     big = cv2.warpPerspective(paper * 0.55 + 0.04, H, (n * ss, n * ss), flags=cv2.INTER_LINEAR, borderValue=-1)
     lin = cv2.resize(np.where(big < 0, 0.15, big), (n, n), interpolation=cv2.INTER_AREA)
-    lin = cv2.GaussianBlur(lin, (0, 0), 0.8)
+    lin = cv2.GaussianBlur(lin, (0, 0), blur)
     yy, xx = np.mgrid[0:n, 0:n]
+    side = float(np.mean(np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1)))
+    lin = lin * (1.0 + falloff * (xx - corners[:, 0].mean()) / side)
     lin = lin + glare_amp * np.exp(-((xx - gx) ** 2 + (yy - gy) ** 2) / (2 * 5.0 ** 2))
     lin = lin + np.random.default_rng(seed).normal(0, 0.004, lin.shape)
     rgb = linear_to_srgb_u8(np.repeat(np.clip(lin, 0, 1)[..., None], 3, axis=2).astype(np.float32))
@@ -146,10 +149,37 @@ def test_ecc_aligns_a_glossy_tag_around_its_reflection(glare):
     (det,) = [d for d in D.detect_tags(rgb, "tag36h11") if d.tag_id == 3]
     masked = D.refine_corners_ecc(rgb, det)
     assert np.abs(masked - truth).max() < 0.1
-    plain = D.refine_corners_ecc(rgb, det, mask_glare=False)
-    assert np.abs(plain - truth).max() > 0.1  # the reflection is a real error without the mask
+    plain = D.refine_corners_ecc(rgb, det, mask_glare=False, image_model=False)
+    assert np.abs(plain - truth).max() > 0.1  # the reflection is a real error for plain ECC
     clean, truth = _glossy_tag(0.0, 0, 0)
     (det,) = [d for d in D.detect_tags(clean, "tag36h11") if d.tag_id == 3]
     c = D.refine_corners_ecc(clean, det)
     assert np.abs(c - truth).max() < 0.05
     assert np.array_equal(D.refine_corners_ecc(clean, det, mask_glare=False), c)
+
+
+@pytest.mark.parametrize("blur,falloff", [(1.2, 0.0), (0.5, 0.3), (1.2, 0.3), (0.8, -0.4)])
+def test_ecc_image_model_removes_the_blur_and_light_falloff_bias(blur, falloff):
+    """Plain ECC (a sharp template, one gain and offset over the tag) is biased on a blurred,
+    unevenly lit tag. On this 110 px tag it was measured at -2.1 to -2.5e-4 of the side under
+    a blur of σ 1.2 px, which is +0.3 mm of depth at 1.3 m and grows as 1/side². Under a light
+    fall-off of 30-40 % across the tag a corner was 0.3-0.45 px off, towards the dark side.
+    The default ECC fits the light (affine gain and offset) and the blur (σ by its
+    correlation), and lands within 0.03 px and 0.6e-4 of the side. It was measured at most
+    0.014 px and 0.3e-4 over noise seeds 0-2. The bounds are twice that, and are still far
+    below the plain fit's bias. Sensor noise alone leaves 0.005-0.01 px here (the glossy test's clean tag)."""
+    from gen.core import detect as D
+
+    def side(c):
+        return float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+
+    rgb, truth = _glossy_tag(0.0, 0, 0, blur=blur, falloff=falloff)
+    (det,) = [d for d in D.detect_tags(rgb, "tag36h11") if d.tag_id == 3]
+    fitted = D.refine_corners_ecc(rgb, det)
+    assert np.abs(fitted - truth).max() < 0.03
+    assert abs(side(fitted) / side(truth) - 1) < 0.6e-4
+    plain = D.refine_corners_ecc(rgb, det, image_model=False)
+    if falloff:
+        assert np.abs(plain - truth).max() > 0.25  # the dark side pulls the plain fit
+    else:
+        assert side(plain) / side(truth) - 1 < -1.5e-4  # blur shrinks the plain fit

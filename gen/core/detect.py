@@ -287,24 +287,36 @@ def highlight_corners(image_rgb_u8: np.ndarray, reference_corners: np.ndarray,
 
 def refine_corners_ecc(image_rgb_u8: np.ndarray, det: Detection, family: str = "tag36h11",
                        max_shift_px: float = 1.0, max_shift_glare_px: float = 4.0,
-                       mask_glare: bool = True) -> np.ndarray:
+                       mask_glare: bool = True, image_model: bool = True) -> np.ndarray:
     """Sub-pixel tag corners from all of the tag's edges: ECC alignment of its own pattern.
 
     The tag's known bit pattern (with half a cell of white margin) is warped onto the image by
     the homography of the detected corners, and cv2.findTransformECC refines that
     homography over every pixel of the tag, in linear light (invariant to gain and
     offset). Where a specular reflection brightens part of the tag (:func:`glare_mask`),
-    ECC runs again without those pixels (``mask_glare``). Returns the refined (4, 2) corners, or the detected
-    ones when ECC does not converge or moves a corner by more than ``max_shift_px``
-    (``max_shift_glare_px`` with glare: the reflection drags the detector's own corners,
-    by up to about 4 px on the pseudo-real domain's glossy tags).
+    ECC runs again without those pixels (``mask_glare``).
+
+    ``image_model`` (default): a sharp template against a blurred, unevenly lit tag is a
+    biased fit, so the template is then made to look like the image (:func:`_fit_image_model`):
+    the tag's illumination is fitted as an affine gain and offset across it and divided out,
+    the optics' blur as a Gaussian whose σ maximises ECC's correlation, and ECC aligns the
+    blurred template with the evened-out tag. Without it (the previous release's plain ECC) a
+    blur of σ 1.1 px shrinks an 80 px tag by 7e-4 of its side (+0.9 mm of depth at 1.3 m), and
+    a light fall-off of 30 % across it moves its corners by 0.3 px towards the dark side
+    (tests/test_detect.py; docs/design.md, "The closed loop's error budget", term 2).
+
+    Returns the refined (4, 2) corners, or the detected ones when ECC does not converge or
+    moves a corner by more than ``max_shift_px`` (``max_shift_glare_px`` with glare: the
+    reflection drags the detector's own corners, by up to about 4 px on the pseudo-real
+    domain's glossy tags).
     """
     from gen.core.tagimage import CELLS
 
     cells = CELLS[family]
     c0 = np.asarray(det.corners_px, float)
     edge = float(np.mean(np.linalg.norm(c0 - np.roll(c0, -1, axis=0), axis=1)))
-    ppc = int(np.clip(round(edge / cells), 4, 16))
+    # the image model's blurred template is sampled twice as finely as the image
+    ppc = int(np.clip(round((2 if image_model else 1) * edge / cells), 4, 32 if image_model else 16))
     marker = cv2.aruco.generateImageMarker(aruco_dictionary(family), det.tag_id, cells * ppc, borderBits=1)
     m = max(ppc // 2, 2)  # half a cell of margin: the paper's own edge must stay outside
     tmpl = np.pad(marker, m, constant_values=255).astype(np.float32) / 255.0
@@ -319,6 +331,7 @@ def refine_corners_ecc(image_rgb_u8: np.ndarray, det: Detection, family: str = "
     T = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64)
     warp = (T @ H0).astype(np.float32)
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-6)
+    glare = None
     try:
         _, warp = cv2.findTransformECC(tmpl, crop, warp, cv2.MOTION_HOMOGRAPHY, crit, None, 3)
         glare = glare_mask(crop, tmpl, warp) if mask_glare else None
@@ -328,11 +341,96 @@ def refine_corners_ecc(image_rgb_u8: np.ndarray, det: Detection, family: str = "
                                            (~glare).astype(np.uint8) * 255, 3)
     except cv2.error:
         return c0
+    if image_model:
+        warp = _fit_image_model(crop, tmpl, warp, ppc / (edge / cells), c0 - [x0, y0], edge, glare, crit)
     H = np.linalg.inv(T) @ warp.astype(np.float64)
     c1 = cv2.perspectiveTransform(sq.reshape(-1, 1, 2).astype(np.float64), H).reshape(4, 2)
     if not np.all(np.isfinite(c1)) or np.abs(c1 - c0).max() > max_shift_px:
         return c0
     return c1
+
+
+#: The image model's blur search (:func:`_fit_image_model`): Gaussian σ (camera px) between
+#: these, by golden-section search in this many steps (the bracket shrinks to 1 % of itself).
+BLUR_SEARCH_PX = (0.15, 3.0)
+BLUR_SEARCH_STEPS = 10
+
+
+def _fit_image_model(crop: np.ndarray, tmpl: np.ndarray, warp: np.ndarray, tmpl_per_px: float,
+                     corners_crop: np.ndarray, edge_px: float, glare: np.ndarray | None, crit) -> np.ndarray:
+    """ECC's warp (3, 3; template px -> crop px) re-fitted with a model of the image.
+
+    The tag is modelled as ``g(x) · (G_σ * template)(x) + o(x)`` over the crop (linear luma,
+    (H, W)): g and o affine in the crop's coordinates (a light's fall-off, a broad sheen), G_σ
+    a Gaussian of σ camera px (optics, pixel area, the renderer's filter). g and o are fitted
+    by linear least squares under the current warp and divided out; σ is the one whose
+    blurred template correlates best with the evened-out tag (golden-section search over
+    :data:`BLUR_SEARCH_PX`); the warp is that σ's ECC alignment after a last photometric fit.
+    ``tmpl_per_px``: template px per camera px. ``glare`` (H, W) bool: pixels left out.
+    Returns ``warp`` unchanged when a fit fails (no positive gain, ECC does not converge).
+    """
+    h, w = crop.shape
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    cx, cy = np.asarray(corners_crop, float).mean(axis=0)
+    phi = np.stack([np.ones_like(xx), (xx - cx) / edge_px, (yy - cy) / edge_px], axis=-1)
+    if glare is not None:
+        # a reflection's soft tail reaches beyond the glare mask, and neither the affine light
+        # nor the blur can explain it: leave out a rim as wide as the reflection itself
+        r = max(int(np.ceil(np.sqrt(glare.sum() / np.pi))), 1)
+        glare = cv2.dilate(glare.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))).astype(bool)
+    ecc_mask = None if glare is None else (~glare).astype(np.uint8) * 255
+    blurred: dict[float, np.ndarray] = {}
+
+    def template(sigma: float) -> np.ndarray:
+        if sigma * tmpl_per_px < 0.05:
+            return tmpl
+        if sigma not in blurred:
+            blurred[sigma] = cv2.GaussianBlur(tmpl, (0, 0), sigma * tmpl_per_px, borderType=cv2.BORDER_REPLICATE)
+        return blurred[sigma]
+
+    def evened(sigma: float, wp: np.ndarray) -> np.ndarray | None:
+        pred = cv2.warpPerspective(template(sigma), wp, (w, h), flags=cv2.INTER_LINEAR, borderValue=-1.0)
+        use = pred >= 0
+        if glare is not None:
+            use &= ~glare
+        A = np.concatenate([phi[use] * pred[use][:, None], phi[use]], axis=1)
+        coef, *_ = np.linalg.lstsq(A, crop[use].astype(np.float64), rcond=None)
+        g, o = phi @ coef[:3], phi @ coef[3:]
+        if not np.all(g[pred >= 0] > 0):
+            return None
+        return np.ascontiguousarray(((crop - o) / np.where(g > 0, g, 1.0)).astype(np.float32))
+
+    def align(sigma: float, image: np.ndarray, wp: np.ndarray) -> tuple[float, np.ndarray]:
+        return cv2.findTransformECC(template(sigma), image, wp.copy(), cv2.MOTION_HOMOGRAPHY, crit, ecc_mask, 1)
+
+    try:
+        image = evened(0.0, warp)  # the sharp template's alignment is close enough to fit the light
+        if image is None:
+            return warp
+        fits: dict[float, tuple[float, np.ndarray]] = {}
+
+        def rho(sigma: float) -> float:
+            if sigma not in fits:
+                fits[sigma] = align(sigma, image, warp)
+            return fits[sigma][0]
+
+        lo, hi = BLUR_SEARCH_PX
+        k = (np.sqrt(5.0) - 1.0) / 2.0
+        p1, p2 = hi - k * (hi - lo), lo + k * (hi - lo)
+        for _ in range(BLUR_SEARCH_STEPS):
+            if rho(p1) > rho(p2):
+                hi, p2 = p2, p1
+                p1 = hi - k * (hi - lo)
+            else:
+                lo, p1 = p1, p2
+                p2 = lo + k * (hi - lo)
+        sigma = max(fits, key=lambda s: fits[s][0])
+        image = evened(sigma, fits[sigma][1])
+        if image is None:
+            return fits[sigma][1]
+        return align(sigma, image, fits[sigma][1])[1]
+    except cv2.error:
+        return warp
 
 
 def glare_mask(crop: np.ndarray, tmpl: np.ndarray, warp: np.ndarray, k: float = 0.5) -> np.ndarray | None:
@@ -384,7 +482,8 @@ def _metered_grays(image_rgb_u8: np.ndarray) -> list[np.ndarray]:
 
 
 def find_tag(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: bool = True,
-             scales: tuple[float, ...] = (1.0, 2.0, 0.5), mask_glare: bool = True) -> np.ndarray | None:
+             scales: tuple[float, ...] = (1.0, 2.0, 0.5), mask_glare: bool = True,
+             image_model: bool = True) -> np.ndarray | None:
     """Corners (4, 2) px of tag ``tag_id`` (None: the first tag found) in an sRGB uint8 frame,
     as a rig finds it; or None.
 
@@ -393,7 +492,8 @@ def find_tag(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: boo
     several pixels; 0.5: averaging beats noise in a dark room), and stops at the first that
     finds the tag. Corners found at scale s map back by ``(x + 0.5) / s - 0.5`` (pixel
     centres at integers). ``ecc``: refine at full resolution with :func:`refine_corners_ecc`
-    (``mask_glare``: without the pixels a reflection brightened).
+    (``mask_glare``: without the pixels a reflection brightened; ``image_model``: against a
+    template blurred and lit like the image).
     """
     def hit(dets, s):
         for d in dets:
@@ -412,4 +512,6 @@ def find_tag(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: boo
                 break
     if det is None:
         return None
-    return refine_corners_ecc(image_rgb_u8, det, family, mask_glare=mask_glare) if ecc else det.corners_px
+    if not ecc:
+        return det.corners_px
+    return refine_corners_ecc(image_rgb_u8, det, family, mask_glare=mask_glare, image_model=image_model)
