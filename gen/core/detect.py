@@ -377,7 +377,8 @@ def _fit_image_model(crop: np.ndarray, tmpl: np.ndarray, warp: np.ndarray, tmpl_
         # a reflection's soft tail reaches beyond the glare mask, and neither the affine light
         # nor the blur can explain it: leave out a rim as wide as the reflection itself
         r = max(int(np.ceil(np.sqrt(glare.sum() / np.pi))), 1)
-        glare = cv2.dilate(glare.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))).astype(bool)
+        disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        glare = cv2.dilate(glare.astype(np.uint8), disk).astype(bool)
     ecc_mask = None if glare is None else (~glare).astype(np.uint8) * 255
     blurred: dict[float, np.ndarray] = {}
 
