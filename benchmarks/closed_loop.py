@@ -21,7 +21,7 @@ so the highlight starts half or wholly off the tag. Its records go to
 
 Usage: .venv/bin/python benchmarks/closed_loop.py --model RUN/best.pt [--paper-model P.pt]
        [--domains default paper ...] [--trials N] [--tag-pose detector truth plane] [--out DIR]
-       [--offset-range M] [--plane-sigma S]
+       [--offset-range M] [--plane-sigma S] [--tag-refine image-model|plain]
 """
 from __future__ import annotations
 
@@ -95,7 +95,7 @@ def _record(r) -> dict:
 
 
 def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int, offset_range_m=None,
-                 plane_sigma_m: float = EvalConfig.plane_sigma_m):
+                 plane_sigma_m: float = EvalConfig.plane_sigma_m, tag_refine: str = EvalConfig.tag_refine):
     from tqdm import tqdm
 
     from eval.closed_loop import TrialResult, run_trial, summarize
@@ -103,10 +103,10 @@ def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int
 
     cfg = load_config(config)
     stem = name.replace(' ', '_')
-    ecfg = EvalConfig(trials=trials, seed=seed, policies=(), plane_sigma_m=plane_sigma_m)
+    ecfg = EvalConfig(trials=trials, seed=seed, policies=(), plane_sigma_m=plane_sigma_m, tag_refine=tag_refine)
     head = {"seed": seed, "tag_poses": list(tag_poses), "policies": list(policies), "config": str(config),
             "eps_m": ecfg.eps_m, "confirm": ecfg.confirm, "alpha": ecfg.alpha,
-            "step_rule": ecfg.step_rule}
+            "step_rule": ecfg.step_rule, "tag_refine": ecfg.tag_refine}
     if offset_range_m is not None:
         cfg = dataclasses.replace(cfg, sequence=dataclasses.replace(cfg.sequence, offset_range_m=offset_range_m))
         stem += f"_offset{offset_range_m:g}"
@@ -118,7 +118,7 @@ def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int
     if path.is_file():
         lines = path.read_text().splitlines()
         if not lines or json.loads(lines[0]) != {"run": head}:
-            raise SystemExit(f"{path}: holds another run (seed, tag poses, policies, config or stopping rule differ); "
+            raise SystemExit(f"{path}: holds another run (seed, tag poses, policies, config, stopping rule or tag refinement differ); "
                              "use another --out")
         for line in lines[1:]:
             try:
@@ -158,6 +158,8 @@ def main():
     ap.add_argument("--tag-pose", nargs="+", default=["detector"], choices=["detector", "truth", "plane"])
     ap.add_argument("--plane-sigma", type=float, default=EvalConfig.plane_sigma_m,
                     help="--tag-pose plane: the calibrated table plane's offset error, standard deviation (m)")
+    ap.add_argument("--tag-refine", default=EvalConfig.tag_refine, choices=["image-model", "plain"],
+                    help="the detector's corner refinement (EvalConfig.tag_refine)")
     ap.add_argument("--policies", nargs="*", default=["geometric", "structured-light", "oracle"],
                     help="baselines beside --model (none: the model alone)")
     ap.add_argument("--seed", type=int, default=100)
@@ -193,7 +195,7 @@ def main():
             policies["model (offset)"] = ModelPolicy(Predictor(args.paper_model), "model (offset)")
         policies.update(make_policies(args.policies, dof))
         tables, wall = domain_table(name, config, args.trials or n, policies, tuple(args.tag_pose), out, args.seed,
-                                    args.offset_range, args.plane_sigma)
+                                    args.offset_range, args.plane_sigma, args.tag_refine)
         if args.offset_range is not None:
             name = f"{name}, offsets ±{args.offset_range:g} m"
         report[name] = tables

@@ -134,7 +134,7 @@ def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool =
     black = np.zeros((spec.projector.height, spec.projector.width, 3), np.float32)
     amb = SimRig(spec, fr, pipe, np.random.default_rng(noise_seed)).project_capture(black)
     # the tag is found once per trial, in the ambient frame (the highlight can hide its code)
-    tag_det = find_tag(amb, view.tag.family, view.tag.tag_id)
+    tag_det = find_tag(amb, view.tag.family, view.tag.tag_id, image_model=ecfg.tag_refine == "image-model")
     results = []
     for pose in tag_poses or (ecfg.tag_pose,):
         if pose == "truth":  # the policy's own error: tag pose and corners from truth

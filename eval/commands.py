@@ -16,7 +16,7 @@ EVAL_FLAGS = {"trials": ("--trials",), "policies": ("--policy",), "renderer": ("
               "alpha": ("--alpha", "--step"), "eps_m": ("--eps",), "confirm": ("--confirm",),
               "step_rule": ("--step-rule",), "max_iters": ("--max-iters",),
               "success_m": ("--success",), "tag_pose": ("--tag-pose",),
-              "plane_sigma_m": ("--plane-sigma",), "seed": ("--seed",)}
+              "plane_sigma_m": ("--plane-sigma",), "tag_refine": ("--tag-refine",), "seed": ("--seed",)}
 """EvalConfig field -> its flags (``--step`` is the old name of ``--alpha``)."""
 
 GAP_FLAGS = ("max_sim", "worst", "imagenet_weights", "seed")

@@ -47,6 +47,11 @@ class EvalConfig:
     """``tag_pose = "plane"``: standard deviation of the calibrated table plane's offset along
     its normal (m), drawn once per trial from its own stream (the trial's draws do not
     change). 0 is a perfect plane."""
+    tag_refine: Literal["image-model", "plain"] = "image-model"
+    """How the detector's tag corners are refined (gen.core.detect.refine_corners_ecc).
+    image-model: ECC against a template blurred and lit like the image (the tag's blur σ, px,
+    and an affine light across it are fitted); plain: the previous release's ECC, a sharp
+    template with one gain and offset (docs/design.md, "The closed loop's error budget", term 2)."""
 
     def check(self):
         out = []

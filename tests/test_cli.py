@@ -13,7 +13,7 @@ FLAGS = {
     'gen': ['--address', '--config', '--executor', '--height', '--out', '--recycle-every', '--render-device', '--renderer', '--resume', '--samples', '--seed', '--sequences', '--threads', '--width', '--workers'],
     'train': ['--backbone', '--batch-size', '--config', '--data', '--device', '--epochs', '--frames-per-epoch', '--input', '--lr', '--max-steps', '--no-tp-added-light', '--out', '--resume', '--roi-size', '--seed', '--source', '--threads', '--tp-added-light', '--tp-beta', '--tp-camera-blur-px', '--tp-camera-fraction', '--tp-camera-jpeg-min', '--tp-camera-noise', '--tp-coarse-span', '--tp-head', '--tp-size', '--tp-span', '--val-fraction', '--val-frames', '--weights', '--workers'],
     'predict': ['--ambient', '--device', '--image', '--model', '--rig', '--tag-id', '--tag-size'],
-    'eval': ['--alpha', '--config', '--confirm', '--device', '--eps', '--height', '--max-iters', '--model', '--out', '--plane-sigma', '--policy', '--render-device', '--renderer', '--samples', '--seed', '--step', '--step-rule', '--success', '--tag-pose', '--trials', '--width'],
+    'eval': ['--alpha', '--config', '--confirm', '--device', '--eps', '--height', '--max-iters', '--model', '--out', '--plane-sigma', '--policy', '--render-device', '--renderer', '--samples', '--seed', '--step', '--step-rule', '--success', '--tag-pose', '--tag-refine', '--trials', '--width'],
     'demo': ['--bases', '--config', '--epochs', '--frames-per-epoch', '--head', '--height', '--lr', '--out', '--samples', '--sequences', '--trials', '--width'],
     'preview': ['--n', '--out', 'dataset'],
     'pseudo-real': ['--config', '--dist', '--height', '--out', '--samples', '--seed', '--sequences', '--width'],
