@@ -366,6 +366,9 @@ def _fit_image_model(crop: np.ndarray, tmpl: np.ndarray, warp: np.ndarray, tmpl_
     by linear least squares under the current warp and divided out; σ is the one whose
     blurred template correlates best with the evened-out tag (golden-section search over
     :data:`BLUR_SEARCH_PX`); the warp is that σ's ECC alignment after a last photometric fit.
+    These alignments run without ECC's own Gaussian pre-smoothing (``gaussFiltSize`` 1): the
+    blur is modelled in the template, and a 3 × 3 pre-smoothing of a sharp template's fit
+    was the largest single term of plain ECC's depth bias on Cycles frames (docs/design.md).
     ``tmpl_per_px``: template px per camera px. ``glare`` (H, W) bool: pixels left out.
     Returns ``warp`` unchanged when a fit fails (no positive gain, ECC does not converge).
     """
