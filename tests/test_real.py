@@ -177,9 +177,11 @@ def test_import_refuses_an_existing_output(world, tmp_path):
 # ---------------------------------------------------------------------------- twin
 
 
-def _twin_highlight_errors(world):
-    """Per twin frame: (worst |twin geometry - pseudo-real truth|, worst |detected in the twin's
-    render - twin geometry|), px, over the highlight's four corners."""
+@pytest.fixture(scope="module")
+def twin_highlights(world):
+    """Per twin frame, once for the module: (frame, worst |twin geometry - pseudo-real truth| px,
+    worst |detected in the twin's render - twin geometry| px or None when nothing is detected),
+    over the highlight's four corners."""
     from gen.sim2real.capture import load_real
     from gen.core.detect import highlight_corners
     from gen.core.io import read_image_rgb
@@ -193,18 +195,21 @@ def _twin_highlight_errors(world):
         img = read_image_rgb(world["twin"] / r["frame"])
         amb = read_image_rgb(world["twin"] / r["ambient"])
         d = highlight_corners(img, g, tuple(r["highlight_color"]), ambient_rgb_u8=amb)
-        assert d is not None, r["frame"]
-        out.append((np.linalg.norm(g - t, axis=1).max(), np.linalg.norm(d - g, axis=1).max()))
-    return np.array(out)
+        out.append((r["frame"], np.linalg.norm(g - t, axis=1).max(),
+                    None if d is None else np.linalg.norm(d - g, axis=1).max()))
+    return out
 
 
-def test_twin_highlight_corners_within_1px_of_the_pseudo_real(world):
+def test_twin_highlight_corners_within_1px_of_the_pseudo_real(twin_highlights):
     """The twin rebuilds each frame from the capture alone (K, extrinsic, offset, the tag
     pose detected in the imported image). The highlight corners it renders lie within 1 px
     of the pseudo-real frame's true ones (the issue's bound; the error is the tag pose
     estimated from the noisy, glossy proxy: measured 0.48 px worst with the image-model ECC,
-    0.70 px with plain ECC)."""
-    worst_geo = _twin_highlight_errors(world)[:, 0].max()
+    0.70 px with plain ECC). The highlight is detected in every twin render (its accuracy is
+    the next test's)."""
+    missed = [frame for frame, _, det in twin_highlights if det is None]
+    assert not missed, missed
+    worst_geo = max(geo for _, geo, _ in twin_highlights)
     print(f"twin highlight corners vs pseudo-real truth: {worst_geo:.3f} px")
     assert worst_geo < 1.0
 
@@ -212,10 +217,10 @@ def test_twin_highlight_corners_within_1px_of_the_pseudo_real(world):
 @pytest.mark.xfail(reason="the highlight detector on one sequence (s002) of the twin: 1.057 px at one corner, "
                           "where the highlight's edge runs along the tag's black border (plain ECC's twin "
                           "geometry gave 0.978 px); not fixed in this release", strict=False)
-def test_twin_render_highlight_detection_within_1px_of_its_geometry(world):
+def test_twin_render_highlight_detection_within_1px_of_its_geometry(twin_highlights):
     """The corners detected in the twin's render agree with its geometry within 1 px
     (test_render's bound for a highlight edge on the ink/paper edge, at the same 64 samples)."""
-    worst_det = _twin_highlight_errors(world)[:, 1].max()
+    worst_det = max(det for _, _, det in twin_highlights if det is not None)
     print(f"highlight corners detected in the twin's render vs its geometry: {worst_det:.3f} px")
     assert worst_det < 1.0
 
