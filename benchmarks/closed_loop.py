@@ -95,7 +95,8 @@ def _record(r) -> dict:
 
 
 def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int, offset_range_m=None,
-                 plane_sigma_m: float = EvalConfig.plane_sigma_m, tag_refine: str = EvalConfig.tag_refine):
+                 plane_sigma_m: float = EvalConfig.plane_sigma_m, tag_refine: str = EvalConfig.tag_refine,
+                 bases_samples: int | None = None):
     from tqdm import tqdm
 
     from eval.closed_loop import TrialResult, run_trial, summarize
@@ -113,6 +114,11 @@ def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int
         head["offset_range_m"] = offset_range_m
     if "plane" in tag_poses:
         head["plane_sigma_m"] = plane_sigma_m
+    if bases_samples is not None:  # converged bases: the render's own noise is fixed per scene (no camera has it)
+        cfg = dataclasses.replace(cfg, render=dataclasses.replace(
+            cfg.render, samples=max(cfg.render.samples, bases_samples), bases_samples=bases_samples))
+        stem += f"_bases{bases_samples}"
+        head["bases_samples"] = bases_samples
     path = out / f"{stem}.jsonl"
     done = {}
     if path.is_file():
@@ -166,9 +172,14 @@ def main():
     ap.add_argument("--out", default="benchmarks/out/closed_loop")
     ap.add_argument("--skip-cost", action="store_true")
     ap.add_argument("--offset-range", type=float, help="initial offsets ±M per axis (m), instead of each domain's")
+    ap.add_argument("--bases-samples", type=int,
+                    help="render each trial's transport bases with N Cycles samples instead of the domain config's "
+                         "(its Monte Carlo noise is baked into the bases: a per-scene error no camera has)")
     args = ap.parse_args()
     if args.offset_range is not None and not args.offset_range > 0:
         ap.error(f"--offset-range: must be > 0 (m), got {args.offset_range}")
+    if args.bases_samples is not None and args.bases_samples <= 0:
+        ap.error(f"--bases-samples: must be > 0, got {args.bases_samples}")
     if not args.plane_sigma >= 0:
         ap.error(f"--plane-sigma: must be >= 0 (m), got {args.plane_sigma}")
     from gen.config import load_config
@@ -195,9 +206,11 @@ def main():
             policies["model (offset)"] = ModelPolicy(Predictor(args.paper_model), "model (offset)")
         policies.update(make_policies(args.policies, dof))
         tables, wall = domain_table(name, config, args.trials or n, policies, tuple(args.tag_pose), out, args.seed,
-                                    args.offset_range, args.plane_sigma, args.tag_refine)
+                                    args.offset_range, args.plane_sigma, args.tag_refine, args.bases_samples)
         if args.offset_range is not None:
             name = f"{name}, offsets ±{args.offset_range:g} m"
+        if args.bases_samples is not None:
+            name = f"{name}, {args.bases_samples}-sample bases"
         report[name] = tables
         for pose, summary in tables.items():
             by = {r["policy"]: r for r in summary}
