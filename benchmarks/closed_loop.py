@@ -100,7 +100,7 @@ def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int
     from tqdm import tqdm
 
     from eval.closed_loop import TrialResult, run_trial, summarize
-    from gen.config import load_config
+    from gen.config import load_config, override
 
     cfg = load_config(config)
     stem = name.replace(' ', '_')
@@ -115,8 +115,7 @@ def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int
     if "plane" in tag_poses:
         head["plane_sigma_m"] = plane_sigma_m
     if bases_samples is not None:  # converged bases: the render's own noise is fixed per scene (no camera has it)
-        cfg = dataclasses.replace(cfg, render=dataclasses.replace(
-            cfg.render, samples=max(cfg.render.samples, bases_samples), bases_samples=bases_samples))
+        cfg = override(cfg, bases_samples=bases_samples)
         stem += f"_bases{bases_samples}"
         head["bases_samples"] = bases_samples
     path = out / f"{stem}.jsonl"

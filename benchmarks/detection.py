@@ -13,7 +13,7 @@ either, side by side on the same found tags.
 Part 2 (--recovery N): N geometric closed-loop trials on configs/default.toml and
 configs/paper.toml with initial offsets up to one tag size (±0.07 m per axis, so |o| up to
 0.099 m; tags 0.08-0.12 m), tag pose from the detector: success rate and lost trials.
-Usage: .venv/bin/python benchmarks/detection.py [--trials 100] [--samples 16] [--recovery 20]
+Usage: .venv/bin/python benchmarks/detection.py [--trials 100] [--samples 16] [--bases-samples N] [--recovery 20]
 """
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-def detection(cfg_path: str, trials: int, samples: int, seed: int) -> None:
+def detection(cfg_path: str, trials: int, samples: int, seed: int, bases_samples: int | None = None) -> None:
     from tqdm import tqdm
 
     from eval.closed_loop import trial_rng
@@ -36,7 +36,7 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int) -> None:
     from gen.randomize import sample_config
     from gen.render import FrameRenderer, lock_exposure
 
-    cfg = override(load_config(cfg_path), samples=samples)
+    cfg = override(load_config(cfg_path), samples=samples, bases_samples=bases_samples)
     found_old = found_new = 0
     t_old = t_new = 0.0
     misses = []
@@ -83,7 +83,7 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int) -> None:
             misses.append((i, {k: factors.get(k) for k in ("light_level", "camera_distance_m", "tag_size_m")},
                            float(np.mean(amb))))
     n = trials
-    print(f"\n[{cfg_path}] {n} scenes at {cfg.camera.width}x{cfg.camera.height}, {samples} spp")
+    print(f"\n[{cfg_path}] {n} scenes at {cfg.camera.width}x{cfg.camera.height}, bases of {cfg.render.bases().samples} spp")
     print(f"  detect_tags (old): found {found_old}/{n} = {found_old / n:.1%}, {t_old / n * 1e3:.0f} ms/frame")
     print(f"  find_tag    (new): found {found_new}/{n} = {found_new / n:.1%}, {t_new / n * 1e3:.0f} ms/frame")
     print(f"  ratio new/old found: {found_new / max(found_old, 1):.3f}x; time {t_new / max(t_old, 1e-9):.2f}x")
@@ -134,10 +134,12 @@ def main():
     ap.add_argument("--trials", type=int, default=100)
     ap.add_argument("--samples", type=int, default=16)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--bases-samples", type=int,
+                    help="render the transport bases with N samples (default: the config's, at most --samples)")
     ap.add_argument("--recovery", type=int, default=0, help="geometric trials per config with large offsets")
     a = ap.parse_args()
     if a.trials:
-        detection(a.config, a.trials, a.samples, a.seed)
+        detection(a.config, a.trials, a.samples, a.seed, a.bases_samples)
     if a.recovery:
         recovery(a.recovery, a.samples)
 

@@ -371,11 +371,13 @@ def config_from_dict(data: dict) -> Config:
     return from_dict(Config, data)
 
 
-def override(cfg: Config, *, width=None, height=None, samples=None) -> Config:
-    """Apply the CLI's --width/--height/--samples.
+def override(cfg: Config, *, width=None, height=None, samples=None, bases_samples=None) -> Config:
+    """Apply the CLI's --width/--height/--samples (and a benchmark's --bases-samples).
 
     Changing the camera size scales fx, fy and the principal point with it, so the
-    field of view stays the same.
+    field of view stays the same. ``bases_samples``: the transport bases are rendered with
+    this many samples; ``samples`` is raised to it where lower, since a base takes at most
+    ``samples`` (RenderSettings.bases).
     """
     cam = cfg.camera
     if width is not None or height is not None:
@@ -394,6 +396,11 @@ def override(cfg: Config, *, width=None, height=None, samples=None) -> Config:
         if int(samples) <= 0:
             raise ProcamError("--samples", "must be positive", samples)
         render = dataclasses.replace(render, samples=int(samples))
+    if bases_samples is not None:
+        if int(bases_samples) <= 0:
+            raise ProcamError("--bases-samples", "must be positive", bases_samples)
+        n = int(bases_samples)
+        render = dataclasses.replace(render, samples=max(render.samples, n), bases_samples=n)
     return dataclasses.replace(cfg, camera=cam, render=render)
 
 

@@ -112,3 +112,18 @@ def test_extends_bad_parent(tmp_path):
     with pytest.raises(ProcamError) as e:
         load_config(p)
     assert e.value.field == "extends"
+
+
+def test_override_bases_samples_renders_the_bases_with_that_many():
+    """A base takes at most ``samples`` (RenderSettings.bases), so asking for more bases
+    samples than the config's ``samples`` must raise ``samples`` too, or the request would be
+    capped silently (default.toml: samples 32, bases 16)."""
+    from gen.config import override
+
+    cfg = load_config(DEFAULT_CONFIG)
+    assert cfg.render.bases().samples == 16
+    assert override(cfg, bases_samples=128).render.bases().samples == 128
+    assert override(cfg, bases_samples=8).render.bases().samples == 8
+    assert override(cfg, bases_samples=8).render.samples == cfg.render.samples  # a lower count leaves samples
+    with pytest.raises(ProcamError, match="--bases-samples"):
+        override(cfg, bases_samples=0)
