@@ -30,8 +30,7 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int, bases_samples
     from eval.closed_loop import trial_rng
     from eval.rig import SimRig
     from gen.config import load_config, override
-    from gen.core.detect import detect_tags, find_tag, tag_pose_from_corners
-    from gen.core.geometry import proj_center_in_cam
+    from gen.core.detect import detect_tags, find_tag, tag_depth_error
     from gen.core.pattern import tag_corners_px
     from gen.randomize import sample_config
     from gen.render import FrameRenderer, lock_exposure
@@ -63,8 +62,6 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int, bases_samples
         found_old += bool(old)
         found_new += new is not None
         if new is not None:
-            t_true = spec.T_cam_from_tag[:3, 3]
-            b = float(np.linalg.norm(proj_center_in_cam(spec.projector.T)))  # the camera-projector baseline
             found = {variants[0][0]: new}
             secs[variants[0][0]] += t2 - t1
             for label, kw in variants[1:]:
@@ -74,10 +71,9 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int, bases_samples
             for label, c in found.items():
                 e_, d_, t_ = stats[label]
                 e_.append(float(np.abs(c - tag_corners_px(spec)).max()))
-                t_est = tag_pose_from_corners(c, spec.camera.K, spec.tag.size_m)[:3, 3]
-                dz = float((t_est - t_true) @ t_true / np.linalg.norm(t_true))
+                dz, b_over_z = tag_depth_error(c, spec)
                 d_.append(abs(dz))
-                t_.append(abs(dz) * b / float(np.linalg.norm(t_true)))
+                t_.append(abs(dz) * b_over_z)
             differs += not np.array_equal(new, found[variants[1][0]])
         else:
             misses.append((i, {k: factors.get(k) for k in ("light_level", "camera_distance_m", "tag_size_m")},

@@ -183,3 +183,25 @@ def test_ecc_image_model_removes_the_blur_and_light_falloff_bias(blur, falloff):
         assert np.abs(plain - truth).max() > 0.25  # the dark side pulls the plain fit
     else:
         assert side(plain) / side(truth) - 1 < -1.5e-4  # blur shrinks the plain fit
+
+
+def test_tag_depth_error_sign_and_size(small_spec):
+    """gen.core.detect.tag_depth_error: the true corners give δz ≈ 0; corners shrunk about
+    their centre by a fraction ε make the tag look smaller, so farther (+), by about ε·Z
+    (a tag's depth is its apparent size: Z ∝ 1/side); b/Z is the baseline over the distance."""
+    from gen.core.detect import tag_depth_error
+    from gen.core.geometry import proj_center_in_cam
+    from gen.core.pattern import tag_corners_px
+
+    c = tag_corners_px(small_spec)
+    Z = float(np.linalg.norm(small_spec.T_cam_from_tag[:3, 3]))
+    dz0, b_over_z = tag_depth_error(c, small_spec)
+    assert abs(dz0) < 1e-6  # exact corners: IPPE recovers the pose to rounding
+    assert b_over_z == pytest.approx(np.linalg.norm(proj_center_in_cam(small_spec.projector.T)) / Z)
+    eps = 1e-3
+    centre = c.mean(axis=0)
+    dz, _ = tag_depth_error(centre + (c - centre) * (1 - eps), small_spec)
+    assert dz > 0
+    # Measured 1.000 of ε·Z (33 degrees of tilt at this camera). 2 %: the shrink is about the
+    # corners' mean, not the tag's perspective centre, which moves the pose a little besides.
+    assert dz == pytest.approx(eps * Z, rel=0.02)

@@ -105,6 +105,20 @@ def tag_pose_from_corners(corners_px: np.ndarray, K: np.ndarray, size_m: float,
     return geo.make_T(cv2.Rodrigues(rvec)[0], tvec.ravel())
 
 
+def tag_depth_error(corners_px: np.ndarray, spec) -> tuple[float, float]:
+    """(δz, b/Z): the depth error (m) of the tag pose found from ``corners_px`` (4, 2) px
+    (IPPE, :func:`tag_pose_from_corners`) along the camera ray to the true tag centre, + is
+    farther; and the ratio of the camera-projector baseline b to that distance Z, so that
+    δz·b/Z (m) is what the error leaves in the closed loop's final error (docs/design.md,
+    "The closed loop's error budget", term 2). ``spec`` (SceneSpec) gives the truth: for
+    benchmarks and tests, never for a policy."""
+    t_true = spec.T_cam_from_tag[:3, 3]
+    Z = float(np.linalg.norm(t_true))
+    t_est = tag_pose_from_corners(corners_px, spec.camera.K, spec.tag.size_m)[:3, 3]
+    b = float(np.linalg.norm(geo.proj_center_in_cam(spec.projector.T)))
+    return float((t_est - t_true) @ t_true) / Z, b / Z
+
+
 def tag_pose_on_plane(corners_px: np.ndarray, K: np.ndarray, size_m: float,
                       plane_cam: tuple[np.ndarray, float]) -> np.ndarray:
     """T_cam_from_tag (4x4, m) of a tag lying on a known plane: its depth from the plane,
