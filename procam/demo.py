@@ -35,8 +35,9 @@ class DemoConfig:
     head: Literal["centroid", "pooled"] = "centroid"
     """The network's head. centroid: TrainConfig's tp_head = centroid with tp_added_light and
     tp_beta = 0.05, which learns the highlight's position from its footprint per pixel and
-    so needs far fewer steps (docs/design.md, "The demo's recipe"); pooled: TrainConfig's
-    own defaults (the 60-minute recipe's head)."""
+    so needs far fewer steps (docs/design.md, "The demo's recipe"; also TrainConfig's
+    default); pooled: tp_head = pooled without the added light, tp_beta = 0.5 (the earlier
+    default head)."""
     lr: float = 2e-3
     """Peak AdamW learning rate of the demo's 96-step cosine schedule (TrainConfig's 1e-3 is
     for its 1024 steps; on trial seed 7, 2e-3 beat 1e-3 and 3e-3, docs/design.md)."""
@@ -77,7 +78,8 @@ def run_demo(args) -> int:
     generate(cfg, out / "dataset", seed=cfg.seed, sequences=demo.sequences)
     print(f"[2/3] training ResNet-18 (tag plane, CPU) -> {out / 'run'}", flush=True)
     run = out / "run"
-    head = dict(tp_head="centroid", tp_added_light=True, tp_beta=0.05) if demo.head == "centroid" else {}
+    head = (dict(tp_head="centroid", tp_added_light=True, tp_beta=0.05) if demo.head == "centroid"
+            else dict(tp_head="pooled", tp_added_light=False, tp_beta=0.5))
     tcfg = TrainConfig(data=str(out / "dataset"), out=str(run), epochs=demo.epochs,
                        frames_per_epoch=demo.frames_per_epoch, val_frames=demo.val_frames, device="cpu", seed=cfg.seed,
                        lr=demo.lr, **head)

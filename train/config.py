@@ -29,18 +29,19 @@ class TrainConfig:
     """tagplane: fine view's side in tag sides (2.0 at 160 px = 80 px per tag side)."""
     tp_coarse_span: float = 6.0
     """tagplane: coarse view's side in tag sides (the recovery step's wider view)."""
-    tp_head: Literal["pooled", "centroid"] = "pooled"
-    """tagplane: pooled: the displacement regressed from the globally pooled last stage (the
-    60-minute recipe's head); centroid: read from the highlight's and the tag's footprints,
-    segmented per pixel (train.model.TagPlaneNet; trained with their true masks), which
-    learns in far fewer steps (the demo's head)."""
-    tp_added_light: bool = False
+    tp_head: Literal["pooled", "centroid"] = "centroid"
+    """tagplane: centroid (the default; the 60-minute CPU recipe's and the demo's head): the
+    displacement read from the highlight's and the tag's footprints, segmented per pixel
+    (train.model.TagPlaneNet; trained with their true masks); pooled: regressed from the
+    globally pooled last stage (the earlier default; its result varies between datasets by
+    more than the closed loop's bars, docs/design.md, "The learned corrector")."""
+    tp_added_light: bool = True
     """tagplane: a seventh input channel, the projector's light over the ambient's per pixel
     (train.tagplane.added_light: albedo- and colour-invariant), computed from the two crops."""
-    tp_beta: float = 0.5
+    tp_beta: float = 0.05
     """tagplane: where the displacement loss turns from quadratic to linear (SmoothL1 beta,
-    percent of the crop side; 0.5 = 1 mm on a 0.10 m tag at span 2). Smaller keeps the full
-    L1 pull on sub-millimetre errors."""
+    percent of the crop side; 0.05 = 0.1 mm on a 0.10 m tag at span 2, 0.5 = 1 mm). Smaller
+    keeps the full L1 pull on sub-millimetre errors."""
     tp_coarse_fraction: float = 0.2
     """tagplane: fraction of training items drawn in the coarse view."""
     tp_corner_noise_px: float = 0.5
@@ -67,9 +68,10 @@ class TrainConfig:
     """Metric side of the ROI on the table (m), from the tag's known size and its image."""
     source: Literal["disk", "onthefly"] = "onthefly"
     """disk: the dataset's PNG frames; onthefly: new offsets composited from the scenes' bases."""
-    frames_per_epoch: int = 4096
-    """On-the-fly frames per epoch (disk: all training frames)."""
-    epochs: int = 8
+    frames_per_epoch: int = 3200
+    """On-the-fly frames per epoch (disk: all training frames). The default with ``epochs``
+    is the 60-minute CPU recipe: 600 steps of 32."""
+    epochs: int = 6
     """Training epochs."""
     batch_size: int = 32
     """Batch size per process."""
