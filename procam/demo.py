@@ -40,7 +40,7 @@ class DemoConfig:
     default head)."""
     lr: float = 2e-3
     """Peak AdamW learning rate of the demo's 96-step cosine schedule (TrainConfig's 1e-3 is
-    for its 1024 steps; on trial seed 7, 2e-3 beat 1e-3 and 3e-3, docs/design.md)."""
+    for its 600 steps; on trial seed 7, 2e-3 beat 1e-3 and 3e-3, docs/design.md)."""
     bases: Literal["throughput", "config"] = "throughput"
     """How the scenes' transport bases are rendered, for the dataset and the trials alike.
     throughput: RenderSettings.throughput_bases (configs/paper.toml's: 4 samples, OIDN fast,
