@@ -87,6 +87,11 @@ class TrainConfig:
     """DataLoader worker processes."""
     threads: int = 0
     """Torch CPU threads in the main process; 0 = torch's default."""
+    scene_cache_mb: int = 4096
+    """On-the-fly sources: memory (MiB) of stored scenes (bases and projector maps, about
+    50 MiB a 700 x 700 scene) each data-loading process keeps between items. A scene not
+    kept is read again (about 1 s) when next drawn; the default holds the CPU recipe's 68
+    training scenes (configs/train_cpu.toml). Each worker holds its own."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """auto: CUDA when present, else CPU."""
     seed: int = 0
@@ -124,7 +129,7 @@ class TrainConfig:
             out.append(("source", "input tagplane trains on the fly (it needs the ambient frame)", self.source))
         if not 0 <= self.val_fraction < 1:
             out.append(("val_fraction", "must lie in [0, 1)", self.val_fraction))
-        for n in ("workers", "threads", "max_steps", "seed"):
+        for n in ("workers", "threads", "max_steps", "seed", "scene_cache_mb"):
             if getattr(self, n) < 0:
                 out.append((n, "must be >= 0", getattr(self, n)))
         return out

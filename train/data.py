@@ -133,11 +133,13 @@ class FrameDataset(Dataset):
 
 class SceneItems(Dataset):
     """Base of the on-the-fly datasets: ``n`` items per epoch (``set_epoch``) over stored
-    scenes, with a per-process cache of their compositors (at most 64 scenes)."""
+    scenes, with a per-process cache of their compositors of at most ``cache_mb`` MiB
+    (TrainConfig.scene_cache_mb; the oldest scene goes first)."""
 
     root: Path
     n: int
     epoch: int = 0
+    cache_mb: float = 4096.0
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -150,9 +152,11 @@ class SceneItems(Dataset):
 
         cache = self.__dict__.setdefault("_cache", {})
         if sid not in cache:
-            if len(cache) >= 64:
+            comp = load_compositor(self.root / "scenes" / sid)
+            budget = self.cache_mb * 2**20 - comp.nbytes
+            while cache and sum(c.nbytes for c in cache.values()) > budget:
                 cache.pop(next(iter(cache)))
-            cache[sid] = load_compositor(self.root / "scenes" / sid)
+            cache[sid] = comp
         return cache[sid]
 
 

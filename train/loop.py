@@ -144,8 +144,9 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
         model.load_state_dict(ck["model"])
     model.to(device)
     cuda = device.type == "cuda"
-    if cuda:
-        model = model.to(memory_format=torch.channels_last)
+    # NHWC: oneDNN's CPU convolutions and cuDNN's tensor cores both run faster on it
+    # (benchmarks/train_speed.py prints the ratio); the weights and the checkpoint are the same
+    model = model.to(memory_format=torch.channels_last)
     net = model
     if world > 1:
         net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if cuda else None)
@@ -174,6 +175,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
                                     scenes=fit_scenes)
     if len(train_ds) == 0:
         raise ProcamError("--data", "has no training frames", cfg.data)
+    if hasattr(train_ds, "cache_mb"):  # the on-the-fly sources
+        train_ds.cache_mb = cfg.scene_cache_mb
     if not tp:
         # validation (and best.pt) on held-out training scenes, through the detector as at test time
         val_ds = FrameDataset(cfg.data, "train", tf_val, cfg.label_scale, scenes=val_scenes, count_misses=True)
@@ -244,8 +247,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
                    disable=not progress or rank != 0, unit="batch")
         for batch in bar:
             x, y = batch[0].to(device, non_blocking=True), batch[1].to(device, non_blocking=True)
-            if cuda:
-                x = x.contiguous(memory_format=torch.channels_last)
+            x = x.contiguous(memory_format=torch.channels_last)
             logits = masks = None
             with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=cuda):
                 if tp and cfg.tp_head == "centroid":

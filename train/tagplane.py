@@ -219,6 +219,10 @@ class TagPlaneDataset(SceneItems):
         self.camera, self.masks = camera, masks
         self.epoch = 0
 
+    def draw_scene(self, rng: np.random.Generator) -> str:
+        """The scene id of an item: the first draw from the item's generator."""
+        return self.scene_ids[int(rng.integers(len(self.scene_ids)))]
+
     def draw(self, i, epoch: int | None = None):
         """(frame window, ambient window, window origin, labels row, coarse, rng) of item ``i``
         of ``epoch`` (default: the one set by :meth:`set_epoch`)."""
@@ -227,7 +231,7 @@ class TagPlaneDataset(SceneItems):
         from gen.core.transport import draw_frame
 
         rng = np.random.default_rng([self.seed, self.epoch if epoch is None else epoch, i])
-        sid = self.scene_ids[int(rng.integers(len(self.scene_ids)))]
+        sid = self.draw_scene(rng)
         coarse = bool(rng.random() < self.coarse_fraction)
         if coarse:
             r_tag = self.COARSE_RANGE

@@ -133,19 +133,23 @@ def apply(linear_rgb: np.ndarray, cam: CameraPipeline, rng: np.random.Generator 
     """
     x = np.asarray(linear_rgb, np.float32)[..., :3]
     gain = cam.meter_gain * (2.0 ** cam.exposure_ev) * np.asarray(cam.white_balance, np.float32)
-    x = x * gain
+    x = x * gain  # a new array: the steps below work in place (the same values, fewer passes)
     h, w = x.shape[:2]
     fw, fh = frame_size or (w, h)
     if cam.vignetting > 0:
         r2 = _vignette_r2(h, w, int(origin[0]), int(origin[1]), int(fw), int(fh))
-        x = x * (1.0 - cam.vignetting * r2)[..., None]
+        x *= (1.0 - cam.vignetting * r2)[..., None]
     if cam.blur_px > 0:
         x = cv2.GaussianBlur(x, (0, 0), cam.blur_px, borderType=cv2.BORDER_REFLECT)
     if cam.is_noisy:
         if rng is None:
             raise ValueError("camera pipeline: sensor noise needs an explicit np.random.Generator")
-        std = np.sqrt(cam.shot_noise * np.clip(x, 0, None) + cam.read_noise ** 2)
-        x = x + std * rng.standard_normal(x.shape, dtype=np.float32)
+        std = np.clip(x, 0, None)  # sqrt(shot * max(x, 0) + read**2)
+        std *= cam.shot_noise
+        std += cam.read_noise ** 2
+        np.sqrt(std, out=std)
+        std *= rng.standard_normal(x.shape, dtype=np.float32)
+        x += std
     out = linear_to_srgb_u8(x)
     if cam.jpeg_quality:
         ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(cam.jpeg_quality)])

@@ -295,6 +295,14 @@ class Compositor:
         self._means = None  # per-group mean radiance, for meter_ratio
         self._blocks = _block_bounds(self.map_u, self.map_v, self.jacobian, bases.projector)
 
+    @property
+    def nbytes(self) -> int:
+        """Memory held by the bases and the projector maps (bytes)."""
+        b = self.bases
+        arrays = [b.ambient, b.projector, b.position, b.normal, *(a for _, a in b.groups), self.valid,
+                  self.map_u, self.map_v, self.jacobian, self._m1, self._m2, *self._blocks]
+        return int(sum(a.nbytes for a in arrays if a is not None))
+
     def sample(self, emission: np.ndarray, region=None) -> np.ndarray:
         """F[emission ∘ π_proj]: the projector image seen through each camera pixel (H, W, C).
 
@@ -387,7 +395,8 @@ class Compositor:
         h, w = self.map_u.shape
         return (int(cols[0] * B), int(rows[0] * B), int(min((cols[-1] + 1) * B, w)), int(min((rows[-1] + 1) * B, h)))
 
-    def composite(self, emission: np.ndarray, region=None, gains: dict | None = None, support=None) -> np.ndarray:
+    def composite(self, emission: np.ndarray, region=None, gains: dict | None = None, support=None,
+                  ambient: np.ndarray | None = None) -> np.ndarray:
         """Linear frame (H, W, 3) float32 for a projector emission (H_p, W_p, 3|1).
 
         ``emission`` is what :func:`gen.core.pattern.projector_emission` returns; ``region``
@@ -395,6 +404,8 @@ class Compositor:
         ambient light (:meth:`ambient`); ``support`` (u0, v0, u1, v1), a projector box
         outside which the emission is 0 (gen.core.pattern.highlight_support), lets the full
         frame resample only the pixels that can see it (the same frame, bit for bit).
+        ``ambient``: :meth:`ambient` ``(gains, region)`` already computed (not modified), for
+        a second emission under the same light (with ``region``; ignored with ``support``).
         """
         if support is not None and region is None:
             win = self.window(support)
@@ -408,7 +419,7 @@ class Compositor:
         if region is not None:
             x0, y0, x1, y1 = region
             proj = proj[y0:y1, x0:x1]
-        amb = self.ambient(gains, region)
+        amb = self.ambient(gains, region) if ambient is None else ambient
         s = self.sample(emission, region)
         if s.shape[2] == 1:
             s = s * proj
@@ -539,14 +550,16 @@ def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m:
     support = highlight_support(spec, T_b, T_cam_from_tag) if region is None else None
     origin = (0, 0) if region is None else region[:2]
     size = (spec.camera.width, spec.camera.height)
-    img = apply(compositor.composite(emission, region, gains, support=support), pipeline, rng, origin=origin, frame_size=size)
+    room = compositor.ambient(gains, region) if ambient and region is not None else None  # shared by both frames
+    img = apply(compositor.composite(emission, region, gains, support=support, ambient=room), pipeline, rng,
+                origin=origin, frame_size=size)
     labels = frame_labels(spec, T_b, T_cam_from_tag, dof=dof)
     if not ambient:
         return img, labels
     from gen.core.pattern import projector_emission
 
     black = projector_emission(spec.projector, np.zeros((spec.projector.height, spec.projector.width, 1), np.float32))
-    amb = apply(compositor.composite(black, region, gains), pipeline, rng, origin=origin, frame_size=size)
+    amb = apply(compositor.composite(black, region, gains, ambient=room), pipeline, rng, origin=origin, frame_size=size)
     return img, labels, amb
 
 
