@@ -1,8 +1,10 @@
 """Training throughput on this machine: model images/s and the data pipeline's frames/s.
 
 For each backbone and input size, side by side in one run:
-- model: forward + backward + AdamW step on random tensors (batch 8), images/s, in the
-  channels-last (NHWC) layout training uses and in the plain NCHW one, with their ratio;
+- model: forward + backward + AdamW step on random tensors (batch 32, the recipe's), images/s, in the
+  NCHW layout train.loop uses on CPU and in channels-last (NHWC, what it uses on CUDA), with their
+  ratio (alone here NHWC can run faster; inside the training loop, beside the loader's workers,
+  it ran slower: docs/design.md, "Where a CPU step goes");
 - loader: the on-the-fly pipeline (composite + camera pipeline + ROI/resize + augment)
   through a DataLoader with the given workers, frames/s, at steady state: over 4 scenes,
   timed after every worker has read them (a scene's first read is the cache section's).
@@ -34,12 +36,12 @@ from train.model import OffsetRegressor, TagPlaneNet
 from train.tagplane import TagPlaneInput
 
 
-def model_rate(backbone, size, seconds, batch=8, mode="roi", channels_last=True):
+def model_rate(backbone, size, seconds, batch=32, mode="roi", channels_last=False):
     tp, centroid = mode.startswith("tagplane"), mode == "tagplane-centroid"
     channels = TagPlaneInput(size, added_light=centroid).channels if tp else 3
     m = TagPlaneNet(backbone, channels, "centroid" if centroid else "pooled") if tp else OffsetRegressor(backbone, 2)
     x, y = torch.rand(batch, channels, size, size), torch.rand(batch, 2)
-    if channels_last:  # as train.loop trains
+    if channels_last:  # as train.loop trains on CUDA
         m, x = m.to(memory_format=torch.channels_last), x.contiguous(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(m.parameters(), 1e-3)
     masks = torch.rand(batch, 2, size, size)
@@ -165,17 +167,17 @@ def main():
     ap.add_argument("--cases", default="resnet18:tagplane:160,resnet18:tagplane-centroid:160,resnet18:roi:128,resnet18:roi:224,resnet50:roi:128,"
                                        "resnet50:full:448")
     args = ap.parse_args()
-    print(f"CPU, torch threads {torch.get_num_threads()}, loader workers {args.workers}, batch 8")
-    print(f"{'backbone':>9} {'input':>17} {'size':>5} {'model img/s':>12} {'(NCHW)':>8} {'NHWC/NCHW':>10} "
+    print(f"CPU, torch threads {torch.get_num_threads()}, loader workers {args.workers}, model batch 32, loader batch 8")
+    print(f"{'backbone':>9} {'input':>17} {'size':>5} {'model img/s':>12} {'(NHWC)':>8} {'NHWC/NCHW':>10} "
           f"{'loader fr/s':>12} {'loader/model':>13}")
     steps = {}
     for case in args.cases.split(","):
         bb, mode, size = case.split(":")
         size = int(size)
         mr = model_rate(bb, size, args.seconds, mode=mode)
-        mr0 = model_rate(bb, size, args.seconds, mode=mode, channels_last=False)
+        mr1 = model_rate(bb, size, args.seconds, mode=mode, channels_last=True)
         lr = loader_rate(args.data, mode, size, args.workers, args.seconds)
-        print(f"{bb:>9} {mode:>17} {size:>5} {mr:>12.1f} {mr0:>8.1f} {mr / mr0:>10.2f} {lr:>12.1f} {lr / mr:>13.2f}",
+        print(f"{bb:>9} {mode:>17} {size:>5} {mr:>12.1f} {mr1:>8.1f} {mr1 / mr:>10.2f} {lr:>12.1f} {lr / mr:>13.2f}",
               flush=True)
         if mode.startswith("tagplane"):
             for name, cf in (("fine", 0.0), ("coarse", 1.0)):
@@ -184,7 +186,7 @@ def main():
                       flush=True)
             steps[(bb, mode, size)] = 32 / mr + 32 / lr
             print(f"{'':>9} step of 32 items (model + items, one after the other): {steps[(bb, mode, size)]:.2f} s "
-                  f"(NCHW: {32 / mr0 + 32 / lr:.2f} s)", flush=True)
+                  f"(NHWC: {32 / mr1 + 32 / lr:.2f} s)", flush=True)
     for (bb, mode, size), t in steps.items():
         base = steps.get((bb, "tagplane", size))
         if mode == "tagplane-centroid" and base:

@@ -89,9 +89,9 @@ class TrainConfig:
     """Torch CPU threads in the main process; 0 = torch's default."""
     scene_cache_mb: int = 4096
     """On-the-fly sources: memory (MiB) of stored scenes (bases and projector maps, about
-    50 MiB a 700 x 700 scene) each data-loading process keeps between items. A scene not
-    kept is read again (about 1 s) when next drawn; the default holds the CPU recipe's 68
-    training scenes (configs/train_cpu.toml). Each worker holds its own."""
+    54 MiB a 700 x 700 scene) each data-loading process keeps between items, oldest out
+    first. A scene not kept is read again (1-2 s) when next drawn; the default holds 76 such
+    scenes (the CPU recipe trains on 47, configs/train_cpu.toml). Each worker holds its own."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """auto: CUDA when present, else CPU."""
     seed: int = 0

@@ -144,9 +144,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
         model.load_state_dict(ck["model"])
     model.to(device)
     cuda = device.type == "cuda"
-    # NHWC: oneDNN's CPU convolutions and cuDNN's tensor cores both run faster on it
-    # (benchmarks/train_speed.py prints the ratio); the weights and the checkpoint are the same
-    model = model.to(memory_format=torch.channels_last)
+    if cuda:  # NHWC for the tensor cores; on CPU the training loop ran slower with it (docs/design.md)
+        model = model.to(memory_format=torch.channels_last)
     net = model
     if world > 1:
         net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if cuda else None)
@@ -247,7 +246,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
                    disable=not progress or rank != 0, unit="batch")
         for batch in bar:
             x, y = batch[0].to(device, non_blocking=True), batch[1].to(device, non_blocking=True)
-            x = x.contiguous(memory_format=torch.channels_last)
+            if cuda:
+                x = x.contiguous(memory_format=torch.channels_last)
             logits = masks = None
             with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=cuda):
                 if tp and cfg.tp_head == "centroid":
