@@ -304,3 +304,47 @@ def test_rgb_weights_onto_seven_channels(tmp_path):
     assert w.shape[1] == 7
     assert torch.equal(w[:, :3], rgb["conv1.weight"] / 2) and torch.equal(w[:, 3:6], rgb["conv1.weight"] / 2)
     assert torch.count_nonzero(w[:, 6]) == 0 and torch.equal(m.out.weight, seg_before)
+
+
+def test_shared_ambient_gives_the_same_frames_bit_for_bit(small_spec, compositor):
+    """draw_frame's frame and ambient frame share one relit ambient (Compositor.composite's
+    ``ambient``): the composite must be the one it computes itself, byte for byte, and the
+    shared array must come out unchanged (both frames add to it)."""
+    from gen.core.pattern import highlight_emission
+    from gen.core.transport import Lighting
+
+    spec = small_spec
+    gains = Lighting(spec.world.strength * 0.7, (0.9, 1.0, 0.8), tuple(l.power_w * 1.3 for l in spec.lights),
+                     tuple((1.0, 0.9, 0.8) for _ in spec.lights)).gains(spec)
+    region = (48, 40, 272, 264)
+    room = compositor.ambient(gains, region)
+    before = room.copy()
+    e = highlight_emission(spec, spec.projector.T)
+    assert np.array_equal(compositor.composite(e, region, gains, ambient=room), compositor.composite(e, region, gains))
+    assert np.array_equal(room, before)
+
+
+def test_scene_cache_keeps_to_its_memory_budget(small_spec, compositor, tmp_path):
+    """SceneItems keeps at most ``cache_mb`` of compositors, the oldest read out first; three
+    stored copies of one scene, a budget of two and a half of them: the first read goes."""
+    from gen.core.transport import BASES_FILE
+    from train.data import SceneItems
+
+    for sid in ("a", "b", "c"):
+        d = tmp_path / "scenes" / sid
+        d.mkdir(parents=True)
+        (d / "spec.json").write_text(small_spec.to_json())
+        compositor.bases.save(d / BASES_FILE)
+    b = compositor.bases
+    assert compositor.nbytes > sum(a.nbytes for a in (b.ambient, b.projector, b.position))  # counts the maps too
+    items = SceneItems()
+    items.root, items.cache_mb = tmp_path, 2.5 * compositor.nbytes / 2**20
+    for sid in ("a", "b", "c"):
+        items._compositor(sid)
+    assert list(items._cache) == ["b", "c"]
+    assert items._compositor("b") is items._cache["b"]  # a hit reads nothing
+    big = SceneItems()
+    big.root, big.cache_mb = tmp_path, 10 * compositor.nbytes / 2**20
+    for sid in ("a", "b", "c"):
+        big._compositor(sid)
+    assert list(big._cache) == ["a", "b", "c"]
