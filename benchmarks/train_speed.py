@@ -4,7 +4,7 @@ For each backbone and input size, side by side in one run:
 - model: forward + backward + AdamW step on random tensors (batch 32, the recipe's), images/s, in the
   NCHW layout train.loop uses on CPU and in channels-last (NHWC, what it uses on CUDA), with their
   ratio (alone here NHWC can run faster; inside the training loop, beside the loader's workers,
-  it ran slower: docs/design.md, "Where a CPU step goes");
+  it was not faster: docs/design.md, "Fitting the 60 minutes on slower machines");
 - loader: the on-the-fly pipeline (composite + camera pipeline + ROI/resize + augment)
   through a DataLoader with the given workers, frames/s, at steady state: over 4 scenes,
   timed after every worker has read them (a scene's first read is the cache section's).

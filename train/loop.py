@@ -144,7 +144,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
         model.load_state_dict(ck["model"])
     model.to(device)
     cuda = device.type == "cuda"
-    if cuda:  # NHWC for the tensor cores; on CPU the training loop ran slower with it (docs/design.md)
+    if cuda:  # NHWC for the tensor cores; on CPU the training loop was not faster with it (docs/design.md)
         model = model.to(memory_format=torch.channels_last)
     net = model
     if world > 1:
