@@ -65,20 +65,22 @@ def model_rate(backbone, size, seconds, batch=32, mode="roi", channels_last=Fals
 
 
 def loader_rate(data, mode, size, workers, seconds, batch=8, coarse_fraction=None):
+    from train.config import TrainConfig
+    from train.data import train_val_scenes
+
+    rc = TrainConfig()  # the recipe's defaults
+    scenes = train_val_scenes(data, rc.val_fraction)[0][:STEADY_SCENES]
     if mode.startswith("tagplane"):
-        from train.config import TrainConfig
-        from train.data import train_val_scenes
         from train.tagplane import CameraRedraw, TagPlaneDataset
 
-        rc = TrainConfig()  # the recipe's defaults
         cf = rc.tp_coarse_fraction if coarse_fraction is None else coarse_fraction
         centroid = mode == "tagplane-centroid"
-        ds = TagPlaneDataset(data, train_val_scenes(data, rc.val_fraction)[0][:STEADY_SCENES], 100000, 0,
+        ds = TagPlaneDataset(data, scenes, 100000, 0,
                              TagPlaneInput(size, rc.tp_span, rc.tp_coarse_span, added_light=centroid), cf,
                              rc.tp_corner_noise_px, camera=CameraRedraw.from_config(rc), masks=centroid)
     else:
         tf = InputTransform(mode, full_size=size, roi_size=size, corners="label", jitter_px=0.5)
-        ds = OnTheFlyDataset(data, "train", 100000, 0, tf, 1000.0, True)
+        ds = OnTheFlyDataset(data, "train", 100000, 0, tf, 1000.0, True, scenes=scenes)
     dl = DataLoader(ds, batch_size=batch, num_workers=workers)
     warm = 3 * max(1, workers)  # batches before timing: each worker has read its scenes (P(missed one) ~ 1 %)
     n, t0, k = 0, None, 0

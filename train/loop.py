@@ -16,7 +16,8 @@ from gen.core.errors import ProcamError
 from gen.core.serde import to_dict
 
 from .config import TrainConfig, resolve_device, resolve_recipe
-from .data import FrameDataset, InputTransform, OnTheFlyDataset, dataset_dof, manifest_hash, train_val_scenes
+from .data import (FrameDataset, InputTransform, OnTheFlyDataset, SceneItems, dataset_dof, manifest_hash,
+                   train_val_scenes)
 from .model import build_model, load_backbone_weights, load_checkpoint, save_checkpoint
 
 METRICS = "metrics.csv"
@@ -174,7 +175,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
                                     scenes=fit_scenes)
     if len(train_ds) == 0:
         raise ProcamError("--data", "has no training frames", cfg.data)
-    if hasattr(train_ds, "cache_mb"):  # the on-the-fly sources
+    if isinstance(train_ds, SceneItems):  # the on-the-fly sources
         train_ds.cache_mb = cfg.scene_cache_mb
     if not tp:
         # validation (and best.pt) on held-out training scenes, through the detector as at test time
