@@ -249,3 +249,68 @@ def test_torchrun_two_cpu_processes_with_gloo(tiny_ds, tmp_path):
     assert sorted(p.name for p in run.iterdir() if p.suffix == ".pt") == ["best.pt", "last.pt"]
     assert [p for p in run.rglob(".*") if p.is_file()] == []
     assert load_checkpoint(run / "last.pt")["epoch"] == 1
+
+
+def test_time_budget_plan_has_known_answers():
+    """plan_steps and RunClock on a fake clock, numbers worked by hand. 600 nominal steps of
+    8 s, 100 a epoch, 60 s of start-up, 128 validation items at batch 32 (estimated 128 x 8 /
+    32 + 2 = 34 s a validation): at step 25 (t = 260 s) with 6 validations reserved 392 more
+    steps fit (total 417), which needs only 5, so with 5 reserved 396 fit: 421 steps."""
+    from train.budget import RunClock, plan_steps
+
+    assert plan_steps(600, 25, 300.0, 8.0, 3600.0, 180.0) == 25 + 390
+    assert plan_steps(600, 25, 300.0, 5.0, 3600.0, 180.0) == 600  # it fits: the nominal length
+    assert plan_steps(600, 25, 3700.0, 8.0, 3600.0, 0.0) == 25  # spent: no step left
+    t = [60.0]
+    clock = RunClock(3600.0, 600, 0, now=lambda: t[0], started=0.0)
+
+    def run(upto, step_s, val_s=30.0, start=0):
+        for s in range(start + 1, upto + 1):
+            t[0] += step_s
+            if clock.after_step(s, 100, (s - 1) // 100, 128, 32):
+                return s
+            if s % 100 == 0:  # a validation and its checkpoints at each epoch's end
+                t[0] += val_s
+                clock.validated(val_s)
+        return upto
+
+    assert run(600, 8.0) == 421 and clock.planned and not clock.stopped and clock.step_s == 8.0
+    assert t[0] + 30.0 <= 3600.0  # its last validation included: 60 + 421 x 8 + 5 x 30 = 3578 s
+
+    # the machine slows to 16 s a step after the plan: the hard stop keeps the budget, to a step
+    t[0] = 60.0
+    clock = RunClock(3600.0, 600, 0, now=lambda: t[0], started=0.0)
+    run(25, 8.0)
+    end = run(600, 16.0, start=25)
+    assert clock.stopped and clock.total == end < 421
+    assert t[0] + 30.0 <= 3600.0 < t[0] + 30.0 + 16.0
+
+    # a resumed run keeps the plan and counts the time already spent
+    saved = clock.state()
+    again = RunClock(3600.0, 600, end, saved=saved, now=lambda: 0.0)
+    assert again.total == end and again.planned and again.elapsed() == saved["spent_s"]
+
+
+def test_time_budget_binds_in_the_loop_and_changes_nothing_when_it_does_not(tiny_ds, tmp_path):
+    """The real loop: a budget that does not bind gives the weights of no budget; one that
+    binds (15 s for 400 nominal steps) ends the run early, at its recorded plan, within the
+    budget. Tolerance: the budget holds to the last validation's time as estimated from the
+    one before it (both about 0.1 s here), so 1 s of slack covers a noisy machine."""
+    cfg = dict(epochs=6, batch_size=4, val_fraction=0.0)  # 6 epochs of 5 steps: planned at step 25
+    train(small_cfg(tiny_ds, tmp_path / "a", time_budget_min=0.0, **cfg), progress=False)
+    train(small_cfg(tiny_ds, tmp_path / "b", time_budget_min=60.0, **cfg), progress=False)
+    a, b = (load_checkpoint(tmp_path / r / "last.pt") for r in "ab")
+    assert a["step"] == b["step"] == 30 and a["plan"]["budget_s"] is None and b["plan"]["total_steps"] == 30
+    assert all(torch.equal(v, b["model"][k]) for k, v in a["model"].items())
+
+    binding = dict(epochs=200, val_fraction=0.0, time_budget_min=0.25)  # 400 steps of about 0.2 s
+    train(small_cfg(tiny_ds, tmp_path / "c", **binding), progress=False)
+    ck = load_checkpoint(tmp_path / "c" / "last.pt")
+    plan = ck["plan"]
+    assert ck["step"] == plan["total_steps"] < 400 and plan["budget_s"] == 15.0
+    assert plan["spent_s"] <= 15.0 + 1.0, plan
+    if not plan["stopped"]:  # planned and run to its end: the cosine reached 0 there
+        assert ck["scheduler"]["_last_lr"][0] == 0.0
+    # a finished run resumed takes no further step
+    train(small_cfg(tiny_ds, tmp_path / "c", **binding), resume=True, progress=False)
+    assert load_checkpoint(tmp_path / "c" / "last.pt")["step"] == ck["step"]

@@ -98,6 +98,13 @@ class TrainConfig:
     """Seed of initialisation, data order and on-the-fly draws."""
     max_steps: int = 0
     """Stop after this many optimizer steps in total (0 = no limit); for smoke runs."""
+    time_budget_min: float = -1.0
+    """Wall-clock budget of the whole run (min), from start to its last checkpoint. The run
+    times its steps 5-25, then fixes its length once to the steps that fit (never more than
+    epochs x frames_per_epoch / batch_size), validations reserved, and its cosine anneals over
+    that length; it also stops early if the machine slows later. -1 = auto: 59 on CPU (the
+    CPU recipe's bar), none on CUDA; 0 = none. docs/design.md, "A time budget instead of a
+    step count"."""
     val_fraction: float = 0.15
     """Fraction of the training split's scenes held out for validation and best.pt (by scene:
     the last ones by index, at least one when there are two or more). The test split is never
@@ -127,12 +134,26 @@ class TrainConfig:
             out.append(("tp_coarse_span", f"must be at least tp_span ({self.tp_span})", self.tp_coarse_span))
         if self.input == "tagplane" and self.source != "onthefly":
             out.append(("source", "input tagplane trains on the fly (it needs the ambient frame)", self.source))
+        if not (self.time_budget_min == -1 or self.time_budget_min >= 0):
+            out.append(("time_budget_min", "must be -1 (auto), 0 (none) or positive minutes", self.time_budget_min))
         if not 0 <= self.val_fraction < 1:
             out.append(("val_fraction", "must lie in [0, 1)", self.val_fraction))
         for n in ("workers", "threads", "max_steps", "seed", "scene_cache_mb"):
             if getattr(self, n) < 0:
                 out.append((n, "must be >= 0", getattr(self, n)))
         return out
+
+
+CPU_BUDGET_MIN = 59.0
+"""``time_budget_min = -1`` on CPU: 59 minutes, so that the command with its start-up fits issue 14's 60."""
+
+
+def resolve_budget_s(cfg: TrainConfig, device) -> float | None:
+    """The run's time budget in seconds, or None for none (``time_budget_min``, ``auto`` resolved)."""
+    m = cfg.time_budget_min
+    if m == -1:
+        m = 0.0 if getattr(device, "type", str(device)) == "cuda" else CPU_BUDGET_MIN
+    return m * 60.0 if m > 0 else None
 
 
 def resolve_device(name: str):

@@ -4,6 +4,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -15,7 +16,8 @@ from torch.utils.data import DataLoader
 from gen.core.errors import ProcamError
 from gen.core.serde import to_dict
 
-from .config import TrainConfig, resolve_device, resolve_recipe
+from .budget import RunClock
+from .config import TrainConfig, resolve_budget_s, resolve_device, resolve_recipe
 from .data import (FrameDataset, InputTransform, OnTheFlyDataset, SceneItems, dataset_dof, manifest_hash,
                    train_val_scenes)
 from .model import build_model, load_backbone_weights, load_checkpoint, save_checkpoint
@@ -110,6 +112,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
     from tqdm import tqdm
 
     device = resolve_device(cfg.device)
+    t_start = time.perf_counter()  # the time budget counts from here
     if world > 1 and device.type == "cuda":
         import os
 
@@ -184,13 +187,16 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
             val_ds = None
 
     steps_per_epoch = max(1, len(train_ds) // (cfg.batch_size * world))
-    total = cfg.epochs * steps_per_epoch
+    nominal = cfg.epochs * steps_per_epoch
     if cfg.max_steps:
-        total = min(total, cfg.max_steps)
+        nominal = min(nominal, cfg.max_steps)
+    clock = RunClock(resolve_budget_s(cfg, device), nominal, step, saved=ck.get("plan") if ck else None,
+                     started=t_start)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    warm = max(1, total // 100)
+    warm = max(1, nominal // 100)
+    # cosine over the run's length: the nominal one, or what fits the time budget once planned
     sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / warm) * 0.5 * (1 + math.cos(math.pi * min(s, total) / total)))
+        opt, lambda s: min(1.0, (s + 1) / warm) * 0.5 * (1 + math.cos(math.pi * min(s, clock.total) / clock.total)))
     if ck is not None:
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
@@ -220,8 +226,9 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
         ep_sampler = EpochSampler(len(train_ds), cfg.seed)
         persistent = DataLoader(train_ds, batch_size=cfg.batch_size, sampler=ep_sampler, num_workers=cfg.workers,
                                 drop_last=True, persistent_workers=True, pin_memory=torch.cuda.is_available())
+    val_items = (len(val_ds) if val_ds is not None else 0) if rank == 0 else 0
     for epoch in range(start_epoch, cfg.epochs):
-        if cfg.max_steps and step >= total:
+        if step >= clock.total:
             break
         train_ds.set_epoch(epoch)
         sampler = None
@@ -274,12 +281,14 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
             bar.set_postfix(loss=f"{run:.4f}", lr=f"{sched.get_last_lr()[0]:.2e}")
             if writer:
                 writer.add_scalar("train/loss", lv, step)
-            if cfg.max_steps and step >= total:
+            if _stop(clock, step, steps_per_epoch, epoch, val_items, cfg.batch_size, world, device, rank, bar):
                 break
         bar.close()
         last = {"epoch": epoch, "step": step, "train_loss": run if run is not None else float("nan"),
-                "lr": sched.get_last_lr()[0], "train_img_per_s": seen * world / (time.perf_counter() - t0)}
+                "lr": sched.get_last_lr()[0], "train_img_per_s": seen * world / (time.perf_counter() - t0),
+                "total_steps": clock.total}
         if rank == 0:
+            t_val = clock.now()
             if val_ds is not None and tp:
                 last.update(evaluate_tagplane(model, _loader(val_ds, cfg, False, 0), device, inp))
             elif val_ds is not None:
@@ -294,13 +303,35 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
                 writer.flush()
             if score < best:
                 best = score
-                save_checkpoint(out / "best.pt", model, opt, sched, epoch, step, meta, best)
-            save_checkpoint(out / "last.pt", model, opt, sched, epoch, step, meta, best)
+                save_checkpoint(out / "best.pt", model, opt, sched, epoch, step, meta, best, plan=clock.state())
+            save_checkpoint(out / "last.pt", model, opt, sched, epoch, step, meta, best, plan=clock.state())
+            clock.validated(clock.now() - t_val)
         if world > 1:
             torch.distributed.barrier()
     if writer:
         writer.close()
+    if rank == 0 and clock.budget_s is not None and clock.total < nominal:
+        print(f"time budget {clock.budget_s / 60:g} min: trained {step} of {nominal} steps "
+              f"({clock.elapsed() / 60:.1f} min)", file=sys.stderr)
     return last
+
+
+def _stop(clock: RunClock, step: int, steps_per_epoch: int, epoch: int, val_items: int, batch_size: int,
+          world: int, device, rank: int, bar) -> bool:
+    """After a step: plan or stop by the time budget (rank 0 decides; every rank agrees)."""
+    if clock.budget_s is None:
+        return step >= clock.total
+    planned = clock.planned
+    clock.after_step(step, steps_per_epoch, epoch, val_items, batch_size)
+    if world > 1:  # rank 0's plan for everyone, so that every rank takes the same steps
+        t = torch.tensor([clock.total, int(clock.planned), int(clock.stopped)], dtype=torch.int64,
+                         device=device if device.type == "cuda" else "cpu")
+        torch.distributed.broadcast(t, 0)
+        clock.total, clock.planned, clock.stopped = int(t[0]), bool(t[1]), bool(t[2])
+    if rank == 0 and clock.planned and not planned:
+        bar.write(f"time budget {clock.budget_s / 60:g} min: {clock.total} of {clock.nominal} steps fit "
+                  f"({clock.step_s:.2f} s a step); the cosine anneals over {clock.total}")
+    return step >= clock.total
 
 
 

@@ -211,19 +211,23 @@ def _is_state_dict(v) -> bool:
     return isinstance(v, dict) and all(isinstance(k, str) and isinstance(t, torch.Tensor) for k, t in v.items())
 
 
-def save_checkpoint(path, model, optimizer, scheduler, epoch: int, step: int, meta: dict, best: float) -> None:
+def save_checkpoint(path, model, optimizer, scheduler, epoch: int, step: int, meta: dict, best: float,
+                    plan: dict | None = None) -> None:
     """Write a checkpoint atomically: tensors, optimizer/scheduler state and a plain-typed ``meta``.
 
-    ``meta`` must hold plain values only (:func:`_is_plain`) so that :func:`load_checkpoint`
-    reads it back with ``weights_only=True``."""
+    ``meta`` (and ``plan``, the run's time budget: train.budget.RunClock.state) must hold
+    plain values only (:func:`_is_plain`) so that :func:`load_checkpoint` reads it back with
+    ``weights_only=True``."""
     from gen.core.io import atomic_path
 
-    if not _is_plain(meta):
+    if not (_is_plain(meta) and _is_plain(plan)):
         raise TypeError("checkpoint meta must hold plain values only (dict, list, str, numbers, bool, None)")
     state = {"model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
              "optimizer": optimizer.state_dict() if optimizer else None,
              "scheduler": scheduler.state_dict() if scheduler else None,
              "epoch": epoch, "step": step, "meta": meta, "best": best}
+    if plan is not None:
+        state["plan"] = plan
     with atomic_path(path, suffix=".pt") as tmp:
         torch.save(state, tmp)
 
@@ -270,6 +274,9 @@ def check_checkpoint(ck, field: str, path) -> dict:
     meta = ck["meta"]
     if not isinstance(meta, dict) or not _is_plain(meta):
         raise bad("meta must be a dict of plain values")
+    if "plan" in ck and not (isinstance(ck["plan"], dict) and _is_plain(ck["plan"])
+                             and isinstance(ck["plan"].get("total_steps"), int)):
+        raise bad("plan must be a dict of plain values with an integer total_steps")
     num = (int, float)
     for k, t in (("backbone", str), ("dof", str), ("axes", list), ("label_scale", num), ("input", str),
                  ("full_size", int), ("roi_size", int), ("roi_side_m", num)):

@@ -1,0 +1,107 @@
+"""A wall-clock budget for one training run (TrainConfig.time_budget_min).
+
+The run times a window of its own steps, then fixes its length once, to what fits the
+budget, and its cosine anneals over that length. From then on the learning rate is a
+function of the step alone, so a resumed run follows the same schedule (the plan rides in
+the checkpoint). A hard stop after any step keeps the bound when the machine slows down
+later (a shared machine's steal). docs/design.md, "A time budget instead of a step count".
+"""
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable
+
+
+def plan_steps(nominal: int, done: int, elapsed_s: float, step_s: float, budget_s: float, reserve_s: float) -> int:
+    """Total optimizer steps of the run: ``nominal`` if they fit, else as many as fit.
+
+    ``done`` steps already taken after ``elapsed_s`` seconds of the run; ``step_s`` seconds
+    a step; ``reserve_s`` seconds kept for what follows the steps (validations, checkpoints).
+    Never fewer than ``done`` (0 steps left when the budget is spent)."""
+    left = budget_s - elapsed_s - reserve_s
+    fit = done + max(0, math.floor(left / step_s)) if step_s > 0 else nominal
+    return max(done, min(nominal, fit))
+
+
+class RunClock:
+    """The run's clock and plan. ``budget_s`` None: no budget (``total`` stays ``nominal``).
+
+    ``saved``: a resumed run's :meth:`state` (its seconds spent before this process, its
+    plan, its measured step and validation times). ``now`` gives seconds (a monotonic
+    clock); ``started``: when this process's run began on that clock (default: now). ``total`` is ``nominal`` until :meth:`after_step` plans it."""
+
+    PLAN_FROM, PLAN_AT = 5, 25
+    """Steps of this process between which the step time is measured; planning happens at
+    the second (the first few steps wait for worker start-up and cold scene reads)."""
+    SAVE_S = 2.0
+    """Seconds kept for writing checkpoints after a validation (two ~135 MB files)."""
+
+    def __init__(self, budget_s: float | None, nominal: int, start_step: int = 0, saved: dict | None = None,
+                 now: Callable[[], float] = time.perf_counter, started: float | None = None):
+        saved = saved or {}
+        self.budget_s, self.nominal, self.start_step = budget_s, nominal, start_step
+        self.spent_s = float(saved.get("spent_s", 0.0))
+        self.planned = bool(saved.get("planned", False))
+        self.stopped = bool(saved.get("stopped", False))  # by the hard stop
+        self.total = int(saved["total_steps"]) if self.planned or self.stopped else nominal
+        self.step_s = saved.get("step_s")  # seconds a step, once measured
+        self.val_s = saved.get("val_s")  # seconds of the last validation with its checkpoints
+        self.now = now
+        self.t0 = now() if started is None else started  # this process's start on ``now``'s scale
+        self.t_from = self.t_prev = None
+
+
+    def elapsed(self) -> float:
+        """Seconds of this run so far, earlier processes included."""
+        return self.spent_s + self.now() - self.t0
+
+    def val_estimate(self, val_items: int, batch_size: int) -> float:
+        """Seconds of one validation with its checkpoints: the last one measured, else one
+        training item's share of a step per validation item."""
+        if self.val_s is not None:
+            return self.val_s
+        return val_items * (self.step_s or 0.0) / batch_size + self.SAVE_S
+
+    def after_step(self, step: int, steps_per_epoch: int, epoch: int, val_items: int, batch_size: int) -> bool:
+        """Call after each optimizer step (``step`` = steps done). Plans at PLAN_AT; returns
+        True when the run must stop now to stay within the budget."""
+        if self.budget_s is None:
+            return False
+        t, k = self.now(), step - self.start_step
+        last = t - self.t_prev if self.t_prev is not None else 0.0  # this step's seconds
+        self.t_prev = t
+        if k == self.PLAN_FROM:
+            self.t_from = t
+        if k == self.PLAN_AT and self.t_from is not None:
+            self.step_s = (t - self.t_from) / (self.PLAN_AT - self.PLAN_FROM)
+            if not self.planned:
+                self.plan(step, steps_per_epoch, epoch, val_items, batch_size)
+        # stop now if one more step (and the validation an epoch's end puts before it) would
+        # leave no time for the last validation; the step's time is the slower of the measured
+        # and the last one, so a machine that slows down is caught within a step
+        val = self.val_estimate(val_items, batch_size)
+        ahead = max(self.step_s or 0.0, last) + val + (val if step % steps_per_epoch == 0 else 0.0)
+        if step < self.total and self.elapsed() + ahead > self.budget_s:
+            self.total, self.stopped = step, True
+        return step >= self.total
+
+    def validated(self, seconds: float) -> None:
+        """Record one validation with its checkpoints (seconds), taken since the last step."""
+        self.val_s = seconds
+        if self.t_prev is not None:
+            self.t_prev += seconds
+
+    def plan(self, step: int, steps_per_epoch: int, epoch: int, val_items: int, batch_size: int) -> None:
+        """Fix ``total``: the steps that fit once every validation still to come is reserved."""
+        val = self.val_estimate(val_items, batch_size) if val_items else self.SAVE_S
+        total = self.nominal
+        for _ in range(2):  # the validations still to come depend on the length, and it on them
+            ends = max(1, math.ceil(total / steps_per_epoch) - epoch)
+            total = plan_steps(self.nominal, step, self.elapsed(), self.step_s, self.budget_s, ends * val)
+        self.total, self.planned = total, True
+
+    def state(self) -> dict:
+        """Plain values for the checkpoint (train.model.save_checkpoint's ``plan``)."""
+        return {"budget_s": self.budget_s, "total_steps": self.total, "spent_s": self.elapsed(),
+                "step_s": self.step_s, "val_s": self.val_s, "planned": self.planned, "stopped": self.stopped}
