@@ -103,21 +103,24 @@ STEADY_SCENES = 4
 OLD_CACHE_SCENES = 64
 
 
-def scene_reads(data, workers, cache_scenes) -> tuple[int, int]:
-    """(reads, scenes): stored-scene reads over the recipe's run with each worker keeping at
-    most ``cache_scenes`` scenes (oldest out first), items dealt to workers batch by batch in
-    the persistent loader's order (train.tagplane.EpochSampler); drawn, not rendered."""
+def scene_reads(data, workers, budget, scene_nbytes) -> tuple[int, int]:
+    """(reads, scenes): stored-scene reads over the recipe's run, each worker's cache the
+    training's own (train.data.SceneCache) with ``budget`` bytes and scenes of ``scene_nbytes``,
+    items dealt to workers batch by batch in the persistent loader's order
+    (train.tagplane.EpochSampler); drawn, not rendered or read."""
+    import types
+
     import numpy as np
 
     from train.config import TrainConfig
-    from train.data import train_val_scenes
+    from train.data import SceneCache, train_val_scenes
     from train.tagplane import EpochSampler, TagPlaneDataset
 
     rc = TrainConfig()
     ds = TagPlaneDataset(data, train_val_scenes(data, rc.val_fraction)[0], rc.frames_per_epoch, rc.seed,
                          TagPlaneInput(rc.tp_size))
-    caches = [dict() for _ in range(max(1, workers))]
-    reads = 0
+    caches = [SceneCache(budget) for _ in range(max(1, workers))]
+    scene = types.SimpleNamespace(nbytes=scene_nbytes)  # stands for a read scene: only its size matters
     sampler = EpochSampler(ds.n, rc.seed)
     for epoch in range(rc.epochs):
         sampler.set_epoch(epoch)
@@ -126,13 +129,8 @@ def scene_reads(data, workers, cache_scenes) -> tuple[int, int]:
             cache = caches[b % len(caches)]
             for g in order[b * rc.batch_size:(b + 1) * rc.batch_size]:
                 e, i = divmod(g, ds.n)
-                sid = ds.draw_scene(np.random.default_rng([rc.seed, e, i]))
-                if sid not in cache:
-                    reads += 1
-                    if len(cache) >= cache_scenes:
-                        cache.pop(next(iter(cache)))
-                    cache[sid] = True
-    return reads, len(ds.scene_ids)
+                cache.get(ds.draw_scene(np.random.default_rng([rc.seed, e, i])), lambda: scene)
+    return sum(c.reads for c in caches), len(ds.scene_ids)
 
 
 def cache_report(data, workers):
@@ -146,15 +144,16 @@ def cache_report(data, workers):
     t0 = time.perf_counter()
     comps = [load_compositor(f"{data}/scenes/{s}") for s in sids]
     load_s = (time.perf_counter() - t0) / len(sids)
-    mib = max(c.nbytes for c in comps) / 2**20
+    nbytes = max(c.nbytes for c in comps)
+    mib = nbytes / 2**20
     new_cap = max(1, int(rc.scene_cache_mb // mib))
     steps = rc.epochs * (rc.frames_per_epoch // rc.batch_size)
     print(f"scene cache: a scene reads in {load_s:.2f} s and holds {mib:.1f} MiB; recipe run of {steps} steps, "
           f"{workers} workers")
     rows = []
-    for name, cap in ((f"{OLD_CACHE_SCENES} scenes a worker (before)", OLD_CACHE_SCENES),
-                      (f"scene_cache_mb {rc.scene_cache_mb} = {new_cap} scenes a worker", new_cap)):
-        reads, n = scene_reads(data, workers, cap)
+    for name, budget in ((f"{OLD_CACHE_SCENES} scenes a worker (before)", OLD_CACHE_SCENES * nbytes),
+                         (f"scene_cache_mb {rc.scene_cache_mb} = {new_cap} scenes a worker", rc.scene_cache_mb * 2**20)):
+        reads, n = scene_reads(data, workers, budget, nbytes)
         rows.append(reads)
         print(f"  {name:>40}: {reads:5d} reads of {n} training scenes, {reads * load_s / 60:5.1f} min of reading "
               f"({reads * load_s / steps:.2f} s a step, workers' time)")

@@ -341,10 +341,10 @@ def test_scene_cache_keeps_to_its_memory_budget(small_spec, compositor, tmp_path
     items.root, items.cache_mb = tmp_path, 2.5 * compositor.nbytes / 2**20
     for sid in ("a", "b", "c"):
         items._compositor(sid)
-    assert list(items._cache) == ["b", "c"]
-    assert items._compositor("b") is items._cache["b"]  # a hit reads nothing
+    assert list(items._cache.items) == ["b", "c"] and items._cache.reads == 3
+    assert items._compositor("b") is items._cache.items["b"] and items._cache.reads == 3  # a hit reads nothing
     big = SceneItems()
     big.root, big.cache_mb = tmp_path, 10 * compositor.nbytes / 2**20
     for sid in ("a", "b", "c"):
         big._compositor(sid)
-    assert list(big._cache) == ["a", "b", "c"]
+    assert list(big._cache.items) == ["a", "b", "c"]

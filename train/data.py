@@ -131,6 +131,31 @@ class FrameDataset(Dataset):
         return (to_tensor(x), y, True) if self.count_misses else (to_tensor(x), y)
 
 
+class SceneCache:
+    """Objects with an ``nbytes`` (stored scenes' compositors), oldest out first, within
+    ``budget`` bytes. Room for a new one is made before it loads, sized like the newest kept
+    (a dataset's scenes share one frame size), so the cache does not swell past its budget
+    while it reads; then again by the loaded one's own size."""
+
+    def __init__(self, budget: float):
+        self.budget, self.items, self.reads = budget, {}, 0
+
+    def _evict(self, room: float) -> None:
+        while self.items and sum(v.nbytes for v in self.items.values()) + room > self.budget:
+            self.items.pop(next(iter(self.items)))
+
+    def get(self, key, load):
+        """The object under ``key``, from ``load()`` (counted in ``reads``) if not kept."""
+        if key not in self.items:
+            if self.items:
+                self._evict(next(reversed(self.items.values())).nbytes)
+            v = load()
+            self.reads += 1
+            self._evict(v.nbytes)
+            self.items[key] = v
+        return self.items[key]
+
+
 class SceneItems(Dataset):
     """Base of the on-the-fly datasets: ``n`` items per epoch (``set_epoch``) over stored
     scenes, with a per-process cache of their compositors of at most ``cache_mb`` MiB
@@ -150,14 +175,8 @@ class SceneItems(Dataset):
     def _compositor(self, sid):
         from gen.core.transport import load_compositor
 
-        cache = self.__dict__.setdefault("_cache", {})
-        if sid not in cache:
-            comp = load_compositor(self.root / "scenes" / sid)
-            budget = self.cache_mb * 2**20 - comp.nbytes
-            while cache and sum(c.nbytes for c in cache.values()) > budget:
-                cache.pop(next(iter(cache)))
-            cache[sid] = comp
-        return cache[sid]
+        cache = self.__dict__.setdefault("_cache", SceneCache(self.cache_mb * 2**20))  # one per process
+        return cache.get(sid, lambda: load_compositor(self.root / "scenes" / sid))
 
 
 class OnTheFlyDataset(SceneItems):
