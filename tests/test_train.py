@@ -252,43 +252,69 @@ def test_torchrun_two_cpu_processes_with_gloo(tiny_ds, tmp_path):
 
 
 def test_time_budget_plan_has_known_answers():
-    """plan_steps and RunClock on a fake clock, numbers worked by hand. 600 nominal steps of
-    8 s, 100 a epoch, 60 s of start-up, 128 validation items at batch 32 (estimated 128 x 8 /
-    32 + 2 = 34 s a validation): at step 25 (t = 260 s) with 6 validations reserved 392 more
-    steps fit (total 417), which needs only 5, so with 5 reserved 396 fit: 421 steps."""
+    """plan_steps and RunClock on a fake clock, numbers worked by hand. 600 nominal steps, 100
+    a epoch, 60 s of start-up, 128 validation items at batch 32, validations of 30 s.
+    - 8 s a step: at step 25 (t = 260 s) a validation is estimated at 128 x 8 / 32 + 2 = 34 s;
+      with 6 reserved 392 more steps fit (417), which needs 5, and with 5 reserved 396 fit:
+      421. At epoch 1's end (t = 60 + 1600 + 30 = 1690 s) with 4 measured validations of
+      30 s left, 223 more fit: 423, and the run ends at 60 + 423 x 8 + 4 x 30 = 3564 s.
+    - 16 s a step for epoch 0, then 8 s (steal that goes away): 213 at step 25 (validations
+      estimated at 66 s), unchanged at step 100; at step 200 (t = 2490 s) 127 more fit: 327.
+    - 8 s, then 16 s from step 26: the epoch-end plans keep the budget; 40 s a step within the
+      last epoch: the hard stop keeps it."""
     from train.budget import RunClock, plan_steps
 
     assert plan_steps(600, 25, 300.0, 8.0, 3600.0, 180.0) == 25 + 390
     assert plan_steps(600, 25, 300.0, 5.0, 3600.0, 180.0) == 600  # it fits: the nominal length
     assert plan_steps(600, 25, 3700.0, 8.0, 3600.0, 0.0) == 25  # spent: no step left
     t = [60.0]
-    clock = RunClock(3600.0, 600, 0, now=lambda: t[0], started=0.0)
 
-    def run(upto, step_s, val_s=30.0, start=0):
+    def run(clock, upto, step_s, start=0, totals=None):
         for s in range(start + 1, upto + 1):
             t[0] += step_s
             if clock.after_step(s, 100, (s - 1) // 100, 128, 32):
                 return s
-            if s % 100 == 0:  # a validation and its checkpoints at each epoch's end
-                t[0] += val_s
-                clock.validated(val_s)
+            if s % 100 == 0:  # the epoch's end: plan again, then a validation with its checkpoints
+                before = clock.phase(s)
+                clock.epoch_end(s, 100, (s - 1) // 100, 128, 32)
+                assert clock.phase(s) == before  # a new length never makes the learning rate jump
+                t[0] += 30.0
+                clock.validated(30.0)
+            if totals is not None and s in (25, 100, 200):
+                totals.append(clock.total)
         return upto
 
-    assert run(600, 8.0) == 421 and clock.planned and not clock.stopped and clock.step_s == 8.0
-    assert t[0] + 30.0 <= 3600.0  # its last validation included: 60 + 421 x 8 + 5 x 30 = 3578 s
+    totals = []
+    clock = RunClock(3600.0, 600, 0, now=lambda: t[0], started=0.0)
+    assert run(clock, 600, 8.0, totals=totals) == 423 and totals == [421, 421, 423] and not clock.stopped
+    assert t[0] == 3564.0 and clock.phase(423) == 1.0
 
-    # the machine slows to 16 s a step after the plan: the hard stop keeps the budget, to a step
+    t[0], totals = 60.0, []
+    clock = RunClock(3600.0, 600, 0, now=lambda: t[0], started=0.0)
+    run(clock, 100, 16.0, totals=totals)
+    assert run(clock, 600, 8.0, start=100, totals=totals) == 327 and totals == [213, 213, 327]
+    assert t[0] + 30.0 <= 3600.0
+
     t[0] = 60.0
     clock = RunClock(3600.0, 600, 0, now=lambda: t[0], started=0.0)
-    run(25, 8.0)
-    end = run(600, 16.0, start=25)
-    assert clock.stopped and clock.total == end < 421
-    assert t[0] + 30.0 <= 3600.0 < t[0] + 30.0 + 16.0
+    run(clock, 25, 8.0)
+    end = run(clock, 600, 16.0, start=25)  # planned again at steps 100 and 200: 239, then 228
+    assert clock.total == end == 228 and not clock.stopped
+    assert t[0] + 30.0 <= 3600.0 < t[0] + 30.0 + 16.0  # its last validation fits, one more step would not
+    # slower within the last epoch (40 s a step from step 411): the hard stop, within a step
+    t[0] = 60.0
+    clock = RunClock(3600.0, 600, 0, now=lambda: t[0], started=0.0)
+    run(clock, 410, 8.0)
+    end = run(clock, 600, 40.0, start=410)
+    assert clock.stopped and clock.total == end < 423
+    assert t[0] + 30.0 <= 3600.0 < t[0] + 30.0 + 40.0
 
     # a resumed run keeps the plan and counts the time already spent
     saved = clock.state()
     again = RunClock(3600.0, 600, end, saved=saved, now=lambda: 0.0)
-    assert again.total == end and again.planned and again.elapsed() == saved["spent_s"]
+    assert again.total == end and again.elapsed() == saved["spent_s"] and again.phase(end) == 1.0
+    mid = RunClock(3600.0, 600, 0, saved={**saved, "total_steps": 500, "stopped": False}, now=lambda: 0.0)
+    assert mid.phase(300) == clock.phi0 + (1 - clock.phi0) * (300 - clock.s0) / (500 - clock.s0)
 
 
 def test_time_budget_binds_in_the_loop_and_changes_nothing_when_it_does_not(tiny_ds, tmp_path):

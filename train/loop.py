@@ -194,9 +194,9 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
                      started=t_start)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     warm = max(1, nominal // 100)
-    # cosine over the run's length: the nominal one, or what fits the time budget once planned
+    # cosine over the run's length: the nominal one, or what fits the time budget (train.budget)
     sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / warm) * 0.5 * (1 + math.cos(math.pi * min(s, clock.total) / clock.total)))
+        opt, lambda s: min(1.0, (s + 1) / warm) * 0.5 * (1 + math.cos(math.pi * clock.phase(s))))
     if ck is not None:
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
@@ -284,6 +284,13 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
             if _stop(clock, step, steps_per_epoch, epoch, val_items, cfg.batch_size, world, device, rank, bar):
                 break
         bar.close()
+        n_before = clock.total
+        if rank == 0:
+            clock.epoch_end(step, steps_per_epoch, epoch, val_items, cfg.batch_size)
+        clock.agree(world, device)
+        if rank == 0 and clock.total != n_before:
+            print(f"time budget {clock.budget_s / 60:g} min: {clock.total} of {clock.nominal} steps fit "
+                  f"({clock.step_s:.2f} s a step over epoch {epoch})", file=sys.stderr)
         last = {"epoch": epoch, "step": step, "train_loss": run if run is not None else float("nan"),
                 "lr": sched.get_last_lr()[0], "train_img_per_s": seen * world / (time.perf_counter() - t0),
                 "total_steps": clock.total}
@@ -318,19 +325,15 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
 
 def _stop(clock: RunClock, step: int, steps_per_epoch: int, epoch: int, val_items: int, batch_size: int,
           world: int, device, rank: int, bar) -> bool:
-    """After a step: plan or stop by the time budget (rank 0 decides; every rank agrees)."""
-    if clock.budget_s is None:
-        return step >= clock.total
+    """After a step: plan or stop by the time budget (rank 0 decides; every rank agrees).
+    The phase stays continuous through a new length, so the learning rate already set for
+    the next step is the same under either."""
     planned = clock.planned
     clock.after_step(step, steps_per_epoch, epoch, val_items, batch_size)
-    if world > 1:  # rank 0's plan for everyone, so that every rank takes the same steps
-        t = torch.tensor([clock.total, int(clock.planned), int(clock.stopped)], dtype=torch.int64,
-                         device=device if device.type == "cuda" else "cpu")
-        torch.distributed.broadcast(t, 0)
-        clock.total, clock.planned, clock.stopped = int(t[0]), bool(t[1]), bool(t[2])
+    clock.agree(world, device)
     if rank == 0 and clock.planned and not planned:
         bar.write(f"time budget {clock.budget_s / 60:g} min: {clock.total} of {clock.nominal} steps fit "
-                  f"({clock.step_s:.2f} s a step); the cosine anneals over {clock.total}")
+                  f"({clock.step_s:.2f} s a step); planned again at each epoch's end")
     return step >= clock.total
 
 
