@@ -100,9 +100,10 @@ class TrainConfig:
     """Stop after this many optimizer steps in total (0 = no limit); for smoke runs."""
     time_budget_min: float = -1.0
     """Wall-clock budget of the whole run (min), from start to its last checkpoint. The run
-    times its steps 5-25, then fixes its length once to the steps that fit (never more than
-    epochs x frames_per_epoch / batch_size), validations reserved, and its cosine anneals over
-    that length; it also stops early if the machine slows later. -1 = auto: 59 on CPU (the
+    times its steps 5-25 and sets its length to the steps that fit (never more than epochs x
+    frames_per_epoch / batch_size), validations reserved, then again at each epoch's end; the
+    cosine's phase stays continuous and reaches 0 at the last step; a hard stop catches a
+    machine that slows within an epoch. -1 = auto: 59 on CPU (the
     CPU recipe's bar), none on CUDA; 0 = none. docs/design.md, "A time budget instead of a
     step count"."""
     val_fraction: float = 0.15
