@@ -122,7 +122,9 @@ class RunClock:
         for _ in range(2):  # the validations still to come depend on the length, and it on them
             ends = max(1, math.ceil(total / steps_per_epoch) - epoch)
             total = plan_steps(self.nominal, step, self.elapsed(), self.step_s, self.budget_s, ends * val)
-        if total != self.total:
+        if total <= step:  # no step fits: a stop (the learning rate ends short of 0, as at the hard stop)
+            self.total, self.stopped = step, True
+        elif total != self.total:
             self.s0, self.phi0 = step, self.phase(step)
             self.total = total
         self.planned = True
