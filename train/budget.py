@@ -129,6 +129,11 @@ class RunClock:
             self.total = total
         self.planned = True
 
+    def describe(self, when: str) -> str:
+        """One line on the current length, for the log."""
+        return (f"time budget {self.budget_s / 60:g} min: {self.total} of {self.nominal} steps fit "
+                f"({self.step_s:.2f} s a step {when})")
+
     def agree(self, world: int, device) -> None:
         """Under DDP: every rank takes rank 0's length and phase (call on every rank)."""
         if world <= 1 or self.budget_s is None:

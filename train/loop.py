@@ -289,8 +289,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
             clock.epoch_end(step, steps_per_epoch, epoch, val_items, cfg.batch_size)
         clock.agree(world, device)
         if rank == 0 and clock.total != n_before:
-            print(f"time budget {clock.budget_s / 60:g} min: {clock.total} of {clock.nominal} steps fit "
-                  f"({clock.step_s:.2f} s a step over epoch {epoch})", file=sys.stderr)
+            print(clock.describe(f"over epoch {epoch}"), file=sys.stderr)
         last = {"epoch": epoch, "step": step, "train_loss": run if run is not None else float("nan"),
                 "lr": sched.get_last_lr()[0], "train_img_per_s": seen * world / (time.perf_counter() - t0),
                 "total_steps": clock.total}
@@ -332,8 +331,7 @@ def _stop(clock: RunClock, step: int, steps_per_epoch: int, epoch: int, val_item
     clock.after_step(step, steps_per_epoch, epoch, val_items, batch_size)
     clock.agree(world, device)
     if rank == 0 and clock.planned and not planned:
-        bar.write(f"time budget {clock.budget_s / 60:g} min: {clock.total} of {clock.nominal} steps fit "
-                  f"({clock.step_s:.2f} s a step); planned again at each epoch's end")
+        bar.write(clock.describe("at first; planned again at each epoch's end"))
     return step >= clock.total
 
 
