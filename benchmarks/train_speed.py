@@ -1,10 +1,10 @@
 """Training throughput on this machine: model images/s and the data pipeline's frames/s.
 
 For each backbone and input size, side by side in one run:
-- model: forward + backward + AdamW step on random tensors (batch 32, the recipe's), images/s, in the
-  NCHW layout train.loop uses on CPU and in channels-last (NHWC, what it uses on CUDA), with their
-  ratio (alone here NHWC can run faster; inside the training loop, beside the loader's workers,
-  it was not faster: docs/design.md, "Fitting the 60 minutes on slower machines");
+- model: forward + backward + AdamW step on random tensors (batch 32, the recipe's), images/s, in
+  NCHW and in channels-last (NHWC, what train.loop uses by default: TrainConfig.channels_last),
+  with their ratio (the loop's own comparison, beside the loader's workers, is
+  benchmarks/train_layout.py);
 - loader: the on-the-fly pipeline (composite + camera pipeline + ROI/resize + augment)
   through a DataLoader with the given workers, frames/s, at steady state: over 4 scenes,
   timed after every worker has read them (a scene's first read is the cache section's).

@@ -17,7 +17,7 @@ TRAIN_FLAGS = ("data", "out", "backbone", "weights", "input", "tp_head", "tp_add
                "tp_coarse_span",
                "tp_camera_fraction", "tp_camera_noise", "tp_camera_blur_px", "tp_camera_jpeg_min", "val_frames",
                "source", "epochs", "batch_size", "lr", "frames_per_epoch", "max_steps", "time_budget_min", "roi_size", "workers",
-               "threads", "scene_cache_mb", "seed", "val_fraction", "device")
+               "threads", "channels_last", "scene_cache_mb", "seed", "val_fraction", "device")
 """The TrainConfig fields that have a flag (--data, --tp-size, ...), in help order."""
 
 

@@ -87,6 +87,11 @@ class TrainConfig:
     """DataLoader worker processes."""
     threads: int = 0
     """Torch CPU threads in the main process; 0 = torch's default."""
+    channels_last: bool = True
+    """Train the network in the NHWC memory layout (``torch.channels_last``), on CUDA (tensor
+    cores) and CPU (oneDNN's convolutions: 1.16-1.27x the loop's images/s on 2 cores,
+    benchmarks/train_layout.py). The same arithmetic in another order: the weights agree to
+    float rounding, not bit for bit, with ``--no-channels-last``."""
     scene_cache_mb: int = 4096
     """On-the-fly sources: memory (MiB) of stored scenes (bases and projector maps, about
     54 MiB a 700 x 700 scene) each data-loading process keeps between items, oldest out

@@ -148,9 +148,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
         model.load_state_dict(ck["model"])
     model.to(device)
     cuda = device.type == "cuda"
-    # NHWC on CUDA (tensor cores) and on CPU (oneDNN's convolutions; 1.16-1.27x the loop's
-    # images/s on a 2-core CPU: docs/design.md, "Where a CPU step goes")
-    model = model.to(memory_format=torch.channels_last)
+    fmt = torch.channels_last if cfg.channels_last else torch.contiguous_format  # TrainConfig.channels_last
+    model = model.to(memory_format=fmt)
     net = model
     if world > 1:
         net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if cuda else None)
@@ -255,7 +254,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
                    disable=not progress or rank != 0, unit="batch")
         for batch in bar:
             x, y = batch[0].to(device, non_blocking=True), batch[1].to(device, non_blocking=True)
-            x = x.contiguous(memory_format=torch.channels_last)
+            x = x.contiguous(memory_format=fmt)
             logits = masks = None
             with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=cuda):
                 if tp and cfg.tp_head == "centroid":
