@@ -268,15 +268,16 @@ def test_time_budget_plan_has_known_answers():
     assert plan_steps(600, 25, 300.0, 5.0, 3600.0, 180.0) == 600  # it fits: the nominal length
     assert plan_steps(600, 25, 3700.0, 8.0, 3600.0, 0.0) == 25  # spent: no step left
     t = [60.0]
+    shape = dict(steps_per_epoch=100, val_items=128, batch_size=32)
 
     def run(clock, upto, step_s, start=0, totals=None):
         for s in range(start + 1, upto + 1):
             t[0] += step_s
-            if clock.after_step(s, 100, (s - 1) // 100, 128, 32):
+            if clock.after_step(s, (s - 1) // 100):
                 return s
             if s % 100 == 0:  # the epoch's end: plan again, then a validation with its checkpoints
                 before = clock.phase(s)
-                clock.epoch_end(s, 100, (s - 1) // 100, 128, 32)
+                clock.epoch_end(s, (s - 1) // 100)
                 assert clock.phase(s) == before  # a new length never makes the learning rate jump
                 t[0] += 30.0
                 clock.validated(30.0)
@@ -285,25 +286,25 @@ def test_time_budget_plan_has_known_answers():
         return upto
 
     totals = []
-    clock = RunClock(3600.0, 600, 0, now=lambda: t[0], started=0.0)
+    clock = RunClock(3600.0, 600, 0, **shape, now=lambda: t[0], started=0.0)
     assert run(clock, 600, 8.0, totals=totals) == 423 and totals == [421, 421, 423] and not clock.stopped
     assert t[0] == 3564.0 and clock.phase(423) == 1.0
 
     t[0], totals = 60.0, []
-    clock = RunClock(3600.0, 600, 0, now=lambda: t[0], started=0.0)
+    clock = RunClock(3600.0, 600, 0, **shape, now=lambda: t[0], started=0.0)
     run(clock, 100, 16.0, totals=totals)
     assert run(clock, 600, 8.0, start=100, totals=totals) == 327 and totals == [213, 213, 327]
     assert t[0] + 30.0 <= 3600.0
 
     t[0] = 60.0
-    clock = RunClock(3600.0, 600, 0, now=lambda: t[0], started=0.0)
+    clock = RunClock(3600.0, 600, 0, **shape, now=lambda: t[0], started=0.0)
     run(clock, 25, 8.0)
     end = run(clock, 600, 16.0, start=25)  # planned again at steps 100 and 200: 239, then 228
     assert clock.total == end == 228 and not clock.stopped
     assert t[0] + 30.0 <= 3600.0 < t[0] + 30.0 + 16.0  # its last validation fits, one more step would not
     # slower within the last epoch (40 s a step from step 411): the hard stop, within a step
     t[0] = 60.0
-    clock = RunClock(3600.0, 600, 0, now=lambda: t[0], started=0.0)
+    clock = RunClock(3600.0, 600, 0, **shape, now=lambda: t[0], started=0.0)
     run(clock, 410, 8.0)
     end = run(clock, 600, 40.0, start=410)
     assert clock.stopped and clock.total == end < 423
@@ -311,9 +312,9 @@ def test_time_budget_plan_has_known_answers():
 
     # a resumed run keeps the plan and counts the time already spent
     saved = clock.state()
-    again = RunClock(3600.0, 600, end, saved=saved, now=lambda: 0.0)
+    again = RunClock(3600.0, 600, end, saved=saved, **shape, now=lambda: 0.0)
     assert again.total == end and again.elapsed() == saved["spent_s"] and again.phase(end) == 1.0
-    mid = RunClock(3600.0, 600, 0, saved={**saved, "total_steps": 500, "stopped": False}, now=lambda: 0.0)
+    mid = RunClock(3600.0, 600, 0, saved={**saved, "total_steps": 500, "stopped": False}, **shape, now=lambda: 0.0)
     assert mid.phase(300) == clock.phi0 + (1 - clock.phi0) * (300 - clock.s0) / (500 - clock.s0)
 
 

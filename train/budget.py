@@ -32,9 +32,10 @@ class RunClock:
     stays ``nominal`` and the phase is ``step / nominal``, the plain cosine).
 
     ``saved``: a resumed run's :meth:`state` (seconds spent before this process, its
-    length and phase segment, its measured step and validation times). ``now`` gives seconds
-    (a monotonic clock); ``started``: when this process's run began on that clock (default:
-    now)."""
+    length and phase segment, its measured step and validation times). The run's fixed
+    shape: ``steps_per_epoch`` optimizer steps an epoch, ``val_items`` items a validation (0:
+    none) at ``batch_size`` items a step. ``now`` gives seconds (a monotonic clock);
+    ``started``: when this process's run began on that clock (default: now)."""
 
     PLAN_FROM, PLAN_AT = 5, 25
     """Steps of this process between which the first step time is measured; the first plan
@@ -42,10 +43,12 @@ class RunClock:
     SAVE_S = 2.0
     """Seconds kept for writing checkpoints after a validation (two ~135 MB files)."""
 
-    def __init__(self, budget_s: float | None, nominal: int, start_step: int = 0, saved: dict | None = None,
+    def __init__(self, budget_s: float | None, nominal: int, start_step: int = 0, saved: dict | None = None, *,
+                 steps_per_epoch: int, val_items: int, batch_size: int,
                  now: Callable[[], float] = time.perf_counter, started: float | None = None):
         saved = saved or {}
         self.budget_s, self.nominal, self.start_step = budget_s, nominal, start_step
+        self.steps_per_epoch, self.val_items, self.batch_size = steps_per_epoch, val_items, batch_size
         self.spent_s = float(saved.get("spent_s", 0.0))
         self.planned = bool(saved.get("planned", False))
         self.stopped = bool(saved.get("stopped", False))  # by the hard stop
@@ -69,14 +72,14 @@ class RunClock:
             return 1.0
         return self.phi0 + (1.0 - self.phi0) * (step - self.s0) / (self.total - self.s0)
 
-    def val_estimate(self, val_items: int, batch_size: int) -> float:
+    def val_estimate(self) -> float:
         """Seconds of one validation with its checkpoints: the last one measured, else one
         training item's share of a step per validation item."""
         if self.val_s is not None:
             return self.val_s
-        return val_items * (self.step_s or 0.0) / batch_size + self.SAVE_S
+        return self.val_items * (self.step_s or 0.0) / self.batch_size + self.SAVE_S
 
-    def after_step(self, step: int, steps_per_epoch: int, epoch: int, val_items: int, batch_size: int) -> bool:
+    def after_step(self, step: int, epoch: int) -> bool:
         """Call after each optimizer step (``step`` = steps done). Plans at PLAN_AT; returns
         True when the run must stop now to stay within the budget."""
         if self.budget_s is None:
@@ -89,24 +92,24 @@ class RunClock:
             self.t_from = t
         if k == self.PLAN_AT and self.t_from is not None:
             self.step_s = (t - self.t_from) / (self.PLAN_AT - self.PLAN_FROM)
-            self.plan(step, steps_per_epoch, epoch, val_items, batch_size)
+            self.plan(step, epoch)
         # stop now if one more step (and the validation an epoch's end puts before it) would
         # leave no time for the last validation; the step's time is the slower of the measured
         # and the last one, so a machine that slows down is caught within a step
-        val = self.val_estimate(val_items, batch_size)
-        ahead = max(self.step_s or 0.0, last) + val + (val if step % steps_per_epoch == 0 else 0.0)
+        val = self.val_estimate()
+        ahead = max(self.step_s or 0.0, last) + val + (val if step % self.steps_per_epoch == 0 else 0.0)
         if step < self.total and self.elapsed() + ahead > self.budget_s:
             self.total, self.stopped = step, True
         return step >= self.total
 
-    def epoch_end(self, step: int, steps_per_epoch: int, epoch: int, val_items: int, batch_size: int) -> None:
+    def epoch_end(self, step: int, epoch: int) -> None:
         """Call at an epoch's end, before its validation: plan again from this epoch's steps
         (their mean, the first left out: it waits for the loader)."""
         steps, self.epoch_steps = self.epoch_steps[1:], []
         if self.budget_s is None or self.stopped or step >= self.total or not steps:
             return
         self.step_s = sum(steps) / len(steps)
-        self.plan(step, steps_per_epoch, epoch, val_items, batch_size)
+        self.plan(step, epoch)
 
     def validated(self, seconds: float) -> None:
         """Record one validation with its checkpoints (seconds), taken since the last step."""
@@ -114,13 +117,13 @@ class RunClock:
         if self.t_prev is not None:
             self.t_prev += seconds
 
-    def plan(self, step: int, steps_per_epoch: int, epoch: int, val_items: int, batch_size: int) -> None:
+    def plan(self, step: int, epoch: int) -> None:
         """Set ``total`` to the steps that fit once every validation still to come (this
         epoch's included) is reserved; a new length continues the phase from ``step``."""
-        val = self.val_estimate(val_items, batch_size) if val_items else self.SAVE_S
+        val = self.val_estimate() if self.val_items else self.SAVE_S
         total = self.nominal
         for _ in range(2):  # the validations still to come depend on the length, and it on them
-            ends = max(1, math.ceil(total / steps_per_epoch) - epoch)
+            ends = max(1, math.ceil(total / self.steps_per_epoch) - epoch)
             total = plan_steps(self.nominal, step, self.elapsed(), self.step_s, self.budget_s, ends * val)
         if total <= step:  # no step fits: a stop (the learning rate ends short of 0, as at the hard stop)
             self.total, self.stopped = step, True

@@ -190,7 +190,9 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
     nominal = cfg.epochs * steps_per_epoch
     if cfg.max_steps:
         nominal = min(nominal, cfg.max_steps)
+    val_items = (len(val_ds) if val_ds is not None else 0) if rank == 0 else 0
     clock = RunClock(resolve_budget_s(cfg, device), nominal, step, saved=ck.get("plan") if ck else None,
+                     steps_per_epoch=steps_per_epoch, val_items=val_items, batch_size=cfg.batch_size,
                      started=t_start)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     warm = max(1, nominal // 100)
@@ -226,7 +228,6 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
         ep_sampler = EpochSampler(len(train_ds), cfg.seed)
         persistent = DataLoader(train_ds, batch_size=cfg.batch_size, sampler=ep_sampler, num_workers=cfg.workers,
                                 drop_last=True, persistent_workers=True, pin_memory=torch.cuda.is_available())
-    val_items = (len(val_ds) if val_ds is not None else 0) if rank == 0 else 0
     for epoch in range(start_epoch, cfg.epochs):
         if step >= clock.total:
             break
@@ -280,12 +281,12 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
             bar.set_postfix(loss=f"{run:.4f}", lr=f"{sched.get_last_lr()[0]:.2e}")
             if writer:
                 writer.add_scalar("train/loss", lv, step)
-            if _stop(clock, step, steps_per_epoch, epoch, val_items, cfg.batch_size, world, device, rank, bar):
+            if _stop(clock, step, epoch, world, device, rank, bar):
                 break
         bar.close()
         n_before = clock.total
         if rank == 0:
-            clock.epoch_end(step, steps_per_epoch, epoch, val_items, cfg.batch_size)
+            clock.epoch_end(step, epoch)
         clock.agree(world, device)
         if rank == 0 and clock.total != n_before:
             print(clock.describe(f"over epoch {epoch}"), file=sys.stderr)
@@ -306,10 +307,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
                     if k not in ("epoch", "step"):
                         writer.add_scalar(f"epoch/{k}", v, step)
                 writer.flush()
+            plan = clock.state()  # one plan for both files of this step
             if score < best:
                 best = score
-                save_checkpoint(out / "best.pt", model, opt, sched, epoch, step, meta, best, plan=clock.state())
-            save_checkpoint(out / "last.pt", model, opt, sched, epoch, step, meta, best, plan=clock.state())
+                save_checkpoint(out / "best.pt", model, opt, sched, epoch, step, meta, best, plan=plan)
+            save_checkpoint(out / "last.pt", model, opt, sched, epoch, step, meta, best, plan=plan)
             clock.validated(clock.now() - t_val)
         if world > 1:
             torch.distributed.barrier()
@@ -321,13 +323,12 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
     return last
 
 
-def _stop(clock: RunClock, step: int, steps_per_epoch: int, epoch: int, val_items: int, batch_size: int,
-          world: int, device, rank: int, bar) -> bool:
+def _stop(clock: RunClock, step: int, epoch: int, world: int, device, rank: int, bar) -> bool:
     """After a step: plan or stop by the time budget (rank 0 decides; every rank agrees).
     The phase stays continuous through a new length, so the learning rate already set for
     the next step is the same under either."""
     planned = clock.planned
-    clock.after_step(step, steps_per_epoch, epoch, val_items, batch_size)
+    clock.after_step(step, epoch)
     clock.agree(world, device)
     if rank == 0 and clock.planned and not planned:
         bar.write(clock.describe("at first; planned again at each epoch's end"))
