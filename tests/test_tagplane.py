@@ -348,3 +348,42 @@ def test_scene_cache_keeps_to_its_memory_budget(small_spec, compositor, tmp_path
     for sid in ("a", "b", "c"):
         big._compositor(sid)
     assert list(big._cache.items) == ["a", "b", "c"]
+
+
+def test_footprint_prior_reads_the_added_light_from_the_detected_tag_centre(tmp_path):
+    """Known answer (no training): with ``prior`` the centroid head starts from the analytic
+    footprints, its decoder's correction at zero. A crop whose added-light channel is 0.8 on a
+    60 px square shifted by (+7, +3) crop px (right, down) and 0 elsewhere: the highlight's
+    footprint is sigmoid(12 (L - 0.45)) (TagPlaneNet.PRIOR_INIT), 0.985 on the square and
+    0.0045 off it, so its centroid is the shift times 3600 (s_in - s_out) / (3600 s_in +
+    22000 s_out) (the off-square pixels' own centroid is -3600 shift / 22000). The tag's
+    footprint is the centred square of S / span px for each item's view, so its centroid is
+    0 and its mass follows the view. Tolerance 1e-4 percent: float32 sums over 160^2 pixels."""
+    from gen.core.errors import ProcamError
+    from train.model import TagPlaneNet, check_checkpoint, footprint_displacement
+
+    S = 160
+    net = TagPlaneNet("resnet18", 7, "centroid", prior=True, spans=(2.0, 6.0)).eval()
+    x = torch.rand(2, 7, S, S)
+    x[:, 6] = 0.0
+    x[:, 6, 50 + 3:110 + 3, 50 + 7:110 + 7] = 0.8
+    with torch.no_grad():
+        _, logits = net.maps(x, coarse=torch.tensor([False, True]))
+    s_in, s_out = 1 / (1 + np.exp(-12 * (0.8 - 0.45))), 1 / (1 + np.exp(12 * 0.45))
+    k = 3600 * (s_in - s_out) / (3600 * s_in + 22000 * s_out)
+    want = np.array([7.0, -3.0]) * k / S * 100.0  # percent of the crop, y up
+    np.testing.assert_allclose(footprint_displacement(logits).numpy(), [want, want], atol=1e-4)
+    p = torch.sigmoid(logits[:, 1]).double()
+    s6 = 1 / (1 + np.exp(-6.0))
+    assert abs(p[0].sum().item() - (6400 * s6 + 19200 * (1 - s6))) < 0.05  # 80 px of 160: every pixel whole
+    side = S / 6  # 26.7 px: the coarse view's tag, its rim pixels partly covered
+    assert abs(p[1].sum().item() - p[0].sum().item()) > 1000 and p[1].sum().item() < side ** 2 + 4 * side + 25600 * 0.003
+    # without the prior the same network is a plain centroid head, and a prior on the pooled head is refused
+    with pytest.raises(ValueError, match="centroid head"):
+        TagPlaneNet("resnet18", 7, "pooled", prior=True)
+    meta = {"backbone": "resnet18", "dof": "xy", "axes": ["x", "y"], "label_scale": 1000.0, "input": "tagplane",
+            "full_size": 700, "roi_size": 64, "roi_side_m": 0.25, "tp_size": 160, "tp_span": 2.0,
+            "tp_coarse_span": 6.0, "in_channels": 6, "tp_head": "centroid", "tp_prior": True}
+    ck = {"meta": meta, "model": {}, "optimizer": None, "scheduler": None, "epoch": 0, "step": 0, "best": 1.0}
+    with pytest.raises(ProcamError, match="tp_prior needs"):
+        check_checkpoint(ck, "--model", tmp_path / "x.pt")

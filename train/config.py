@@ -38,6 +38,11 @@ class TrainConfig:
     tp_added_light: bool = True
     """tagplane: a seventh input channel, the projector's light over the ambient's per pixel
     (train.tagplane.added_light: albedo- and colour-invariant), computed from the two crops."""
+    tp_prior: bool = True
+    """tagplane, centroid head: the footprints start from an analytic estimate (the added
+    light thresholded for the highlight, the detected tag's square for the tag) and the
+    decoder learns its correction (train.model.TagPlaneNet; docs/design.md, "The footprint
+    prior"). Needs tp_added_light; the pooled head ignores it."""
     tp_beta: float = 0.05
     """tagplane: where the displacement loss turns from quadratic to linear (SmoothL1 beta,
     percent of the crop side; 0.05 = 0.1 mm on a 0.10 m tag at span 2, 0.5 = 1 mm). Smaller
@@ -126,6 +131,9 @@ class TrainConfig:
                 out.append((n, "must be positive", getattr(self, n)))
         if not 0 <= self.tp_coarse_fraction < 1:
             out.append(("tp_coarse_fraction", "must lie in [0, 1)", self.tp_coarse_fraction))
+        if self.input == "tagplane" and self.tp_head == "centroid" and self.tp_prior and not self.tp_added_light:
+            out.append(("tp_prior", "needs tp_added_light (the highlight's prior is the added light); "
+                                    "pass --no-tp-prior or --tp-added-light", self.tp_prior))
         if not 0 <= self.tp_camera_fraction <= 1:
             out.append(("tp_camera_fraction", "must lie in [0, 1]", self.tp_camera_fraction))
         if not 0 <= self.tp_camera_noise <= 0.1:

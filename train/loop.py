@@ -46,7 +46,7 @@ def make_meta(cfg: TrainConfig, backbone: str | None = None, weights: str | None
 
         meta.update(tp_size=cfg.tp_size, tp_span=cfg.tp_span, tp_coarse_span=cfg.tp_coarse_span,
                     in_channels=TagPlaneInput(cfg.tp_size, cfg.tp_span, cfg.tp_coarse_span, cfg.tp_added_light).channels,
-                    tp_head=cfg.tp_head,
+                    tp_head=cfg.tp_head, tp_prior=cfg.tp_head == "centroid" and cfg.tp_prior,
                     output="[dx, dy] displacement of the highlight from the tag centre in the tag plane, percent "
                            "of the crop side (x right, y up); vis logit; log_sigma")
     return meta
@@ -127,7 +127,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
         old = ck["meta"]
         if old["dof"] != meta["dof"]:
             raise ProcamError("--data", f"dof {meta['dof']!r} does not match the run's model ({old['dof']!r})", cfg.data)
-        for k in ("input", "backbone", "tp_size", "tp_span", "tp_coarse_span", "in_channels", "tp_head"):
+        for k in ("input", "backbone", "tp_size", "tp_span", "tp_coarse_span", "in_channels", "tp_head", "tp_prior"):
             if old.get(k) != meta.get(k):  # the model or its targets' units would change under it
                 raise ProcamError("--resume", f"the run was trained with {k} = {old.get(k)!r}, this command asks "
                                               f"for {meta.get(k)!r}", str(out), hint="resume with the run's settings")
@@ -259,7 +259,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
             logits = masks = None
             with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=cuda):
                 if tp and cfg.tp_head == "centroid":
-                    o, logits = net(x, with_maps=True)  # through the DDP wrapper, so its hooks see it
+                    o, logits = net(x, with_maps=True, coarse=batch[3].to(device))  # through the DDP wrapper, so its hooks see it
                     o, masks = o.float(), batch[5].to(device, non_blocking=True)
                 else:
                     o = net(x).float()

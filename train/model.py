@@ -68,15 +68,31 @@ class TagPlaneNet(nn.Module):
     ``[dx, dy]`` is then the difference of the two footprints' centroids plus the pooled
     head's residual (which carries the highlight clipped by the crop's edge), so the
     position is read where it is seen instead of being regressed through global pooling.
+
+    ``prior`` (centroid head with the added-light channel): the footprints' logits start
+    from an analytic estimate, and the decoder learns its correction (its output convolution
+    starts at zero). The highlight's prior is the thresholded added light,
+    ``gain x (L - level)`` (L the raw seventh channel in [0, 1); gain and level learned); the
+    tag's is ``k x (2 coverage - 1)`` of the square the rectification puts the detected tag
+    on (``S / span`` px across, centred; ``spans`` = (fine, coarse) tag sides across the crop,
+    the view given per item as ``coarse``), so at the start the displacement is the added
+    light's centroid from the detector's tag centre. docs/design.md, "The footprint prior".
     """
 
     OUT = 4
     HEADS = ("pooled", "centroid")
+    PRIOR_INIT = (12.0, 0.45, 6.0)
+    """The prior's starting values: the highlight's gain (logit per unit of added light) and
+    level (the added light at logit 0; inside a highlight it reads 0.5-0.95 on the demo's
+    data, outside 0.1 in the median and up to 0.5 on black ink), and the tag's logit k."""
 
-    def __init__(self, backbone: str, in_channels: int = 6, head: str = "pooled"):
+    def __init__(self, backbone: str, in_channels: int = 6, head: str = "pooled", prior: bool = False,
+                 spans: tuple[float, float] = (2.0, 6.0)):
         super().__init__()
         if head not in self.HEADS:
             raise ValueError(f"head must be one of {self.HEADS}, not {head!r}")
+        if prior and (head != "centroid" or in_channels != 7):
+            raise ValueError("the footprint prior needs the centroid head and the added-light channel (7 inputs)")
         net = getattr(torchvision.models, backbone)(weights=None)
         net.conv1 = nn.Conv2d(in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False)
         net.fc = nn.Linear(net.fc.in_features, self.OUT)
@@ -97,6 +113,25 @@ class TagPlaneNet(nn.Module):
                                       nn.ReLU(inplace=True), nn.Conv2d(f, f, 3, padding=1, bias=False),
                                       nn.BatchNorm2d(f), nn.ReLU(inplace=True))
             self.out = nn.Conv2d(2 * f, 2, 3, padding=1)
+        self.prior, self.spans = prior, tuple(float(v) for v in spans)
+        if prior:
+            g, level, k = self.PRIOR_INIT
+            self.prior_hl = nn.Parameter(torch.tensor([g, level]))
+            self.prior_tag = nn.Parameter(torch.tensor(k))
+            nn.init.zeros_(self.out.weight)  # the decoder's correction starts at zero: logits = the prior
+            nn.init.zeros_(self.out.bias)
+
+    def prior_logits(self, x, coarse=None) -> torch.Tensor:
+        """(B, 2, S, S) the footprints' prior logits from the raw input ``x`` (B, 7, S, S) in
+        [0, 1]; ``coarse``: None or a bool (every item) or (B,) (per item): the coarse view."""
+        B, _, S, _ = x.shape
+        hl = self.prior_hl[0] * (x[:, 6].float() - self.prior_hl[1])
+        c = torch.as_tensor(False if coarse is None else coarse, device=x.device).reshape(-1).bool().expand(B)
+        span = torch.where(c, self.spans[1], self.spans[0])
+        r = (torch.arange(S, device=x.device, dtype=torch.float32) + 0.5 - S / 2).abs()  # pixel centre to crop centre, px
+        cov = (0.5 + S / (2 * span)[:, None] - r[None]).clamp(0.0, 1.0)  # (B, S): per axis, exact for the square
+        tag = self.prior_tag * (2.0 * cov[:, :, None] * cov[:, None, :] - 1.0)
+        return torch.stack([hl, tag], dim=1)
 
     def _trunk(self, x):
         n = self.net
@@ -106,12 +141,13 @@ class TagPlaneNet(nn.Module):
         f3 = n.layer3(f2)
         return f1, f2, f3, n.layer4(f3)
 
-    def maps(self, x) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def maps(self, x, coarse=None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(out (B, 4), logits (B, 2, S, S) or None): the output and, for ``centroid``, the
-        highlight's (channel 0) and the tag's (channel 1) footprint logits per crop pixel."""
+        highlight's (channel 0) and the tag's (channel 1) footprint logits per crop pixel.
+        ``coarse`` (None, a bool or (B,)): which view each item is, for the prior's tag square."""
         import torch.nn.functional as F
 
-        x = (x - self.mean) / self.std
+        raw, x = x, (x - self.mean) / self.std
         f1, f2, f3, f4 = self._trunk(x)
         o = self.net.fc(torch.flatten(self.net.avgpool(f4), 1))
         if self.head == "pooled":
@@ -121,15 +157,18 @@ class TagPlaneNet(nn.Module):
         p = F.interpolate(p, size=f1.shape[-2:], mode="bilinear", align_corners=False) + self.lat[0](f1)
         p = F.interpolate(self.seg(p), size=x.shape[-2:], mode="bilinear", align_corners=False)
         logits = self.out(torch.cat([p, self.full(x)], dim=1))
+        if self.prior:
+            logits = logits + self.prior_logits(raw, coarse)
         return torch.cat([o[:, :2] + footprint_displacement(logits), o[:, 2:]], dim=1), logits
 
-    def forward(self, x, with_maps: bool = False):
-        """(B, 4); with ``with_maps``, :meth:`maps`'s pair (for training through DDP)."""
+    def forward(self, x, with_maps: bool = False, coarse=None):
+        """(B, 4); with ``with_maps``, :meth:`maps`'s pair (for training through DDP).
+        ``coarse``: as :meth:`maps` (only the prior reads it)."""
         if with_maps:
-            return self.maps(x)
+            return self.maps(x, coarse)
         if self.head == "pooled":
             return self.net((x - self.mean) / self.std)
-        return self.maps(x)[0]
+        return self.maps(x, coarse)[0]
 
     def features(self, x):
         return _pooled_features(self, x)
@@ -152,7 +191,8 @@ def footprint_displacement(logits: torch.Tensor) -> torch.Tensor:
 def build_model(meta: dict) -> nn.Module:
     """The (untrained) network a checkpoint's meta describes."""
     if meta["input"] == "tagplane":
-        return TagPlaneNet(meta["backbone"], int(meta.get("in_channels", 6)), meta.get("tp_head", "pooled"))
+        return TagPlaneNet(meta["backbone"], int(meta.get("in_channels", 6)), meta.get("tp_head", "pooled"),
+                           bool(meta.get("tp_prior", False)), (float(meta["tp_span"]), float(meta["tp_coarse_span"])))
     return OffsetRegressor(meta["backbone"], len(meta["axes"]))
 
 
@@ -301,6 +341,10 @@ def check_checkpoint(ck, field: str, path) -> dict:
             raise bad("meta.in_channels must be 6 (frame and ambient frame) or 7 (and the added light)")
         if meta.get("tp_head", "pooled") not in TagPlaneNet.HEADS:
             raise bad(f"meta.tp_head must be one of {', '.join(TagPlaneNet.HEADS)}")
+        if not isinstance(meta.get("tp_prior", False), bool):
+            raise bad("meta.tp_prior must be true or false")
+        if meta.get("tp_prior") and (meta.get("tp_head") != "centroid" or meta["in_channels"] != 7):
+            raise bad("meta.tp_prior needs meta.tp_head centroid and meta.in_channels 7")
     with torch.device("meta"):
         want = {k: v.shape for k, v in build_model(meta).state_dict().items()}
     got = {k: v.shape for k, v in ck["model"].items()}

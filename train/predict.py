@@ -42,7 +42,7 @@ class Predictor:
         if not self.tagplane:
             raise ProcamError("--model", "is not a tag-plane model (input tagplane)", self.meta["input"])
         x = self.inp.tensor(self.inp.crop_pair(img_rgb, ambient_rgb, tag_corners_px, coarse))[None].to(self.device)
-        o = self.model(x)[0].float().cpu().numpy().astype(np.float64)
+        o = self.model(x, coarse=coarse)[0].float().cpu().numpy().astype(np.float64)
         span = self.inp.coarse_span if coarse else self.inp.span
         return o[:2] / 100.0 * span, float(1.0 / (1.0 + np.exp(-o[2]))), float(np.exp(o[3]) / 100.0 * self.inp.span)
 

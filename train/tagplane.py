@@ -345,7 +345,7 @@ def evaluate_tagplane(model, loader, device, inp: TagPlaneInput, tag_size_m_nomi
         if not keep.any():
             continue
         x, t, vis, coarse = x[keep], t[keep], vis[keep], coarse[keep]
-        o = model(x.to(device)).float().cpu()
+        o = model(x.to(device), coarse=coarse.to(device)).float().cpu()
         vis_ok += int(((o[:, 2] > 0).float() == vis).sum())
         n_vis += len(x)
         fine = (vis > 0.5) & (coarse < 0.5)
