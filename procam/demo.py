@@ -33,9 +33,10 @@ class DemoConfig:
     policies: tuple[str, ...] = ("model", "geometric", "structured-light", "oracle")
     """Policies in the report."""
     head: Literal["centroid", "pooled"] = "centroid"
-    """The network's head. centroid: TrainConfig's tp_head = centroid with tp_added_light and
-    tp_beta = 0.05, which learns the highlight's position from its footprint per pixel and
-    so needs far fewer steps (docs/design.md, "The demo's recipe"; also TrainConfig's
+    """The network's head. centroid: TrainConfig's tp_head = centroid with tp_added_light,
+    tp_prior and tp_beta = 0.05, which learns the highlight's position from its footprint per
+    pixel, starting from the footprints' analytic guess, and so needs far fewer steps
+    (docs/design.md, "The demo's recipe" and "The footprint prior"; also TrainConfig's
     default); pooled: tp_head = pooled without the added light, tp_beta = 0.5 (the earlier
     default head)."""
     lr: float = 2e-3
@@ -78,7 +79,7 @@ def run_demo(args) -> int:
     generate(cfg, out / "dataset", seed=cfg.seed, sequences=demo.sequences)
     print(f"[2/3] training ResNet-18 (tag plane, CPU) -> {out / 'run'}", flush=True)
     run = out / "run"
-    head = (dict(tp_head="centroid", tp_added_light=True, tp_beta=0.05) if demo.head == "centroid"
+    head = (dict(tp_head="centroid", tp_added_light=True, tp_prior=True, tp_beta=0.05) if demo.head == "centroid"
             else dict(tp_head="pooled", tp_added_light=False, tp_beta=0.5))
     tcfg = TrainConfig(data=str(out / "dataset"), out=str(run), epochs=demo.epochs,
                        frames_per_epoch=demo.frames_per_epoch, val_frames=demo.val_frames, device="cpu", seed=cfg.seed,
