@@ -127,6 +127,29 @@ def test_tagplane_kill_and_resume_with_persistent_workers(tiny_ds, tmp_path):
     # resuming with another crop would change the targets' units under the model: refused
     r = run_cli("train", *args, "--tp-span", "3.0", "--epochs", "4", "--out", tmp_path / "b", "--resume")
     assert r.returncode == 2 and "tp_span" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert ck["meta"]["tp_prior"] is True  # the default; the network would change under it
+    r = run_cli("train", *args, "--no-tp-prior", "--epochs", "4", "--out", tmp_path / "b", "--resume")
+    assert r.returncode == 2 and "tp_prior" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_a_run_from_before_the_prior_resumes(tiny_ds, tmp_path):
+    """A tag-plane run whose meta has no tp_prior (every run before it existed) is a run
+    without the prior: it resumes with --no-tp-prior and is refused with the prior."""
+    from gen.core.errors import ProcamError
+    from train.config import TrainConfig
+    from train.loop import train
+    from train.model import load_checkpoint
+
+    base = dict(data=str(tiny_ds), out=str(tmp_path / "run"), backbone="resnet18", weights="none", tp_size=48,
+                frames_per_epoch=16, batch_size=8, workers=0, threads=1, val_frames=4, device="cpu")
+    train(TrainConfig(**base, epochs=1, tp_prior=False), progress=False)
+    ck = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
+    del ck["meta"]["tp_prior"]
+    torch.save(ck, tmp_path / "run" / "last.pt")
+    with pytest.raises(ProcamError, match="tp_prior = False"):
+        train(TrainConfig(**base, epochs=2), resume=True, progress=False)
+    train(TrainConfig(**base, epochs=2, tp_prior=False), resume=True, progress=False)
+    assert load_checkpoint(tmp_path / "run" / "last.pt")["step"] == 4
 
 
 def test_checkpoint_round_trip_and_exact_resume(tiny_ds, tmp_path):

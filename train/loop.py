@@ -128,9 +128,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
         if old["dof"] != meta["dof"]:
             raise ProcamError("--data", f"dof {meta['dof']!r} does not match the run's model ({old['dof']!r})", cfg.data)
         for k in ("input", "backbone", "tp_size", "tp_span", "tp_coarse_span", "in_channels", "tp_head", "tp_prior"):
-            if old.get(k) != meta.get(k):  # the model or its targets' units would change under it
-                raise ProcamError("--resume", f"the run was trained with {k} = {old.get(k)!r}, this command asks "
-                                              f"for {meta.get(k)!r}", str(out), hint="resume with the run's settings")
+            none = False if k == "tp_prior" else None  # runs before the prior (and full/roi runs) have no tp_prior
+            was, now = old.get(k, none), meta.get(k, none)
+            if was != now:  # the model or its targets' units would change under it
+                raise ProcamError("--resume", f"the run was trained with {k} = {was!r}, this command asks "
+                                              f"for {now!r}", str(out), hint="resume with the run's settings")
         if old["manifest_hash"] != meta["manifest_hash"]:
             raise ProcamError("--data", "is not the dataset this run was trained on", cfg.data,
                               hint="resume with the same --data, or start a new --out")
