@@ -20,7 +20,7 @@ from .budget import RunClock
 from .config import TrainConfig, resolve_budget_s, resolve_device, resolve_recipe
 from .data import (FrameDataset, InputTransform, OnTheFlyDataset, SceneItems, dataset_dof, manifest_hash,
                    train_val_scenes)
-from .model import build_model, load_backbone_weights, load_checkpoint, save_checkpoint
+from .model import build_model, load_backbone_weights, load_checkpoint, meta_value, save_checkpoint
 
 METRICS = "metrics.csv"
 
@@ -128,8 +128,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
         if old["dof"] != meta["dof"]:
             raise ProcamError("--data", f"dof {meta['dof']!r} does not match the run's model ({old['dof']!r})", cfg.data)
         for k in ("input", "backbone", "tp_size", "tp_span", "tp_coarse_span", "in_channels", "tp_head", "tp_prior"):
-            none = False if k == "tp_prior" else None  # runs before the prior (and full/roi runs) have no tp_prior
-            was, now = old.get(k, none), meta.get(k, none)
+            was, now = meta_value(old, k), meta_value(meta, k)  # a key the run's meta lacks: its default
             if was != now:  # the model or its targets' units would change under it
                 raise ProcamError("--resume", f"the run was trained with {k} = {was!r}, this command asks "
                                               f"for {now!r}", str(out), hint="resume with the run's settings")

@@ -15,6 +15,14 @@ from gen.core.errors import ProcamError
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 _KEYS = {"model", "optimizer", "scheduler", "epoch", "step", "meta", "best"}  # what save_checkpoint writes
+META_DEFAULTS = {"tp_head": "pooled", "tp_prior": False, "in_channels": 6}
+"""What a key means when a checkpoint's meta lacks it (one written before the key existed, or a
+full/roi run, which has none of them)."""
+
+
+def meta_value(meta: dict, key: str):
+    """``meta[key]``, or :data:`META_DEFAULTS`'s value when it is absent (None if it has none)."""
+    return meta.get(key, META_DEFAULTS.get(key))
 _WEIGHTS = {"resnet18": "ResNet18_Weights", "resnet34": "ResNet34_Weights", "resnet50": "ResNet50_Weights"}
 
 
@@ -191,8 +199,8 @@ def footprint_displacement(logits: torch.Tensor) -> torch.Tensor:
 def build_model(meta: dict) -> nn.Module:
     """The (untrained) network a checkpoint's meta describes."""
     if meta["input"] == "tagplane":
-        return TagPlaneNet(meta["backbone"], int(meta.get("in_channels", 6)), meta.get("tp_head", "pooled"),
-                           bool(meta.get("tp_prior", False)), (float(meta["tp_span"]), float(meta["tp_coarse_span"])))
+        return TagPlaneNet(meta["backbone"], int(meta_value(meta, "in_channels")), meta_value(meta, "tp_head"),
+                           bool(meta_value(meta, "tp_prior")), (float(meta["tp_span"]), float(meta["tp_coarse_span"])))
     return OffsetRegressor(meta["backbone"], len(meta["axes"]))
 
 
@@ -339,11 +347,11 @@ def check_checkpoint(ck, field: str, path) -> dict:
             raise bad("meta.tp_coarse_span is smaller than meta.tp_span")
         if meta.get("in_channels") not in (6, 7):
             raise bad("meta.in_channels must be 6 (frame and ambient frame) or 7 (and the added light)")
-        if meta.get("tp_head", "pooled") not in TagPlaneNet.HEADS:
+        if meta_value(meta, "tp_head") not in TagPlaneNet.HEADS:
             raise bad(f"meta.tp_head must be one of {', '.join(TagPlaneNet.HEADS)}")
-        if not isinstance(meta.get("tp_prior", False), bool):
+        if not isinstance(meta_value(meta, "tp_prior"), bool):
             raise bad("meta.tp_prior must be true or false")
-        if meta.get("tp_prior") and (meta.get("tp_head") != "centroid" or meta["in_channels"] != 7):
+        if meta_value(meta, "tp_prior") and (meta_value(meta, "tp_head") != "centroid" or meta["in_channels"] != 7):
             raise bad("meta.tp_prior needs meta.tp_head centroid and meta.in_channels 7")
     with torch.device("meta"):
         want = {k: v.shape for k, v in build_model(meta).state_dict().items()}
