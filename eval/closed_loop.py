@@ -5,7 +5,8 @@ Trial i draws its scene from ``SeedSequence(seed, spawn_key=(1, i))``: dataset s
 believed = true ⊕ offset0; loop: pattern from the believed extrinsic and the tag pose ->
 re-render -> policy predicts c -> believed ← believed ⊕ step·c (step = alpha, shrunk by
 Kesten's rule after each reversal of the correction: EvalConfig.step_rule); stop when |c|
-(its translation part) < eps on ``confirm`` consecutive frames, or after max_iters updates. Every policy runs on the same trials,
+(its translation part) < eps on ``confirm`` consecutive frames (and, for a policy that reports
+its expected error, that error < EvalConfig.stop_sigma_m), or after max_iters updates. Every policy runs on the same trials,
 the same frames' noise and the same tag pose.
 """
 from __future__ import annotations
@@ -61,6 +62,9 @@ class TrialResult:
     sigmas_m: list[float] = field(default_factory=list)
     """The policy's own expected absolute error of each prediction (m, in the tag plane),
     for policies that report one (the tag-plane model); empty otherwise."""
+    unsure_frames: int = 0
+    """Frames whose correction was under eps but whose sigma was at or over
+    ``EvalConfig.stop_sigma_m``, so they did not count towards the stop."""
     iterations: int = 0
     converged: bool = False
     """The policy stopped itself (|prediction| < eps on ``confirm`` consecutive frames, or a
@@ -203,9 +207,13 @@ def _run_policy(res, policy, ecfg, fr, pipe, spec, view, amb, tag_px, T_cam_from
             break
         pn = float(np.linalg.norm(np.asarray(pred)[:3]))
         res.pred_norms_m.append(pn)
-        if getattr(policy, "last_sigma_m", None) is not None:
-            res.sigmas_m.append(float(policy.last_sigma_m))
-        below = below + 1 if pn < ecfg.eps_m else 0
+        sigma = getattr(policy, "last_sigma_m", None)
+        if sigma is not None:
+            res.sigmas_m.append(float(sigma))
+        unsure = sigma is not None and ecfg.stop_sigma_m > 0 and sigma >= ecfg.stop_sigma_m
+        if pn < ecfg.eps_m and unsure:
+            res.unsure_frames += 1
+        below = below + 1 if pn < ecfg.eps_m and not unsure else 0
         if below >= ecfg.confirm:
             res.converged = True
             break
@@ -256,7 +264,8 @@ def summarize(results: list[TrialResult], ecfg: EvalConfig) -> list[dict]:
     ``success_rate``: final error below ``success_m`` and not lost. ``false_stops``: the
     policy stopped itself while the error was still at least ``success_m``. ``lost``: it
     said it could not measure (or the tag was not found). ``tag_misses``: trials whose tag
-    the detector did not find in the ambient frame."""
+    the detector did not find in the ambient frame. ``sigma_held``: trials in which the
+    sigma gate (EvalConfig.stop_sigma_m) refused at least one frame under eps."""
     rows = []
     for name in dict.fromkeys(r.policy for r in results):
         rs = [r for r in results if r.policy == name]
@@ -276,6 +285,7 @@ def summarize(results: list[TrialResult], ecfg: EvalConfig) -> list[dict]:
             "median_iterations": float(np.median(conv)) if conv else float("nan"),
             "diverged": int(sum(r.diverged for r in rs)),
             "hit_max_iters": int(sum((not r.converged) and (not r.lost) for r in rs)),
+            "sigma_held": int(sum(r.unsure_frames > 0 for r in rs)),
             "median_images": float(np.median([r.images for r in rs])),
             "median_wall_s": float(np.median([r.wall_s for r in rs])),
             "median_initial_error_mm": float(np.median([r.errors_m[0] for r in rs])) * 1e3,
@@ -286,7 +296,8 @@ def summarize(results: list[TrialResult], ecfg: EvalConfig) -> list[dict]:
 SUMMARY_COLUMNS = (("policy", "policy", "{}"), ("trials", "trials", "{}"), ("median_images", "images", "{:.0f}"),
                    ("median_final_error_mm", "median mm", "{:.3f}"), ("p95_final_error_mm", "p95 mm", "{:.3f}"),
                    ("max_final_error_mm", "max mm", "{:.3f}"), ("median_final_rot_error_mrad", "rot mrad", "{:.3f}"),
-                   ("success_rate", "success", "{:.0%}"), ("false_stops", "false stops", "{}"), ("lost", "lost", "{}"),
+                   ("success_rate", "success", "{:.0%}"), ("false_stops", "false stops", "{}"),
+                   ("sigma_held", "σ held", "{}"), ("lost", "lost", "{}"),
                    ("tag_misses", "tag misses", "{}"), ("median_iterations", "iters", "{:g}"),
                    ("median_wall_s", "wall s", "{:.2f}"))
 

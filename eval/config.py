@@ -22,6 +22,13 @@ class EvalConfig:
     """Consecutive frames whose predicted correction must be below ``eps_m`` before the loop
     stops (each still applies its small step). 1 stops at the first; 2 costs one frame and
     turns one noisy small prediction far from the truth into another look, not a false stop."""
+    stop_sigma_m: float = 1e-3
+    """A policy that reports its own expected error (the tag-plane model's sigma) counts a
+    frame towards the stop only when that error is below this (m), so the loop never declares
+    convergence while the policy itself expects to be off by more than the success bar
+    (``success_m``, the default's value). Such a trial runs on (its steps still averaging) and,
+    if it never gets sure, ends at ``max_iters`` as not converged rather than as a false stop.
+    0 turns the gate off; policies without a sigma (geometric) are not gated."""
     step_rule: Literal["constant", "kesten"] = "kesten"
     """How the step shrinks. constant: every update applies α·c. kesten (Kesten 1958): update
     k applies α / (1 + n_k)·c, where n_k counts the updates so far whose correction pointed
@@ -67,6 +74,8 @@ class EvalConfig:
             out.append(("step_rule", "must be constant or kesten", self.step_rule))
         if self.confirm < 1:
             out.append(("confirm", "must be >= 1", self.confirm))
+        if not self.stop_sigma_m >= 0:
+            out.append(("stop_sigma_m", "must be >= 0 (m; 0 = off)", self.stop_sigma_m))
         if not self.eps_m > 0:
             out.append(("eps_m", "must be positive", self.eps_m))
         for p in self.policies:

@@ -269,6 +269,43 @@ def test_the_loop_stops_after_confirm_frames_under_eps():
     assert out[2].errors_m[3] == pytest.approx(out[2].errors_m[2], abs=1e-12)
 
 
+class _Unsure(_Scripted):
+    """A scripted policy that also reports an expected error (m) with each prediction, as the
+    tag-plane model does (``last_sigma_m``)."""
+
+    def __init__(self, preds, sigmas):
+        super().__init__(preds)
+        self.sigmas = list(sigmas)
+        self.last_sigma_m = None
+
+    def __call__(self, ctx):
+        self.last_sigma_m = self.sigmas.pop(0)
+        return super().__call__(ctx)
+
+
+def test_the_sigma_gate_holds_a_stop_the_policy_is_unsure_of():
+    """Frames predict 0 (under ε) with sigmas 2, 2, 0.5, 0.5 mm. With the gate at its default
+    (the 1 mm success bar) the two unsure frames do not count: the loop stops at the fourth
+    frame (confirm = 2), after 3 zero updates, and records 2 unsure frames. With the gate off
+    (0) it stops at the second frame. A policy that reports no sigma is never gated."""
+    cfg = cfg_at(128, 4)
+    preds, sigmas = [(0.0, 0.0)] * 4, [2e-3, 2e-3, 5e-4, 5e-4]
+    assert EvalConfig().stop_sigma_m == EvalConfig().success_m == 1e-3
+    ecfg = EvalConfig(trials=1, policies=(), tag_pose="truth")
+    (gated,) = run_trial(cfg, ecfg, 0, {"unsure": _Unsure(preds, sigmas)})
+    assert gated.converged and gated.iterations == 3 and gated.unsure_frames == 2
+    assert gated.sigmas_m == pytest.approx(sigmas)
+    (off,) = run_trial(cfg, dataclasses.replace(ecfg, stop_sigma_m=0.0), 0, {"unsure": _Unsure(preds, sigmas)})
+    assert off.converged and off.iterations == 1 and off.unsure_frames == 0
+    # never sure: runs to max_iters, not converged, so not a false stop
+    ecfg3 = dataclasses.replace(ecfg, max_iters=3)
+    (never,) = run_trial(cfg, ecfg3, 0, {"unsure": _Unsure([(0.0, 0.0)] * 4, [2e-3] * 4)})
+    assert not never.converged and never.iterations == 3 and not never.false_stop(ecfg.success_m)
+    from eval.closed_loop import summarize
+    assert summarize([never], ecfg3)[0]["sigma_held"] == 1
+    assert EvalConfig(stop_sigma_m=-1.0).check()[0][0] == "stop_sigma_m"
+
+
 class _Recording(_Scripted):
     """A scripted policy that also records the believed projector centre of each frame (m)."""
 
