@@ -255,6 +255,41 @@ def test_on_the_fly_frame_is_fast_and_labelled(small_spec, renderers):
     assert label4 == label and not np.array_equal(img, img4)
 
 
+def test_a_veil_adds_the_same_room_light_to_both_frames(small_spec, renderers):
+    """draw_frame's veil v adds v x the window's mean ambient (linear RGB) to every pixel of
+    the frame and of the ambient frame, and changes nothing else: with a noise-free camera
+    the veiled frames, back in linear light, are the plain ones plus that constant, to the
+    sRGB quantisation (half a code step: 0.5/255 in sRGB, at most about 2e-3 in linear light
+    per frame, that is 0.5/255 times the slope of the sRGB curve at the pixel's level), and
+    the draws (offset, labels) are the same."""
+    from gen.core.camera_pipeline import CameraPipeline, srgb_to_linear
+    from gen.core.transport import draw_frame
+
+    comp = renderers[0].compositor
+    region = (32, 24, 224, 216)
+    cam = CameraPipeline()
+    plain = draw_frame(comp, np.random.default_rng(7), 0.01, "xy", pipeline=cam, region=region, ambient=True)
+    veiled = draw_frame(comp, np.random.default_rng(7), 0.01, "xy", pipeline=cam, region=region, ambient=True, veil=0.5)
+    assert veiled[1] == plain[1]
+    sheen = 0.5 * comp.ambient(None, region).reshape(-1, 3).mean(axis=0)
+    assert sheen.min() > 0.01  # a veil well above the quantisation
+    def half_step(u8):  # half an sRGB code step in linear light (slope of the curve, 2 % margin)
+        x = u8.astype(np.float64) / 255.0
+        slope = np.where(x <= 0.04045, 1 / 12.92, 2.4 / 1.055 * ((x + 0.055) / 1.055) ** 1.4)
+        return 1.02 * 0.5 / 255.0 * slope
+
+    tol = {}
+    for k in (0, 2):  # the frame and the ambient frame
+        a, b = srgb_to_linear(plain[k]), srgb_to_linear(veiled[k])
+        tol[k] = half_step(plain[k]) + half_step(veiled[k])
+        ok = veiled[k] < 255  # away from the clip at white
+        assert ok.mean() > 0.99 and np.all(np.abs((b - a) - sheen)[ok] <= tol[k][ok])
+    # the projector's added light is unchanged, to the four frames' quantisation
+    added = lambda f: srgb_to_linear(f[0]) - srgb_to_linear(f[2])  # noqa: E731
+    ok = (veiled[0] < 255) & (veiled[2] < 255)
+    assert np.all(np.abs(added(veiled) - added(plain))[ok] <= (tol[0] + tol[2])[ok])
+
+
 def test_region_composite_is_the_full_composite_cut_out(small_spec, renderers):
     from gen.core.camera_pipeline import CameraPipeline, apply as apply_pipe
 

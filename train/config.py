@@ -63,6 +63,15 @@ class TrainConfig:
     """tagplane: largest optical blur of a re-drawn camera (Gaussian sigma, camera px)."""
     tp_camera_jpeg_min: int = 45
     """tagplane: lowest JPEG quality of a re-drawn camera (drawn in [this, 100])."""
+    tp_veil_fraction: float = 0.0
+    """tagplane: fraction of training items given a veil (gen.core.transport.draw_frame's
+    ``veil``): light that the projector does not change, added to both frames, as a glossy
+    tag's or table's reflection of the room, or a lens's glare. It hides the highlight's light
+    on dark ink, so the network must find the highlight's hidden edges from the visible ones;
+    0 = never."""
+    tp_veil: float = 0.3
+    """tagplane: largest veil, as a fraction of the window's mean ambient light (each veiled
+    item draws its own in [0, this])."""
     val_frames: int = 128
     """tagplane: validation items (drawn once from the validation scenes, through the detector)."""
     full_size: int = 700
@@ -134,6 +143,10 @@ class TrainConfig:
         if self.input == "tagplane" and self.tp_head == "centroid" and self.tp_prior and not self.tp_added_light:
             out.append(("tp_prior", "needs tp_added_light (the highlight's prior is the added light); "
                                     "pass --no-tp-prior or --tp-added-light", self.tp_prior))
+        if not 0 <= self.tp_veil_fraction <= 1:
+            out.append(("tp_veil_fraction", "must lie in [0, 1]", self.tp_veil_fraction))
+        if not 0 <= self.tp_veil <= 5:
+            out.append(("tp_veil", "must lie in [0, 5] (fraction of the mean ambient)", self.tp_veil))
         if not 0 <= self.tp_camera_fraction <= 1:
             out.append(("tp_camera_fraction", "must lie in [0, 1]", self.tp_camera_fraction))
         if not 0 <= self.tp_camera_noise <= 0.1:

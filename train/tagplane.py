@@ -178,7 +178,9 @@ class TagPlaneDataset(SceneItems):
     fine view (or, with probability ``coarse_fraction``, the coarse one), an offset whose
     size is drawn in tag sides (mostly the loop's endgame, some past the fine view so that
     the visibility output learns both answers), re-lit lamps and world, the scene's camera
-    pipeline, then the frame and the ambient frame. ``corners``: ``"jitter"`` rectifies with
+    pipeline (or a re-drawn one: ``camera``), a veil with probability ``veil[0]`` (its
+    strength drawn in [0, ``veil[1]``]: gen.core.transport.draw_frame), then the frame and the
+    ambient frame. ``corners``: ``"jitter"`` rectifies with
     the true tag corners plus Gaussian noise of a std drawn in ``[0, corner_noise_px]``
     (the detector's error, so the network learns to read the tag's own position in the
     crop); ``"detect"`` finds the tag in the ambient frame as a rig does (validation).
@@ -193,7 +195,8 @@ class TagPlaneDataset(SceneItems):
 
     def __init__(self, root, scenes, n: int, seed: int, inp: TagPlaneInput, coarse_fraction: float = 0.2,
                  corner_noise_px: float = 0.5, do_augment: bool = True, corners: str = "jitter",
-                 relight: bool = True, camera: CameraRedraw | None = None, masks: bool = False):
+                 relight: bool = True, camera: CameraRedraw | None = None, masks: bool = False,
+                 veil: tuple[float, float] = (0.0, 0.0)):
         from gen.core.dataset_format import load_manifest, read_labels
 
         self.root = Path(root)
@@ -217,6 +220,7 @@ class TagPlaneDataset(SceneItems):
         self.coarse_fraction, self.corner_noise_px = coarse_fraction, corner_noise_px
         self.do_augment, self.corners = do_augment, corners
         self.camera, self.masks = camera, masks
+        self.veil_fraction, self.veil_max = veil
         self.epoch = 0
 
     def draw_scene(self, rng: np.random.Generator) -> str:
@@ -241,6 +245,10 @@ class TagPlaneDataset(SceneItems):
         pipe = CameraPipeline(**{k: tuple(v) if isinstance(v, list) else v for k, v in self.pipelines[sid].items()})
         if self.camera is not None:
             pipe = self.camera(pipe, rng)
+        veil = 0.0
+        if self.veil_fraction > 0:  # two draws, only when veiling is on (else the stream is as before)
+            u = rng.random(2)
+            veil = float(u[1] * self.veil_max) if u[0] < self.veil_fraction else 0.0
         comp = self._compositor(sid)
         spec = comp.spec
         span = self.inp.coarse_span if coarse else self.inp.span
@@ -248,7 +256,7 @@ class TagPlaneDataset(SceneItems):
                                   spec.camera.height, margin=12) or (0, 0, spec.camera.width, spec.camera.height)
         shrink = min(1.0, r_tag)
         img, row, amb = draw_frame(comp, rng, r_tag * spec.tag.size_m, self.dof, self.rot_rad * shrink, pipeline=pipe,
-                                   region=region, relight=self.relight, ambient=True)
+                                   region=region, relight=self.relight, ambient=True, veil=veil)
         return img, amb, region[:2], row, coarse, rng
 
     def __getitem__(self, i):

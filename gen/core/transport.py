@@ -519,7 +519,7 @@ def load_compositor(scene_dir) -> Compositor:
 
 def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m: float, dof: str = "xy",
                rot_range_rad: float = 0.0, pipeline=None, T_cam_from_tag: np.ndarray | None = None,
-               region=None, relight=None, ambient: bool = False, offset=None):
+               region=None, relight=None, ambient: bool = False, offset=None, veil: float = 0.0):
     """An on-the-fly training frame: a new offset, composited (milliseconds).
 
     ``relight`` (a LightRanges or gen.config.RandomizeConfig, e.g. :func:`relight_ranges`) re-draws the
@@ -533,7 +533,10 @@ def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m:
     stay those of the full frame). ``ambient``: also return the same scene's frame with the
     projector showing black (same light and pipeline, its own noise, drawn after the
     frame's), as ``(img, labels, ambient_img)``. ``offset`` (len(dof's axes),): use this
-    offset instead of drawing one.
+    offset instead of drawing one. ``veil``: add this fraction of the window's mean ambient
+    light (linear RGB, the room's colour) to every pixel of both frames, before the camera: a
+    sheen that the projector's light does not change, as a glossy surface's reflection of the
+    room or a lens's veiling glare (it lowers the added light's contrast most on dark ink).
     """
     from gen.core.camera_pipeline import CameraPipeline, apply
     from gen.core.pattern import highlight_emission, highlight_support
@@ -551,7 +554,12 @@ def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m:
     origin = (0, 0) if region is None else region[:2]
     size = (spec.camera.width, spec.camera.height)
     room = compositor.ambient(gains, region) if ambient and region is not None else None  # shared by both frames
-    img = apply(compositor.composite(emission, region, gains, support=support, ambient=room), pipeline, rng,
+    sheen = None
+    if veil > 0:
+        lit = room if room is not None else compositor.ambient(gains, region)
+        sheen = np.float32(veil) * lit.reshape(-1, 3).mean(axis=0).astype(np.float32)
+    veiled = (lambda x: x) if sheen is None else (lambda x: x + sheen)  # noqa: E731
+    img = apply(veiled(compositor.composite(emission, region, gains, support=support, ambient=room)), pipeline, rng,
                 origin=origin, frame_size=size)
     labels = frame_labels(spec, T_b, T_cam_from_tag, dof=dof)
     if not ambient:
@@ -559,7 +567,8 @@ def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m:
     from gen.core.pattern import projector_emission
 
     black = projector_emission(spec.projector, np.zeros((spec.projector.height, spec.projector.width, 1), np.float32))
-    amb = apply(compositor.composite(black, region, gains, ambient=room), pipeline, rng, origin=origin, frame_size=size)
+    amb = apply(veiled(compositor.composite(black, region, gains, ambient=room)), pipeline, rng, origin=origin,
+                frame_size=size)
     return img, labels, amb
 
 
