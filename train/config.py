@@ -63,6 +63,12 @@ class TrainConfig:
     """tagplane: largest optical blur of a re-drawn camera (Gaussian sigma, camera px)."""
     tp_camera_jpeg_min: int = 45
     """tagplane: lowest JPEG quality of a re-drawn camera (drawn in [this, 100])."""
+    tp_light_level_max: float = 0.0
+    """tagplane: the largest room light level (the factor on world strength and lamp power,
+    gen.config.RandomizeConfig.light_level) that items are relit with: each item draws its level
+    uniformly from the dataset's lowest to this, instead of over the dataset's own range. A
+    brighter room lowers the projector's light against the room's, which with a noisy camera
+    hides the highlight's light on dark ink. 0 = the dataset's own range."""
     tp_veil_fraction: float = 0.0
     """tagplane: fraction of training items given a veil (gen.core.transport.draw_frame's
     ``veil``): light that the projector does not change, added to both frames, as a glossy
@@ -143,6 +149,8 @@ class TrainConfig:
         if self.input == "tagplane" and self.tp_head == "centroid" and self.tp_prior and not self.tp_added_light:
             out.append(("tp_prior", "needs tp_added_light (the highlight's prior is the added light); "
                                     "pass --no-tp-prior or --tp-added-light", self.tp_prior))
+        if not 0 <= self.tp_light_level_max <= 100:
+            out.append(("tp_light_level_max", "must lie in [0, 100] (0 = the dataset's range)", self.tp_light_level_max))
         if not 0 <= self.tp_veil_fraction <= 1:
             out.append(("tp_veil_fraction", "must lie in [0, 1]", self.tp_veil_fraction))
         if not 0 <= self.tp_veil <= 5:

@@ -178,7 +178,8 @@ class TagPlaneDataset(SceneItems):
     fine view (or, with probability ``coarse_fraction``, the coarse one), an offset whose
     size is drawn in tag sides (mostly the loop's endgame, some past the fine view so that
     the visibility output learns both answers), re-lit lamps and world, the scene's camera
-    pipeline (or a re-drawn one: ``camera``), a veil with probability ``veil[0]`` (its
+    pipeline (or a re-drawn one: ``camera``; lamps and world relit up to ``light_level_max``
+    when set, else over the dataset's range), a veil with probability ``veil[0]`` (its
     strength drawn in [0, ``veil[1]``]: gen.core.transport.draw_frame), then the frame and the
     ambient frame. ``corners``: ``"jitter"`` rectifies with
     the true tag corners plus Gaussian noise of a std drawn in ``[0, corner_noise_px]``
@@ -196,7 +197,7 @@ class TagPlaneDataset(SceneItems):
     def __init__(self, root, scenes, n: int, seed: int, inp: TagPlaneInput, coarse_fraction: float = 0.2,
                  corner_noise_px: float = 0.5, do_augment: bool = True, corners: str = "jitter",
                  relight: bool = True, camera: CameraRedraw | None = None, masks: bool = False,
-                 veil: tuple[float, float] = (0.0, 0.0)):
+                 veil: tuple[float, float] = (0.0, 0.0), light_level_max: float = 0.0):
         from gen.core.dataset_format import load_manifest, read_labels
 
         self.root = Path(root)
@@ -216,6 +217,9 @@ class TagPlaneDataset(SceneItems):
         from gen.core.transport import relight_ranges
 
         self.relight = relight_ranges(man["config"]) if relight else None
+        if self.relight is not None and light_level_max > 0:  # a wider range of rooms than the dataset's
+            lo = self.relight.light_level[0]
+            self.relight = dataclasses.replace(self.relight, light_level=(lo, max(lo, float(light_level_max))))
         self.n, self.seed, self.inp = n, seed, inp
         self.coarse_fraction, self.corner_noise_px = coarse_fraction, corner_noise_px
         self.do_augment, self.corners = do_augment, corners
