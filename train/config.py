@@ -63,12 +63,14 @@ class TrainConfig:
     """tagplane: largest optical blur of a re-drawn camera (Gaussian sigma, camera px)."""
     tp_camera_jpeg_min: int = 45
     """tagplane: lowest JPEG quality of a re-drawn camera (drawn in [this, 100])."""
-    tp_light_level_max: float = 0.0
+    tp_light_level_max: float = 4.0
     """tagplane: the largest room light level (the factor on world strength and lamp power,
-    gen.config.RandomizeConfig.light_level) that items are relit with: each item draws its level
-    uniformly from the dataset's lowest to this, instead of over the dataset's own range. A
-    brighter room lowers the projector's light against the room's, which with a noisy camera
-    hides the highlight's light on dark ink. 0 = the dataset's own range."""
+    gen.config.RandomizeConfig.light_level; default.toml draws 0.6-1.6) that training items
+    are relit with: each item draws its level uniformly from the dataset's lowest to this,
+    instead of over the dataset's own range (validation keeps the dataset's). A brighter room
+    lowers the projector's light against the room's, which with a noisy camera hides the
+    highlight's light on dark ink, where its edges lie when it is on the tag. 0 = the
+    dataset's own range (the recipe before 12-21). docs/design.md, "Brighter rooms"."""
     tp_veil_fraction: float = 0.0
     """tagplane: fraction of training items given a veil (gen.core.transport.draw_frame's
     ``veil``): light that the projector does not change, added to both frames, as a glossy
