@@ -364,3 +364,35 @@ def test_time_budget_binds_in_the_loop_and_changes_nothing_when_it_does_not(tiny
     # a finished run resumed takes no further step
     train(small_cfg(tiny_ds, tmp_path / "c", **binding), resume=True, progress=False)
     assert load_checkpoint(tmp_path / "c" / "last.pt")["step"] == ck["step"]
+
+
+def test_brighter_rooms_relight_items_up_to_the_level_asked(tiny_ds):
+    """``tp_light_level_max`` widens only the level an item is relit with: the dataset's own
+    range (default.toml: 0.6-1.6) becomes (0.6, max), the other light ranges stay, 0 keeps the
+    dataset's range, and validation items (built without it) keep it too. Known answer on the
+    pixels: the same item (seed, index) relit brighter has, after the camera's metering, less
+    projector light against the room, so its added light (train.tagplane.added_light, P/A) on
+    the highlight falls. P/A scales as 1/level, and the mean of 1/level over a uniform level
+    falls from ln(1.6/0.6)/1.0 = 0.98 to ln(4/0.6)/3.4 = 0.56, a ratio of 0.57; the bound, 0.8,
+    leaves room for the scatter of a median over 40 items and for the plateau's clipping."""
+    from train.data import train_val_scenes
+    from train.tagplane import TagPlaneDataset, TagPlaneInput, added_light
+
+    fit, _ = train_val_scenes(tiny_ds, 0.15)
+    inp = TagPlaneInput(96, 2.0, 6.0, True)
+    plain = TagPlaneDataset(tiny_ds, fit, 40, 1, inp, 0.0, do_augment=False)
+    bright = TagPlaneDataset(tiny_ds, fit, 40, 1, inp, 0.0, do_augment=False, light_level_max=4.0)
+    assert plain.relight.light_level == (0.6, 1.6) and bright.relight.light_level == (0.6, 4.0)
+    assert dataclasses.replace(bright.relight, light_level=(0.6, 1.6)) == plain.relight
+    assert TagPlaneDataset(tiny_ds, fit, 4, 1, inp, 0.0, light_level_max=0.0).relight == plain.relight
+    levels = {}
+    for name, ds in (("plain", plain), ("bright", bright)):
+        lit = []
+        for i in range(40):
+            img, amb, origin, row, coarse, rng = ds.draw(i)
+            x = inp.crop_pair(img, amb, np.asarray(row["tag_corners_px"], float), origin=tuple(int(v) for v in origin))
+            L = added_light(x).astype(float) / 255.0
+            lit.append(np.percentile(L, 97))  # the highlight's plateau where it is in the crop
+        levels[name] = np.median(lit)
+    g = {k: v / (1 - v) for k, v in levels.items()}  # back to P/A
+    assert g["bright"] < 0.8 * g["plain"], g
