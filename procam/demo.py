@@ -2,7 +2,8 @@
 
 The one command that spans the layers, so it lives on the top floor. Its sizes are a
 :class:`DemoConfig`; training is TrainConfig's CPU recipe (docs/design.md, "The learned
-corrector") shortened by those sizes.
+corrector") shortened by those sizes, relit over the dataset's own room light range
+(``DemoConfig.light_level_max``).
 """
 from __future__ import annotations
 
