@@ -304,6 +304,9 @@ def test_the_sigma_gate_holds_a_stop_the_policy_is_unsure_of():
     from eval.closed_loop import summarize
     assert summarize([never], ecfg3)[0]["sigma_held"] == 1
     assert EvalConfig(stop_sigma_m=-1.0).check()[0][0] == "stop_sigma_m"
+    # no sigma reported (geometric, a scripted policy): the gate never applies
+    (plain,) = run_trial(cfg, ecfg, 0, {"scripted": _Scripted(preds)})
+    assert plain.converged and plain.iterations == 1 and plain.unsure_frames == 0 and plain.sigmas_m == []
 
 
 class _Recording(_Scripted):

@@ -259,9 +259,8 @@ def test_a_veil_adds_the_same_room_light_to_both_frames(small_spec, renderers):
     """draw_frame's veil v adds v x the window's mean ambient (linear RGB) to every pixel of
     the frame and of the ambient frame, and changes nothing else: with a noise-free camera
     the veiled frames, back in linear light, are the plain ones plus that constant, to the
-    sRGB quantisation (half a code step: 0.5/255 in sRGB, at most about 2e-3 in linear light
-    per frame, that is 0.5/255 times the slope of the sRGB curve at the pixel's level), and
-    the draws (offset, labels) are the same."""
+    sRGB quantisation (half a code step per frame: 0.5/255 times the slope of the sRGB curve
+    at the pixel's level, in linear light), and the draws (offset, labels) are the same."""
     from gen.core.camera_pipeline import CameraPipeline, srgb_to_linear
     from gen.core.transport import draw_frame
 
