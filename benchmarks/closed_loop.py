@@ -22,6 +22,7 @@ so the highlight starts half or wholly off the tag. Its records go to
 Usage: .venv/bin/python benchmarks/closed_loop.py --model RUN/best.pt [--paper-model P.pt]
        [--domains default paper ...] [--trials N] [--tag-pose detector truth plane] [--out DIR]
        [--offset-range M] [--plane-sigma S] [--stop-sigma S] [--tag-refine image-model|plain]
+       [--captures N]
 """
 from __future__ import annotations
 
@@ -96,7 +97,8 @@ def _record(r) -> dict:
 
 def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int, offset_range_m=None,
                  plane_sigma_m: float = EvalConfig.plane_sigma_m, tag_refine: str = EvalConfig.tag_refine,
-                 bases_samples: int | None = None, stop_sigma_m: float = EvalConfig.stop_sigma_m):
+                 bases_samples: int | None = None, stop_sigma_m: float = EvalConfig.stop_sigma_m,
+                 captures: int = EvalConfig.captures):
     from tqdm import tqdm
 
     from eval.closed_loop import TrialResult, run_trial, summarize
@@ -105,10 +107,10 @@ def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int
     cfg = load_config(config)
     stem = name.replace(' ', '_')
     ecfg = EvalConfig(trials=trials, seed=seed, policies=(), plane_sigma_m=plane_sigma_m, tag_refine=tag_refine,
-                      stop_sigma_m=stop_sigma_m)
+                      stop_sigma_m=stop_sigma_m, captures=captures)
     head = {"seed": seed, "tag_poses": list(tag_poses), "policies": list(policies), "config": str(config),
             "eps_m": ecfg.eps_m, "confirm": ecfg.confirm, "stop_sigma_m": ecfg.stop_sigma_m, "alpha": ecfg.alpha,
-            "step_rule": ecfg.step_rule, "tag_refine": ecfg.tag_refine}
+            "step_rule": ecfg.step_rule, "tag_refine": ecfg.tag_refine, "captures": ecfg.captures}
     if offset_range_m is not None:
         cfg = dataclasses.replace(cfg, sequence=dataclasses.replace(cfg.sequence, offset_range_m=offset_range_m))
         stem += f"_offset{offset_range_m:g}"
@@ -124,7 +126,8 @@ def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int
     if path.is_file():
         lines = path.read_text().splitlines()
         if not lines or json.loads(lines[0]) != {"run": head}:
-            raise SystemExit(f"{path}: holds another run (seed, tag poses, policies, config, stopping rule or tag refinement differ); "
+            raise SystemExit(f"{path}: holds another run (seed, tag poses, policies, config, stopping rule, tag refinement "
+                             "or captures differ); "
                              "use another --out")
         for line in lines[1:]:
             try:
@@ -165,6 +168,8 @@ def main():
     ap.add_argument("--stop-sigma", type=float, default=EvalConfig.stop_sigma_m,
                     help="the sigma gate: a model frame counts towards the stop only when its expected error is "
                          "below this (m; 0 = off; eval.config.EvalConfig.stop_sigma_m)")
+    ap.add_argument("--captures", type=int, default=EvalConfig.captures,
+                    help="camera frames averaged per look (eval.config.EvalConfig.captures)")
     ap.add_argument("--plane-sigma", type=float, default=EvalConfig.plane_sigma_m,
                     help="--tag-pose plane: the calibrated table plane's offset error, standard deviation (m)")
     ap.add_argument("--tag-refine", default=EvalConfig.tag_refine, choices=["image-model", "plain"],
@@ -185,6 +190,8 @@ def main():
         ap.error(f"--bases-samples: must be > 0, got {args.bases_samples}")
     if not args.stop_sigma >= 0:
         ap.error(f"--stop-sigma: must be >= 0 (m), got {args.stop_sigma}")
+    if args.captures < 1:
+        ap.error(f"--captures: must be >= 1, got {args.captures}")
     if not args.plane_sigma >= 0:
         ap.error(f"--plane-sigma: must be >= 0 (m), got {args.plane_sigma}")
     from gen.config import load_config
@@ -212,7 +219,7 @@ def main():
         policies.update(make_policies(args.policies, dof))
         tables, wall = domain_table(name, config, args.trials or n, policies, tuple(args.tag_pose), out, args.seed,
                                     args.offset_range, args.plane_sigma, args.tag_refine, args.bases_samples,
-                                    args.stop_sigma)
+                                    args.stop_sigma, args.captures)
         if args.offset_range is not None:
             name = f"{name}, offsets ±{args.offset_range:g} m"
         if args.bases_samples is not None:

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gen.core import geometry as geo
-from gen.core.camera_pipeline import apply
+from gen.core.camera_pipeline import capture
 from gen.core.detect import find_tag, tag_pose_from_corners, tag_pose_on_plane
 from gen.core.errors import ProcamError
 
@@ -136,7 +136,7 @@ def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool =
     T_true = spec.projector.T
     view = (rig_view or RigView.from_spec)(spec, seq.dof)
     black = np.zeros((spec.projector.height, spec.projector.width, 3), np.float32)
-    amb = SimRig(spec, fr, pipe, np.random.default_rng(noise_seed)).project_capture(black)
+    amb = SimRig(spec, fr, pipe, np.random.default_rng(noise_seed), ecfg.captures).project_capture(black)
     # the tag is found once per trial, in the ambient frame (the highlight can hide its code)
     tag_det = find_tag(amb, view.tag.family, view.tag.tag_id, image_model=ecfg.tag_refine == "image-model")
     results = []
@@ -183,7 +183,8 @@ def _run_policy(res, policy, ecfg, fr, pipe, spec, view, amb, tag_px, T_cam_from
         return
     if hasattr(policy, "calibrate"):  # one-shot methods (structured light)
         record(T_b)
-        T_new, res.images = policy.calibrate(view, SimRig(spec, fr, pipe, frame_rng), T_cam_from_tag)
+        T_new, patterns = policy.calibrate(view, SimRig(spec, fr, pipe, frame_rng, ecfg.captures), T_cam_from_tag)
+        res.images = patterns * ecfg.captures
         if T_new is None:  # decoding failed: the method says it cannot measure
             res.lost = True
         else:
@@ -197,8 +198,8 @@ def _run_policy(res, policy, ecfg, fr, pipe, spec, view, amb, tag_px, T_cam_from
     reversals, prev = 0, None  # the step rule's state (EvalConfig.step_rule)
     for it in range(ecfg.max_iters + 1):
         record(T_b)
-        img = apply(fr.frame(T_b, T_cam_from_tag), pipe, frame_rng)
-        res.images += 1
+        img = capture(fr.frame(T_b, T_cam_from_tag), pipe, frame_rng, ecfg.captures)
+        res.images += ecfg.captures
         if keep_frames:
             res.frames.append(img)
         pred = policy(Context(view, img, T_b.copy(), amb, tag_px.copy(), T_cam_from_tag.copy()))

@@ -39,6 +39,10 @@ class EvalConfig:
     """At most this many updates per trial."""
     seed: int = 0
     """Root seed of the trials (disjoint from the dataset's scene streams)."""
+    captures: int = 1
+    """Camera frames averaged per look (the ambient frame and each iteration's frame), as a
+    rig averages a static scene's stream to beat sensor noise
+    (gen.core.camera_pipeline.capture). 1: one frame, the paper's protocol."""
     renderer: Literal["transport", "cycles"] = "transport"
     """transport: one Cycles render per trial, composites per iteration; cycles: full renders."""
     policies: tuple[str, ...] = ("model", "geometric", "oracle")
@@ -72,6 +76,8 @@ class EvalConfig:
             out.append(("max_iters", "must be >= 1", self.max_iters))
         if self.step_rule not in ("constant", "kesten"):
             out.append(("step_rule", "must be constant or kesten", self.step_rule))
+        if self.captures < 1:
+            out.append(("captures", "must be >= 1", self.captures))
         if self.confirm < 1:
             out.append(("confirm", "must be >= 1", self.confirm))
         if not self.stop_sigma_m >= 0:

@@ -66,17 +66,19 @@ class SimRig:
     """The simulated physical rig: projects a pattern with the true projector, captures a frame.
 
     ``fr``: a gen.render.FrameRenderer of the trial's scene; ``pipe``: the camera pipeline;
-    ``rng``: the camera noise stream. Policies call :meth:`project_capture` only.
+    ``rng``: the camera noise stream; ``frames``: camera frames averaged per capture
+    (gen.core.camera_pipeline.capture; EvalConfig.captures). Policies call
+    :meth:`project_capture` only.
     """
 
-    def __init__(self, spec, fr, pipe, rng: np.random.Generator):
-        self._spec, self._fr, self._pipe, self._rng = spec, fr, pipe, rng
+    def __init__(self, spec, fr, pipe, rng: np.random.Generator, frames: int = 1):
+        self._spec, self._fr, self._pipe, self._rng, self._frames = spec, fr, pipe, rng, frames
 
     def project_capture(self, pattern: np.ndarray) -> np.ndarray:
         """Show ``pattern`` ((Hp, Wp) or (Hp, Wp, 3), uint8 or float in [0, 1]) -> sRGB uint8 frame (H, W, 3).
 
         The projector's own response (black level, gamma, blur) is applied, as a real one does."""
-        from gen.core.camera_pipeline import apply
+        from gen.core.camera_pipeline import capture
         from gen.core.pattern import projector_emission
 
         x = np.asarray(pattern)
@@ -85,4 +87,4 @@ class SimRig:
         e = e[..., None] if e.ndim == 2 else e
         if self._fr.renderer != "transport" and e.shape[-1] == 1:  # Cycles takes RGB images
             e = np.repeat(e, 3, axis=2)
-        return apply(self._fr.frame_emission(e), self._pipe, self._rng)
+        return capture(self._fr.frame_emission(e), self._pipe, self._rng, self._frames)

@@ -322,6 +322,37 @@ class _Recording(_Scripted):
         return super().__call__(ctx)
 
 
+class _Keeps(_Scripted):
+    """A scripted policy that keeps the frames it is handed (float, sRGB levels)."""
+
+    def __init__(self, preds):
+        super().__init__(preds)
+        self.frames = []
+
+    def __call__(self, ctx):
+        self.frames.append(ctx.image.astype(float))
+        return super().__call__(ctx)
+
+
+def test_averaged_captures_halve_the_loops_frame_noise_at_four():
+    """EvalConfig.captures = 4: each look is the mean of 4 frames, so two looks at the same
+    pose (α 1, a zero prediction) differ by half the noise of single frames, and the trial
+    counts 4 images a look. Expected ratio 0.50: sensor noise is independent per frame, and
+    rounding the average adds 1/sqrt(12) of a level per look, 0.003 of the ratio here; the
+    JPEG round trip (quality 75-100, gen.config's default range) is not a sum of independent draws, hence
+    ± 0.03 (a 128 x 128 x 3 difference's std is known to about 0.5 %)."""
+    cfg = cfg_at(128, 4)
+    spread = {}
+    for n in (1, 4):
+        keep = _Keeps([(0.0, 0.0)] * 2)
+        ecfg = EvalConfig(trials=1, policies=(), tag_pose="truth", captures=n, alpha=1.0)
+        (r,) = run_trial(cfg, ecfg, 0, {"keeps": keep})
+        assert r.converged and r.iterations == 1 and r.images == 2 * n
+        spread[n] = float((keep.frames[1] - keep.frames[0]).std())
+    assert abs(spread[4] / spread[1] - 0.50) < 0.03, spread
+    assert EvalConfig(captures=0).check()[0][0] == "captures"
+
+
 @pytest.mark.parametrize("rule, steps_mm", [
     # constant: α = 0.5 of every 4 mm correction
     ("constant", [2.0, 2.0, 2.0, 2.0, 2.0]),

@@ -133,6 +133,32 @@ def test_camera_pipeline_meter_gain():
     assert np.array_equal(c, apply(img * 8.0, CameraPipeline(), None))
 
 
+def test_averaged_captures_cut_the_noise_by_the_square_root_of_their_count():
+    """capture(frames=N): N noise draws averaged, so the noise's std falls as 1/sqrt(N).
+
+    A flat grey of linear 0.18 under read noise 0.02 alone: the sRGB curve's slope there is
+    about 305 per unit, so one frame's noise is about 6.1 of 255, sixteen frames' 1.52; the
+    average's own rounding adds 1/sqrt(12) of a level in quadrature, so the expected ratio is
+    sqrt(1.52² + 0.083) / sqrt(6.1² + 0.083) = 0.254 (each frame's rounding averages out with
+    the noise). Over 64 x 64 x 3 values a std is known to within about 1 %, so the ratio is
+    asserted in 0.254 ± 0.012 (over 3 % of it in each direction, 3 of those standard errors).
+    One frame is apply() itself, with the same draws.
+    """
+    from gen.core.camera_pipeline import capture
+
+    img = np.full((64, 64, 3), 0.18, np.float32)
+    cam = CameraPipeline(read_noise=0.02)
+    one = capture(img, cam, np.random.default_rng(3), frames=1)
+    assert np.array_equal(one, apply(img, cam, np.random.default_rng(3)))
+    sixteen = capture(img, cam, np.random.default_rng(3), frames=16)
+    assert sixteen.dtype == np.uint8 and sixteen.shape == img.shape
+    assert abs(float(sixteen.mean()) - float(one.mean())) < 0.5  # the level is kept
+    ratio = float(sixteen.astype(float).std()) / float(one.astype(float).std())
+    assert abs(ratio - 0.254) < 0.012, ratio
+    with pytest.raises(ValueError, match="frames"):
+        capture(img, cam, np.random.default_rng(3), frames=0)
+
+
 HEADROOM_BAND = (-0.03, 0.03)
 
 

@@ -157,6 +157,27 @@ def apply(linear_rgb: np.ndarray, cam: CameraPipeline, rng: np.random.Generator 
     return out
 
 
+def capture(linear_rgb: np.ndarray, cam: CameraPipeline, rng: np.random.Generator | None,
+            frames: int = 1) -> np.ndarray:
+    """``frames`` camera frames of a static scene, averaged: sRGB uint8 (H, W, 3).
+
+    Each frame is :func:`apply` with its own noise draw (and its own JPEG round trip); their
+    sRGB values are averaged and rounded, as a rig averages the frames a camera streams to
+    beat sensor noise (noise std / sqrt(frames) where it dominates; fixed effects, the
+    vignette, blur and the JPEG's blocking of the clean image, do not average out).
+    ``frames`` 1 is :func:`apply` itself, the same draws.
+    """
+    if frames < 1:
+        raise ValueError(f"capture: frames must be >= 1, got {frames}")
+    if frames == 1:
+        return apply(linear_rgb, cam, rng)
+    acc = apply(linear_rgb, cam, rng).astype(np.float32)
+    for _ in range(frames - 1):
+        acc += apply(linear_rgb, cam, rng)
+    acc *= np.float32(1.0 / frames)
+    return np.clip(np.rint(acc), 0, 255).astype(np.uint8)
+
+
 def kelvin_to_rgb(t: float) -> tuple[float, float, float]:
     """Approximate linear RGB of a black body at ``t`` kelvin, max channel 1."""
     t = t / 100.0
