@@ -322,18 +322,6 @@ class _Recording(_Scripted):
         return super().__call__(ctx)
 
 
-class _Keeps(_Scripted):
-    """A scripted policy that keeps the frames it is handed (float, sRGB levels)."""
-
-    def __init__(self, preds):
-        super().__init__(preds)
-        self.frames = []
-
-    def __call__(self, ctx):
-        self.frames.append(ctx.image.astype(float))
-        return super().__call__(ctx)
-
-
 def test_averaged_captures_halve_the_loops_frame_noise_at_four():
     """EvalConfig.captures = 4: each look is the mean of 4 frames, so two looks at the same
     pose (α 1, a zero prediction) differ by half the noise of single frames, and the trial
@@ -344,11 +332,10 @@ def test_averaged_captures_halve_the_loops_frame_noise_at_four():
     cfg = cfg_at(128, 4)
     spread = {}
     for n in (1, 4):
-        keep = _Keeps([(0.0, 0.0)] * 2)
         ecfg = EvalConfig(trials=1, policies=(), tag_pose="truth", captures=n, alpha=1.0)
-        (r,) = run_trial(cfg, ecfg, 0, {"keeps": keep})
-        assert r.converged and r.iterations == 1 and r.images == 2 * n
-        spread[n] = float((keep.frames[1] - keep.frames[0]).std())
+        (r,) = run_trial(cfg, ecfg, 0, {"still": _Scripted([(0.0, 0.0)] * 2)}, keep_frames=True)
+        assert r.converged and r.iterations == 1 and r.images == 2 * n and len(r.frames) == 2
+        spread[n] = float((r.frames[1].astype(float) - r.frames[0].astype(float)).std())
     assert abs(spread[4] / spread[1] - 0.50) < 0.03, spread
     assert EvalConfig(captures=0).check()[0][0] == "captures"
 
