@@ -8,8 +8,9 @@ Prints the found rates, their ratio, seconds per frame and the corner error of t
 tags against the true projection, and the tag pose's depth error along the camera ray
 (IPPE on the found corners) with the final-error term it leaves, δz·b/Z (docs/design.md,
 "The closed loop's error budget", term 2), for find_tag's ECC with its image model (blur and
-light fitted) and glare mask, without the image model (the previous release), and without
-either, side by side on the same found tags.
+light fitted) and glare mask, without the image model, without either, and with ECC's shift
+capped at 1 px instead of a quarter of a cell (the previous release), side by side on the same
+found tags; and how many tags only find_tag's colour-channel passes found.
 Part 2 (--recovery N): N geometric closed-loop trials on configs/default.toml and
 configs/paper.toml with initial offsets up to one tag size (±0.07 m per axis, so |o| up to
 0.099 m; tags 0.08-0.12 m), tag pose from the detector: success rate and lost trials.
@@ -41,10 +42,13 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int, bases_samples
     misses = []
     #: the refinements compared on the same frames: (label, find_tag's keywords); the first is find_tag's default
     variants = (("find_tag: ECC with the image model and the glare mask", {}),
-                ("without the image model (image_model=False, the previous release)", {"image_model": False}),
-                ("without either (image_model=False, mask_glare=False)", {"image_model": False, "mask_glare": False}))
+                ("without the image model (image_model=False)", {"image_model": False}),
+                ("without either (image_model=False, mask_glare=False)", {"image_model": False, "mask_glare": False}),
+                ("ECC's shift capped at 1 px, not a quarter of a cell (max_shift_px=1, the previous release)", {"max_shift_px": 1.0}))
     stats = {label: ([], [], []) for label, _ in variants}  # corner error (px), |δz| (m), |δz|·b/Z (m)
     differs = 0  # tags whose corners the image model moved
+    shift_moved = 0  # tags whose corners the quarter-cell shift cap changed
+    by_channel = 0  # tags only a colour channel found (find_tag's last passes)
     secs = {label: 0.0 for label, _ in variants}  # find_tag's time on the found tags
     for i in tqdm(range(trials), desc="scenes", unit="scene"):
         rng = trial_rng(seed, i)
@@ -61,6 +65,7 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int, bases_samples
         t_old, t_new = t_old + t1 - t0, t_new + t2 - t1
         found_old += bool(old)
         found_new += new is not None
+        by_channel += new is not None and find_tag(amb, spec.tag.family, spec.tag.tag_id, ecc=False, channels=False) is None
         if new is not None:
             found = {variants[0][0]: new}
             secs[variants[0][0]] += t2 - t1
@@ -75,6 +80,7 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int, bases_samples
                 d_.append(abs(dz))
                 t_.append(abs(dz) * b_over_z)
             differs += not np.array_equal(new, found[variants[1][0]])
+            shift_moved += not np.array_equal(new, found[variants[-1][0]])
         else:
             misses.append((i, {k: factors.get(k) for k in ("light_level", "camera_distance_m", "tag_size_m")},
                            float(np.mean(amb))))
@@ -82,7 +88,8 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int, bases_samples
     print(f"\n[{cfg_path}] {n} scenes at {cfg.camera.width}x{cfg.camera.height}, bases of {cfg.render.bases().samples} spp")
     print(f"  detect_tags (old): found {found_old}/{n} = {found_old / n:.1%}, {t_old / n * 1e3:.0f} ms/frame")
     print(f"  find_tag    (new): found {found_new}/{n} = {found_new / n:.1%}, {t_new / n * 1e3:.0f} ms/frame")
-    print(f"  ratio new/old found: {found_new / max(found_old, 1):.3f}x; time {t_new / max(t_old, 1e-9):.2f}x")
+    print(f"  ratio new/old found: {found_new / max(found_old, 1):.3f}x; time {t_new / max(t_old, 1e-9):.2f}x; "
+          f"found only in a colour channel (find_tag's last passes): {by_channel}")
     for name, (e_, d_, t_) in stats.items():
         if not e_:
             continue
@@ -98,6 +105,11 @@ def detection(cfg_path: str, trials: int, samples: int, seed: int, bases_samples
               f"{np.median(e1) / max(np.median(e0), 1e-12):.2f}x, depth error median "
               f"{np.median(d1) / max(np.median(d0), 1e-12):.2f}x, p90 {np.percentile(d1, 90) / max(np.percentile(d0, 90), 1e-12):.2f}x; "
               f"time {secs[variants[0][0]] / max(secs[variants[1][0]], 1e-9):.2f}x")
+    (_, d1, _), (_, d0, _) = stats[variants[0][0]], stats[variants[-1][0]]
+    if d1:
+        print(f"  the quarter-cell shift cap changed {shift_moved}/{len(d1)} tags; depth error median with/without it "
+              f"{np.median(d1) / max(np.median(d0), 1e-12):.2f}x, p90 "
+              f"{np.percentile(d1, 90) / max(np.percentile(d0, 90), 1e-12):.2f}x")
     for m in misses:
         print(f"  missed: trial {m[0]} {m[1]} mean sRGB {m[2]:.1f}")
 

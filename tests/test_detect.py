@@ -105,13 +105,16 @@ def test_non_finite_numbers_are_refused(tmp_path):
     assert not (tmp_path / "o").exists() and not (tmp_path / "e").exists() and not (tmp_path / "d").exists()
 
 
-def _glossy_tag(glare_amp: float, gx: float, gy: float, seed: int = 0, blur: float = 0.8, falloff: float = 0.0):
+def _glossy_tag(glare_amp: float, gx: float, gy: float, seed: int = 0, blur: float = 0.8, falloff: float = 0.0,
+                sigma: float = 5.0, tint: tuple[float, float, float] = (1.0, 1.0, 1.0), level: float = 1.0):
     """A synthetic linear-light tag (0.55 white, 0.04 ink, on a 0.15 table) in a 240 px
     frame under a known homography, 8x supersampled (so its edges are box-filtered like a
     pixel), blurred by sigma ``blur`` px, lit with a gain of 1 + ``falloff`` * x / (the tag's
-    side) (x from the tag's centre: a lamp off to one side), with a Gaussian reflection (sigma
-    5 px, ``glare_amp`` in linear units) at (gx, gy) and sensor noise 0.004; returns (sRGB
-    uint8 (240, 240, 3), true corners (4, 2) px)."""
+    side) (x from the tag's centre: a lamp off to one side) and by ``level`` (all the diffuse
+    light), with a Gaussian reflection (sigma
+    ``sigma`` px, default 5; ``glare_amp`` in linear units, times ``tint`` per channel: the
+    lamp's colour) at (gx, gy) and sensor noise 0.004; returns (sRGB uint8 (240, 240, 3), true
+    corners (4, 2) px)."""
     import cv2
 
     from gen.core.camera_pipeline import linear_to_srgb_u8
@@ -128,10 +131,11 @@ def _glossy_tag(glare_amp: float, gx: float, gy: float, seed: int = 0, blur: flo
     lin = cv2.GaussianBlur(lin, (0, 0), blur)
     yy, xx = np.mgrid[0:n, 0:n]
     side = float(np.mean(np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1)))
-    lin = lin * (1.0 + falloff * (xx - corners[:, 0].mean()) / side)
-    lin = lin + glare_amp * np.exp(-((xx - gx) ** 2 + (yy - gy) ** 2) / (2 * 5.0 ** 2))
+    lin = level * lin * (1.0 + falloff * (xx - corners[:, 0].mean()) / side)
+    bump = glare_amp * np.exp(-((xx - gx) ** 2 + (yy - gy) ** 2) / (2 * sigma ** 2))
+    lin = lin[..., None] + bump[..., None] * np.asarray(tint)
     lin = lin + np.random.default_rng(seed).normal(0, 0.004, lin.shape)
-    rgb = linear_to_srgb_u8(np.repeat(np.clip(lin, 0, 1)[..., None], 3, axis=2).astype(np.float32))
+    rgb = linear_to_srgb_u8(np.clip(lin, 0, 1).astype(np.float32))
     return rgb, corners
 
 
@@ -156,6 +160,43 @@ def test_ecc_aligns_a_glossy_tag_around_its_reflection(glare):
     c = D.refine_corners_ecc(clean, det)
     assert np.abs(c - truth).max() < 0.05
     assert np.array_equal(D.refine_corners_ecc(clean, det, mask_glare=False), c)
+
+
+@pytest.mark.parametrize("level,sigma,amp", [(0.3, 20.0, 0.5), (0.5, 20.0, 0.8), (0.3, 16.0, 0.8)])
+def test_find_tag_reads_a_tag_under_a_coloured_reflection(level, sigma, amp):
+    """A warm lamp's broad reflection (linear RGB (1, 0.6, 0.1) times ``amp``, a Gaussian of
+    σ 16-20 px over the centre of a 110 px tag lit to 0.3-0.5 of the usual diffuse level; no
+    channel clips) drowns the code in the luma: every luma pass of find_tag misses it (the
+    pseudo-real proxy's trials 12 and 19 of seed 100 are such tags). The blue channel carries
+    a tenth of the reflection and still shows the code, so find_tag's channel passes find it.
+    Its corners, refined by ECC on the luma with the glare mask, were measured 0.05-0.14 px
+    from the truth over noise seeds 0-2 (the blue channel's own detector corners 0.08-0.14
+    px); the bound is 0.2 px."""
+    from gen.core import detect as D
+
+    rgb, truth = _glossy_tag(amp, 117, 112, 0, sigma=sigma, tint=(1.0, 0.6, 0.1), level=level)
+    assert D.find_tag(rgb, "tag36h11", 3, ecc=False, channels=False) is None  # the luma alone misses it
+    c = D.find_tag(rgb, "tag36h11", 3)
+    assert c is not None and np.abs(c - truth).max() < 0.2
+
+
+@pytest.mark.parametrize("k", [0.5, 2.0, 3.0])
+def test_ecc_recovers_detector_corners_off_by_more_than_a_pixel(k):
+    """On a dark, noisy frame the detector's own corners can be more than a pixel off (1.17 px
+    on a pseudo-real ambient frame of seed 100), and an ECC that may move them by at most
+    1 px (the previous release) kept them as found. The cap is now a quarter of a cell
+    (3.4 px on this 110 px tag): detector corners k px off converge to the same alignment as
+    from the true ones (within 0.02 px of the truth; the clean tag's ECC error here is about
+    0.005-0.01 px), and a 1 px cap returns them unchanged beyond 1 px."""
+    from gen.core import detect as D
+
+    rgb, truth = _glossy_tag(0.0, 0, 0)
+    off = np.array([[1.5, -0.8], [-1.2, 1.4], [0.9, 1.6], [-1.6, -1.1]]) / 1.6  # worst corner 1 px
+    start = D.Detection(3, truth + k * off)
+    assert np.abs(D.refine_corners_ecc(rgb, start) - truth).max() < 0.02
+    capped = D.refine_corners_ecc(rgb, start, max_shift_px=1.0)
+    if k > 1:
+        assert np.array_equal(capped, start.corners_px)
 
 
 @pytest.mark.parametrize("blur,falloff", [(1.2, 0.0), (0.5, 0.3), (1.2, 0.3), (0.8, -0.4)])

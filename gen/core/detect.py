@@ -300,7 +300,7 @@ def highlight_corners(image_rgb_u8: np.ndarray, reference_corners: np.ndarray,
 
 
 def refine_corners_ecc(image_rgb_u8: np.ndarray, det: Detection, family: str = "tag36h11",
-                       max_shift_px: float = 1.0, max_shift_glare_px: float = 4.0,
+                       max_shift_px: float | None = None, max_shift_glare_px: float = 4.0,
                        mask_glare: bool = True, image_model: bool = True) -> np.ndarray:
     """Sub-pixel tag corners from all of the tag's edges: ECC alignment of its own pattern.
 
@@ -320,15 +320,19 @@ def refine_corners_ecc(image_rgb_u8: np.ndarray, det: Detection, family: str = "
     (tests/test_detect.py; docs/design.md, "The closed loop's error budget", term 2).
 
     Returns the refined (4, 2) corners, or the detected ones when ECC does not converge or
-    moves a corner by more than ``max_shift_px`` (``max_shift_glare_px`` with glare: the
-    reflection drags the detector's own corners, by up to about 4 px on the pseudo-real
-    domain's glossy tags).
+    moves a corner by more than ``max_shift_px`` (default a quarter of a cell and at least
+    1 px: a homography that slips a whole cell is a wrong alignment, while the detector's own
+    corners on a dark, noisy frame were measured up to 1.2 px off; ``max_shift_glare_px``
+    with glare: the reflection drags the detector's own corners, by up to about 4 px on the
+    pseudo-real domain's glossy tags).
     """
     from gen.core.tagimage import CELLS
 
     cells = CELLS[family]
     c0 = np.asarray(det.corners_px, float)
     edge = float(np.mean(np.linalg.norm(c0 - np.roll(c0, -1, axis=0), axis=1)))
+    if max_shift_px is None:
+        max_shift_px = max(1.0, 0.25 * edge / cells)
     # the image model's blurred template is sampled twice as finely as the image
     ppc = int(np.clip(round((2 if image_model else 1) * edge / cells), 4, 32 if image_model else 16))
     marker = cv2.aruco.generateImageMarker(aruco_dictionary(family), det.tag_id, cells * ppc, borderBits=1)
@@ -481,19 +485,22 @@ def glare_mask(crop: np.ndarray, tmpl: np.ndarray, warp: np.ndarray, k: float = 
     return cv2.dilate(bright.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=2).astype(bool)
 
 
+def _metered(lin: np.ndarray, q: float) -> list[np.ndarray]:
+    """Linear light (H, W) scaled so its ``q``-th percentile is white, as uint8: linear, and
+    encoded with the sRGB-like curve (more levels in the shadows)."""
+    g = np.clip(lin * (255.0 / max(float(np.percentile(lin, q)), 1e-4)), 0, 255)
+    return [np.round(g).astype(np.uint8), np.round(255.0 * (g / 255.0) ** (1 / 2.2)).astype(np.uint8)]
+
+
 def _metered_grays(image_rgb_u8: np.ndarray) -> list[np.ndarray]:
     """Grey images (uint8) of one frame at the exposures a rig's auto-exposure could pick.
 
     The frame's linear luma is scaled so that a bright percentile (99.5, 97, 90) maps to
-    white, each also encoded with the sRGB-like curve (more levels in the shadows): a dark
-    frame then spreads its tag over the detector's thresholds instead of a few grey levels;
-    a final CLAHE pass evens out a light fall-off across the tag."""
+    white, each linear and encoded (:func:`_metered`): a dark frame then spreads its tag over
+    the detector's thresholds instead of a few grey levels; a final CLAHE pass evens out a
+    light fall-off across the tag."""
     lin = linear_luma(image_rgb_u8)
-    out = []
-    for q in (99.5, 97.0, 90.0):
-        g = np.clip(lin * (255.0 / max(float(np.percentile(lin, q)), 1e-4)), 0, 255)
-        out.append(np.round(g).astype(np.uint8))
-        out.append(np.round(255.0 * (g / 255.0) ** (1 / 2.2)).astype(np.uint8))
+    out = [g for q in (99.5, 97.0, 90.0) for g in _metered(lin, q)]
     g = cv2.cvtColor(np.asarray(image_rgb_u8), cv2.COLOR_RGB2GRAY)
     out.append(cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(g))
     return out
@@ -501,17 +508,24 @@ def _metered_grays(image_rgb_u8: np.ndarray) -> list[np.ndarray]:
 
 def find_tag(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: bool = True,
              scales: tuple[float, ...] = (1.0, 2.0, 0.5), mask_glare: bool = True,
-             image_model: bool = True) -> np.ndarray | None:
+             image_model: bool = True, channels: bool = True, max_shift_px: float | None = None) -> np.ndarray | None:
     """Corners (4, 2) px of tag ``tag_id`` (None: the first tag found) in an sRGB uint8 frame,
     as a rig finds it; or None.
 
     Tries :func:`detect_tags` on the frame as it is, then metered exposures of it
     (:func:`_metered_grays`, made once), each at ``scales`` (2: small, far tags get cells of
     several pixels; 0.5: averaging beats noise in a dark room), and stops at the first that
-    finds the tag. Corners found at scale s map back by ``(x + 0.5) / s - 0.5`` (pixel
-    centres at integers). ``ecc``: refine at full resolution with :func:`refine_corners_ecc`
-    (``mask_glare``: without the pixels a reflection brightened; ``image_model``: against a
-    template blurred and lit like the image).
+    finds the tag. Last (``channels``), each colour channel alone (R, G, B of the linear frame,
+    metered at the 99.5th percentile, at each scale): a glossy tag under a coloured lamp
+    carries the lamp's colour where it reflects it, and that reflection, uneven across the
+    tag, can drown the code in the luma while a channel the lamp is weak in still shows it
+    (docs/design.md,
+    "Tags under a coloured reflection"). A tag the luma finds is found exactly as before.
+    Corners found at scale s map back by ``(x + 0.5) / s - 0.5`` (pixel centres at integers).
+    ``ecc``: refine at full resolution with :func:`refine_corners_ecc`, on the luma whichever
+    pass found the tag (``mask_glare``: without the pixels a reflection brightened;
+    ``image_model``: against a template blurred and lit like the image; ``max_shift_px``: the
+    most ECC may move a detected corner, default a quarter of a cell).
     """
     def hit(dets, s):
         for d in dets:
@@ -519,10 +533,17 @@ def find_tag(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: boo
                 return Detection(d.tag_id, (d.corners_px + 0.5) / s - 0.5)
         return None
 
+    def tries():  # (scale, grey image), in the order they are tried
+        grays = _metered_grays(image_rgb_u8)
+        yield from ((s, g) for s in scales for g in grays)
+        if channels:  # after every luma pass: a tag the luma finds is found as before
+            lin = srgb_to_linear(image_rgb_u8)
+            per_channel = [g for c in range(3) for g in _metered(lin[..., c], 99.5)]
+            yield from ((s, g) for s in scales for g in per_channel)
+
     det = hit(detect_tags(image_rgb_u8, family, until=lambda dets: hit(dets, 1.0) is not None), 1.0)
     if det is None:
-        grays = _metered_grays(image_rgb_u8)
-        for s, g in ((s, g) for s in scales for g in grays):
+        for s, g in tries():
             if s != 1.0:
                 g = cv2.resize(g, None, fx=s, fy=s, interpolation=cv2.INTER_CUBIC if s > 1 else cv2.INTER_AREA)
             det = hit(_detect(g, family, "apriltag"), s)
@@ -532,4 +553,5 @@ def find_tag(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: boo
         return None
     if not ecc:
         return det.corners_px
-    return refine_corners_ecc(image_rgb_u8, det, family, mask_glare=mask_glare, image_model=image_model)
+    return refine_corners_ecc(image_rgb_u8, det, family, max_shift_px=max_shift_px, mask_glare=mask_glare,
+                              image_model=image_model)
