@@ -519,8 +519,8 @@ def find_tag(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: boo
     metered at the 99.5th percentile, at each scale): a glossy tag under a coloured lamp
     carries the lamp's colour where it reflects it, and that reflection, uneven across the
     tag, can drown the code in the luma while a channel the lamp is weak in still shows it
-    (docs/design.md,
-    "Tags under a coloured reflection"). A tag the luma finds is found exactly as before.
+    (docs/design.md, "Tags under a coloured reflection"). A tag the luma finds is found
+    exactly as before.
     Corners found at scale s map back by ``(x + 0.5) / s - 0.5`` (pixel centres at integers).
     ``ecc``: refine at full resolution with :func:`refine_corners_ecc`, on the luma whichever
     pass found the tag (``mask_glare``: without the pixels a reflection brightened;
