@@ -180,6 +180,26 @@ def test_find_tag_reads_a_tag_under_a_coloured_reflection(level, sigma, amp):
     assert c is not None and np.abs(c - truth).max() < 0.2
 
 
+def test_import_reads_a_tag_found_only_in_a_colour_channel():
+    """`procam import-real` finds a sequence's tag with the rig's detector: a tag under a warm
+    reflection that the luma misses (the first case of the test above) imports with the
+    corners find_tag gives (0.05-0.14 px from the truth there; bound 0.2 px), and a frame
+    without the tag is still refused with the sequence's name."""
+    from gen.core import detect as D
+    from gen.core.errors import ProcamError
+    from gen.sim2real.capture import Capture, sequence_tag_corners
+
+    rgb, truth = _glossy_tag(0.5, 117, 112, 0, sigma=20.0, tint=(1.0, 0.6, 0.1), level=0.3)
+    assert D.find_tag(rgb, "tag36h11", 3, ecc=False, channels=False) is None
+    cap = Capture(camera_size=(240, 240), K_cam=np.eye(3), dist_cam=np.zeros(5), proj_size=(64, 64),
+                  K_proj=np.eye(3), T_proj_from_cam=np.eye(4), tag_family="tag36h11", tag_id=3,
+                  tag_size_m=0.1, highlight_size_m=0.1, highlight_color=(1.0, 0.0, 0.0), dof="xy", proxy=True)
+    c = sequence_tag_corners([rgb], cap, "sequence 's005'")
+    assert np.abs(c - truth).max() < 0.2
+    with pytest.raises(ProcamError, match="s005"):
+        sequence_tag_corners([np.full_like(rgb, 128)], cap, "sequence 's005'")
+
+
 @pytest.mark.parametrize("k", [0.5, 2.0, 3.0])
 def test_ecc_recovers_detector_corners_off_by_more_than_a_pixel(k):
     """On a dark, noisy frame the detector's own corners can be more than a pixel off (1.17 px

@@ -249,15 +249,15 @@ def distort(img: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
 def sequence_tag_corners(images: list[np.ndarray], cap: Capture, rel: str) -> np.ndarray:
     """The tag's corners (4, 2) px for a sequence (the tag does not move within one).
 
-    Detected (AprilTag + ECC over the tag's edges) in every image given; the median over
-    the images where it is found (the highlight can hide the code in some)."""
-    from gen.core.detect import detect_tags, refine_corners_ecc
+    Found with :func:`gen.core.detect.find_tag`, the rig's and the closed loop's detector
+    (its metered, rescaled and colour-channel passes, then ECC over the tag's edges), in
+    every image given; the median over the images where it is found (the highlight can hide
+    the code in some). The detector is the rig's, so import reads the tags the rig reads
+    (the plain detector refused seed 900's pseudo-real sequence 5, whose tag is found only in
+    a colour channel: docs/design.md, "Tags under a coloured reflection")."""
+    from gen.core.detect import find_tag
 
-    found = []
-    for img in images:
-        dets = [d for d in detect_tags(img, cap.tag_family) if d.tag_id == cap.tag_id]
-        if dets:
-            found.append(refine_corners_ecc(img, dets[0], cap.tag_family))
+    found = [c for c in (find_tag(img, cap.tag_family, cap.tag_id) for img in images) if c is not None]
     if not found:
         raise ProcamError(rel, f"no {cap.tag_family} tag with id {cap.tag_id} found in any image of this sequence")
     return np.median(np.stack(found), axis=0)
