@@ -111,10 +111,9 @@ def _glossy_tag(glare_amp: float, gx: float, gy: float, seed: int = 0, blur: flo
     frame under a known homography, 8x supersampled (so its edges are box-filtered like a
     pixel), blurred by sigma ``blur`` px, lit with a gain of 1 + ``falloff`` * x / (the tag's
     side) (x from the tag's centre: a lamp off to one side) and by ``level`` (all the diffuse
-    light), with a Gaussian reflection (sigma
-    ``sigma`` px, default 5; ``glare_amp`` in linear units, times ``tint`` per channel: the
-    lamp's colour) at (gx, gy) and sensor noise 0.004; returns (sRGB uint8 (240, 240, 3), true
-    corners (4, 2) px)."""
+    light), with a Gaussian reflection (sigma ``sigma`` px; ``glare_amp`` in linear units,
+    times ``tint`` per channel: the lamp's colour) at (gx, gy) and sensor noise 0.004; returns
+    (sRGB uint8 (240, 240, 3), true corners (4, 2) px)."""
     import cv2
 
     from gen.core.camera_pipeline import linear_to_srgb_u8
