@@ -107,7 +107,8 @@ class GapConfig:
     tag_margin: float = 0.35
     """Tag region for PSNR/SSIM: the tag corners' box grown by this fraction on each side."""
     worst: int = 4
-    """Number of worst twin pairs shown side by side."""
+    """Number of worst twin pairs shown side by side, and of largest-error frames that gap.html
+    lists per domain (gap.json keeps every frame's error)."""
     imagenet_weights: str = "imagenet"
     """ImageNet ResNet-50 features: imagenet (torchvision's, if cached), none, or a state-dict PATH."""
 

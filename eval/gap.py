@@ -37,6 +37,8 @@ class Domain:
     corners: list
     proxy: bool = False
     preds_m: np.ndarray | None = None
+    sigmas_m: list | None = None
+    """Tag-plane models: the network's expected absolute error of each frame's displacement (m)."""
     feats: np.ndarray | None = None
     feats_imagenet: np.ndarray | None = None
     tag_misses: int = 0
@@ -109,24 +111,26 @@ def _ambients(dom: Domain, root, rng: np.random.Generator) -> list:
     return out
 
 
-def _tagplane_preds(predictor, dom: Domain, ambients: list) -> tuple[np.ndarray, list]:
+def _tagplane_preds(predictor, dom: Domain, ambients: list) -> tuple[np.ndarray, list, list]:
     """Corrections (N, n) m of a tag-plane model (fine view, the coarse one where the fine
     says it cannot see), through the shared Jacobian with each row's believed extrinsic,
-    and the network inputs (for the feature statistics)."""
+    the network inputs (for the feature statistics) and each frame's sigma (m, the view used)."""
     from gen.core.geometry import correction_from_displacement
     from gen.core.detect import tag_pose_from_corners
 
-    preds, xs = [], []
+    preds, xs, sigmas = [], [], []
     for img, amb, r, c in zip(dom.images, ambients, dom.rows, dom.corners):
-        d, p, _ = predictor.displacement(img, amb, c)
-        if p < 0.5:
-            d, _, _ = predictor.displacement(img, amb, c, coarse=True)
         size = r["tag_size_m"]
+        hl = dict(highlight_ratio=r["highlight_size_m"] / size, highlight_rgb=r["highlight_color"])
+        d, p, sigma = predictor.displacement(img, amb, c, **hl)
+        if p < 0.5:
+            d, _, sigma = predictor.displacement(img, amb, c, coarse=True, **hl)
+        sigmas.append(sigma * size)
         T_cam_from_tag = tag_pose_from_corners(c, np.asarray(r["K_cam"], float), size)
         preds.append(correction_from_displacement(d * size, T_cam_from_tag, np.asarray(r["T_proj_from_cam_believed"],
                                                                                        float), predictor.axes))
         xs.append(predictor.inp.tensor(predictor.inp.crop_pair(img, amb, c)))
-    return np.array(preds), xs
+    return np.array(preds), xs, sigmas
 
 
 def _inputs(predictor, dom: Domain):
@@ -165,6 +169,26 @@ def axis_errors(preds_m: np.ndarray, labels_m: np.ndarray, axes) -> dict:
     l2 = np.linalg.norm(e[:, t], axis=1) * 1e3
     out["l2_mm"] = {"mean": float(l2.mean()), "median": float(np.median(l2)), "p95": float(np.percentile(l2, 95))}
     out["frames"] = int(len(e))
+    return out
+
+
+def per_frame(dom: Domain, axes) -> list[dict]:
+    """One record per frame of a domain, in its rows' order: ``frame`` (path in its set),
+    ``sequence`` (the scene for a synthetic set), ``step``, ``label`` and ``error`` over the
+    dof's axes (prediction - label; mm, rad for rotations), ``error_l2_mm`` (translation),
+    and for tag-plane models ``sigma_mm``, the network's own expected error. What the
+    aggregates of :func:`axis_errors` summarize, so a p95 can be traced to its frames."""
+    s = np.array([1e3 if a in ("x", "y", "z") else 1.0 for a in axes])
+    t = [j for j, a in enumerate(axes) if a in ("x", "y", "z")]
+    out = []
+    for k, r in enumerate(dom.rows):
+        lab = np.asarray(r["label"], float)
+        e = np.asarray(dom.preds_m[k], float) - lab
+        rec = {"frame": r["frame"], "sequence": r.get("sequence", r.get("scene_id")), "step": r.get("step"),
+               "label": (lab * s).tolist(), "error": (e * s).tolist(), "error_l2_mm": float(np.linalg.norm(e[t]) * 1e3)}
+        if dom.sigmas_m is not None:
+            rec["sigma_mm"] = float(dom.sigmas_m[k] * 1e3)
+        out.append(rec)
     return out
 
 
@@ -302,7 +326,7 @@ def gap_report(model_path, real_root, out, sim_root=None, twin_root=None, cfg: G
     roots = {"real": real_root, "sim": sim_root, "twin": twin_root}
     for d in tqdm(doms, desc="domains", unit="set", disable=not progress):
         if pred.tagplane:  # displacement -> correction with each frame's believed extrinsic
-            d.preds_m, xs = _tagplane_preds(pred, d, _ambients(d, roots[d.name], rng))
+            d.preds_m, xs, d.sigmas_m = _tagplane_preds(pred, d, _ambients(d, roots[d.name], rng))
         else:
             xs = _inputs(pred, d)
             d.preds_m = _run(pred.model, xs, cfg.batch_size) / scale
@@ -316,7 +340,7 @@ def gap_report(model_path, real_root, out, sim_root=None, twin_root=None, cfg: G
            "versions": versions(), "axes": pred.axes, "open_loop": {}, "features": {}, "imagenet": inet_status}
     for d in doms:
         res["open_loop"][d.name] = dict(axis_errors(d.preds_m, np.array([r["label"] for r in d.rows]), pred.axes),
-                                        tag_misses=d.tag_misses)
+                                        tag_misses=d.tag_misses, per_frame=per_frame(d, pred.axes))
     pairs_feats = []
     if "sim" in by:
         pairs_feats += [("sim_vs_real", by["sim"], real), ("sim_half_vs_half", None, by["sim"])]
@@ -384,6 +408,16 @@ def write_html(res: dict, out: Path, worst_imgs) -> Path:
         f"<tr><td>{html.escape(n)}</td><td>{v['frames']}</td><td>{v.get('tag_misses', 0)}</td>"
         + "".join(f"<td>{_f(v[a]['mae'])}</td><td>{_f(v[a]['bias'])}</td>" for a in axes)
         + f"<td>{_f(v['l2_mm']['median'])}</td><td>{_f(v['l2_mm']['p95'])}</td></tr>" for n, v in ol.items())
+    worst = ""
+    for n, v in ol.items():
+        pf = sorted(v.get("per_frame", []), key=lambda f: -f["error_l2_mm"])[:res["config"]["worst"]]
+        if pf:
+            worst += (f"<h3>{html.escape(n)}: largest errors</h3><table><tr><th>frame</th><th>sequence</th><th>step</th>"
+                      "<th>|label| mm</th><th>error mm</th><th>σ mm</th></tr>"
+                      + "".join(f"<tr><td>{html.escape(str(f['frame']))}</td><td>{html.escape(str(f['sequence']))}</td>"
+                                f"<td>{f['step']}</td><td>{_f(float(np.linalg.norm(f['label'])))}</td>"
+                                f"<td>{_f(f['error_l2_mm'])}</td><td>{_f(f.get('sigma_mm'))}</td></tr>" for f in pf)
+                      + "</table>")
     feat = ""
     for kind, block in res["features"].items():
         fr = "".join(
@@ -418,6 +452,7 @@ sim <code>{html.escape(str(res['sim']))}</code>; twin <code>{html.escape(str(res
 ImageNet features: {html.escape(res['imagenet'])}.</p>
 <h2>Open-loop prediction error (mm; per axis, and the translation L2)</h2>
 <table><tr><th>frames</th><th>n</th><th>tag misses</th>{head}<th>L2 median</th><th>L2 p95</th></tr>{rows}</table>
+{worst}
 <h2>Feature distributions</h2><p>sim_half_vs_half is the no-gap reference: two random halves of the synthetic set.</p>
 {feat}{twin}</body></html>"""
     p = out / "gap.html"

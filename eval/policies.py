@@ -96,7 +96,9 @@ class ModelPolicy:
         self.last_sigma_m = None
         if self.predictor.tagplane:
             for coarse in (False, True):
-                d, p, sigma = self.predictor.displacement(ctx.image, ctx.ambient, ctx.tag_corners_px, coarse=coarse)
+                d, p, sigma = self.predictor.displacement(ctx.image, ctx.ambient, ctx.tag_corners_px, coarse=coarse,
+                                                          highlight_ratio=ctx.rig.highlight.size_m / tag.size_m,
+                                                          highlight_rgb=ctx.rig.highlight.color)
                 if p >= self.p_visible:  # rig-invariant: the trial's own dof
                     self.last_sigma_m = sigma * tag.size_m
                     return correction_from_displacement(d * tag.size_m, _tag_pose(ctx), ctx.T_believed,

@@ -356,8 +356,18 @@ def test_gap_with_a_tag_plane_model_known_answer(world, tmp_path):
         T_cam_from_tag = tag_pose_from_corners(c, np.asarray(row["K_cam"], float), row["tag_size_m"])
         d = np.array([0.1, -0.05]) * row["tag_size_m"]
         c_pred = correction_from_displacement(d, T_cam_from_tag, np.asarray(row["T_proj_from_cam_believed"], float), "xy")
-        errs.append(np.abs(c_pred - np.asarray(row["label"])))
-    want = np.mean(errs, axis=0) * 1e3
+        errs.append(c_pred - np.asarray(row["label"]))
+    want = np.mean(np.abs(errs), axis=0) * 1e3
     got = [res["open_loop"]["real"][a]["mae"] for a in ("x", "y")]
     np.testing.assert_allclose(got, want, rtol=1e-6)
     assert res["open_loop"]["sim"]["frames"] > 0
+    # every frame's own error, in the rows' order, so a p95 can be traced to its frames; the
+    # network's sigma is exp(0) percent of the fine view's 2 tag sides: 0.02 tag sides
+    pf = res["open_loop"]["real"]["per_frame"]
+    assert [f["frame"] for f in pf] == [r["frame"] for r in rows]
+    np.testing.assert_allclose([f["error"] for f in pf], np.array(errs) * 1e3, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose([f["error_l2_mm"] for f in pf], np.linalg.norm(errs, axis=1) * 1e3, rtol=1e-6)
+    np.testing.assert_allclose([f["sigma_mm"] for f in pf], [0.02 * r["tag_size_m"] * 1e3 for r in rows], rtol=1e-6)
+    assert len(res["open_loop"]["sim"]["per_frame"]) == res["open_loop"]["sim"]["frames"]
+    worst = max(pf, key=lambda f: f["error_l2_mm"])
+    assert worst["frame"] in (out / "gap.html").read_text()

@@ -165,6 +165,60 @@ def test_model_policy_units_coarse_step_and_lost(small_spec, tmp_path):
     assert blind(ctx) is None and blind.last_sigma_m is None
 
 
+def test_blind_shift_known_answers():
+    """The centroid shift that clipped pixels cause, on a 160-px crop of 2 tag sides: the
+    highlight's square (1 tag side, d = 0) is columns and rows 40-119. A red-clipped band over
+    its 20 left columns leaves 3/4 of it visible, whose centroid sits at x = +0.125 tag sides
+    (the mean of columns 60-119's centres), which is f |r| / (1 - f) = (1/4)(0.375)/(3/4)."""
+    from train.tagplane import blind_shift
+
+    crop = np.full((160, 160, 3), 120, np.uint8)
+    assert blind_shift(crop, np.zeros(2), 2.0, 1.0, (1.0, 0.0, 0.0)) == 0.0
+    band = crop.copy()
+    band[40:120, 40:60, 0] = 255
+    assert abs(blind_shift(band, np.zeros(2), 2.0, 1.0, (1.0, 0.0, 0.0)) - 0.125) < 1e-9
+    # a white highlight shows in green and blue there: not blind
+    assert blind_shift(band, np.zeros(2), 2.0, 1.0, None) == 0.0
+    # the square moved half a side to the right no longer covers the band
+    assert blind_shift(band, np.array([0.5, 0.0]), 2.0, 1.0, (1.0, 0.0, 0.0)) == 0.0
+    # a green clip does not hide a red highlight; one over the whole square hides it all
+    green = crop.copy()
+    green[..., 1] = 255
+    assert blind_shift(green, np.zeros(2), 2.0, 1.0, (1.0, 0.0, 0.0)) == 0.0
+    assert blind_shift(green, np.zeros(2), 2.0, 1.0, (0.0, 1.0, 0.0)) == float("inf")
+
+
+def test_model_policy_is_unsure_where_clipping_hides_the_highlight(small_spec, tmp_path):
+    """Through the policy: red clipped over the whole tag (where the red highlight sits at the
+    goal) makes the expected error infinite, so the loop's sigma gate cannot stop on it; a
+    green clip there, or a red one far from the tag, leaves the network's own 0.002 m."""
+    import cv2
+
+    from eval.policies import ModelPolicy
+    from train.predict import Predictor
+
+    h, w = small_spec.camera.height, small_spec.camera.width
+    ctx = _ctx(small_spec, small_spec.projector.T)
+    pol = ModelPolicy(Predictor(_constant_tagplane_checkpoint(tmp_path / "a.pt", [0.0, 0.0, 9.0, 0.0])))
+
+    def sigma_with(channel, where):
+        img = np.full((h, w, 3), 100, np.uint8)
+        mask = np.zeros((h, w), np.uint8)
+        if where == "tag":  # the tag's square, grown by 2 px so its edge pixels are clipped too
+            c = ctx.tag_corners_px
+            c = c + 2.0 * (c - c.mean(axis=0)) / np.linalg.norm(c - c.mean(axis=0), axis=1, keepdims=True)
+            cv2.fillConvexPoly(mask, np.round(c).astype(np.int32), 1)
+        else:
+            mask[:4, :4] = 1
+        img[mask > 0, channel] = 255
+        assert pol(dataclasses.replace(ctx, image=img, ambient=img)) is not None
+        return pol.last_sigma_m
+
+    assert sigma_with(0, "tag") == float("inf")
+    assert abs(sigma_with(1, "tag") - 0.002) < 1e-9
+    assert abs(sigma_with(0, "corner") - 0.002) < 1e-9
+
+
 def test_predict_cli_tagplane_known_answer(small_spec, compositor, tmp_path):
     """`procam predict` with a tag-plane model: the tag found in --ambient, the displacement
     read from the network (the fixed-output checkpoint above: (10, -5) mm on the 0.10 m tag),

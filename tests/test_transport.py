@@ -255,23 +255,31 @@ def test_on_the_fly_frame_is_fast_and_labelled(small_spec, renderers):
     assert label4 == label and not np.array_equal(img, img4)
 
 
-def test_a_veil_adds_the_same_room_light_to_both_frames(small_spec, renderers):
+@pytest.mark.parametrize("kind", ["veil", "glare"])
+def test_a_veil_adds_the_same_room_light_to_both_frames(small_spec, renderers, kind):
     """draw_frame's veil v adds v x the window's mean ambient (linear RGB) to every pixel of
-    the frame and of the ambient frame, and changes nothing else: with a noise-free camera
-    the veiled frames, back in linear light, are the plain ones plus that constant, to the
-    sRGB quantisation (half a code step per frame: 0.5/255 times the slope of the sRGB curve
-    at the pixel's level, in linear light), and the draws (offset, labels) are the same."""
+    the frame and of the ambient frame, and its glare (x, y, radius, peak) adds peak x that
+    mean x exp(-r²/2 radius²) about frame pixel (x, y); they change nothing else: with a
+    noise-free camera the veiled frames, back in linear light, are the plain ones plus that
+    light, to the sRGB quantisation (half a code step per frame: 0.5/255 times the slope of
+    the sRGB curve at the pixel's level, in linear light), and the draws (offset, labels) are the same."""
     from gen.core.camera_pipeline import CameraPipeline, srgb_to_linear
     from gen.core.transport import draw_frame
 
     comp = renderers[0].compositor
     region = (32, 24, 224, 216)
     cam = CameraPipeline()
+    mean = comp.ambient(None, region).reshape(-1, 3).mean(axis=0)
+    if kind == "veil":
+        extra, sheen = dict(veil=0.5), 0.5 * mean
+    else:  # a glare of peak 2 centred at frame pixel (100, 90), radius 30 px
+        extra = dict(glare=(100.0, 90.0, 30.0, 2.0))
+        ys, xs = np.mgrid[region[1]:region[3], region[0]:region[2]]
+        sheen = 2.0 * np.exp(-0.5 * ((xs - 100.0) ** 2 + (ys - 90.0) ** 2) / 30.0 ** 2)[..., None] * mean
     plain = draw_frame(comp, np.random.default_rng(7), 0.01, "xy", pipeline=cam, region=region, ambient=True)
-    veiled = draw_frame(comp, np.random.default_rng(7), 0.01, "xy", pipeline=cam, region=region, ambient=True, veil=0.5)
+    veiled = draw_frame(comp, np.random.default_rng(7), 0.01, "xy", pipeline=cam, region=region, ambient=True, **extra)
     assert veiled[1] == plain[1]
-    sheen = 0.5 * comp.ambient(None, region).reshape(-1, 3).mean(axis=0)
-    assert sheen.min() > 0.01  # a veil well above the quantisation
+    assert np.max(sheen, axis=tuple(range(np.ndim(sheen) - 1))).min() > 0.01  # well above the quantisation
     def half_step(u8):  # half an sRGB code step in linear light (slope of the curve, 2 % margin)
         x = u8.astype(np.float64) / 255.0
         slope = np.where(x <= 0.04045, 1 / 12.92, 2.4 / 1.055 * ((x + 0.055) / 1.055) ** 1.4)
@@ -283,6 +291,7 @@ def test_a_veil_adds_the_same_room_light_to_both_frames(small_spec, renderers):
         tol[k] = half_step(plain[k]) + half_step(veiled[k])
         ok = veiled[k] < 255  # away from the clip at white
         assert ok.mean() > 0.99 and np.all(np.abs((b - a) - sheen)[ok] <= tol[k][ok])
+        assert np.abs((b - a) - sheen)[ok].max() < 0.5 * np.max(sheen)  # the light is there, not just within tolerance
     # the projector's added light is unchanged, to the four frames' quantisation
     added = lambda f: srgb_to_linear(f[0]) - srgb_to_linear(f[2])  # noqa: E731
     ok = (veiled[0] < 255) & (veiled[2] < 255)

@@ -80,6 +80,14 @@ class TrainConfig:
     tp_veil: float = 0.3
     """tagplane: largest veil, as a fraction of the window's mean ambient light (each veiled
     item draws its own in [0, this])."""
+    tp_glare_fraction: float = 0.0
+    """tagplane: fraction of training items given a lamp's glare (gen.core.transport.draw_frame's
+    ``glare``): a soft spot of the room's light, which the projector does not change, added to
+    both frames, as a lamp's reflection on a glossy tag; the brightest clip the camera, so the
+    network learns to read the highlight around what it cannot see. 0 = never."""
+    tp_glare: float = 30.0
+    """tagplane: largest glare peak, as a multiple of the window's mean ambient light (each
+    item draws its peak log-uniformly in [0.3, this]; tens clip the camera)."""
     val_frames: int = 128
     """tagplane: validation items (drawn once from the validation scenes, through the detector)."""
     full_size: int = 700
@@ -155,6 +163,10 @@ class TrainConfig:
             out.append(("tp_light_level_max", "must lie in [0, 100] (0 = the dataset's range)", self.tp_light_level_max))
         if not 0 <= self.tp_veil_fraction <= 1:
             out.append(("tp_veil_fraction", "must lie in [0, 1]", self.tp_veil_fraction))
+        if not 0 <= self.tp_glare_fraction <= 1:
+            out.append(("tp_glare_fraction", "must lie in [0, 1]", self.tp_glare_fraction))
+        if not 0.3 <= self.tp_glare <= 1000:
+            out.append(("tp_glare", "must lie in [0.3, 1000] (multiple of the mean ambient)", self.tp_glare))
         if not 0 <= self.tp_veil <= 5:
             out.append(("tp_veil", "must lie in [0, 5] (fraction of the mean ambient)", self.tp_veil))
         if not 0 <= self.tp_camera_fraction <= 1:

@@ -166,7 +166,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
         train_ds = TagPlaneDataset(cfg.data, fit_scenes, cfg.frames_per_epoch, cfg.seed, inp, cfg.tp_coarse_fraction,
                                    cfg.tp_corner_noise_px, cfg.augment, camera=CameraRedraw.from_config(cfg),
                                    masks=cfg.tp_head == "centroid", veil=(cfg.tp_veil_fraction, cfg.tp_veil),
-                                   light_level_max=cfg.tp_light_level_max)
+                                   light_level_max=cfg.tp_light_level_max, glare=(cfg.tp_glare_fraction, cfg.tp_glare))
         # validation items: drawn once (epoch 0 of a seed of their own), tag found by the detector
         val_ds = TagPlaneDataset(cfg.data, val_scenes, cfg.val_frames, cfg.seed + 7919, inp, cfg.tp_coarse_fraction,
                                  do_augment=False, corners="detect") if val_scenes else None

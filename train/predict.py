@@ -34,17 +34,26 @@ class Predictor:
 
     @torch.no_grad()
     def displacement(self, img_rgb: np.ndarray, ambient_rgb: np.ndarray, tag_corners_px: np.ndarray,
-                     coarse: bool = False) -> tuple[np.ndarray, float, float]:
+                     coarse: bool = False, highlight_ratio: float = 1.0,
+                     highlight_rgb=None) -> tuple[np.ndarray, float, float]:
         """Tag-plane models: ``(d (2,), p_visible, sigma)``: the highlight's displacement from
         the tag's centre in the tag plane in tag sides (x right, y up), the probability that
-        its centre is in the view, and the expected absolute error of ``d`` (tag sides).
-        ``coarse``: the wider view (recovery step)."""
+        its centre is in the view, and the expected absolute error of ``d`` (tag sides): the
+        network's own, or where clipped pixels hide part of the highlight's square (side
+        ``highlight_ratio`` tag sides, colour ``highlight_rgb``) the larger shift they cause
+        (:func:`train.tagplane.blind_shift`). ``coarse``: the wider view (recovery step)."""
+        from .tagplane import blind_shift
+
         if not self.tagplane:
             raise ProcamError("--model", "is not a tag-plane model (input tagplane)", self.meta["input"])
-        x = self.inp.tensor(self.inp.crop_pair(img_rgb, ambient_rgb, tag_corners_px, coarse))[None].to(self.device)
+        x6 = self.inp.crop_pair(img_rgb, ambient_rgb, tag_corners_px, coarse)
+        x = self.inp.tensor(x6)[None].to(self.device)
         o = self.model(x, coarse=coarse)[0].float().cpu().numpy().astype(np.float64)
         span = self.inp.coarse_span if coarse else self.inp.span
-        return o[:2] / 100.0 * span, float(1.0 / (1.0 + np.exp(-o[2]))), float(np.exp(o[3]) / 100.0 * self.inp.span)
+        d = o[:2] / 100.0 * span
+        sigma = max(float(np.exp(o[3]) / 100.0 * self.inp.span),
+                    blind_shift(x6[..., :3], d, span, highlight_ratio, highlight_rgb))
+        return d, float(1.0 / (1.0 + np.exp(-o[2]))), sigma
 
     @property
     def dof(self) -> str:

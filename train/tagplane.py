@@ -111,6 +111,43 @@ def footprints(row: dict, corners_px: np.ndarray, span: float, size: int) -> np.
     return out
 
 
+#: sRGB level from which a pixel counts as clipped: a flat clipped area comes back from a
+#: JPEG round trip at quality 60 up to about 4 levels under 255.
+CLIP_LEVEL = 250
+
+
+def blind_shift(frame_u8: np.ndarray, d: np.ndarray, span: float, highlight_ratio: float = 1.0,
+                highlight_rgb=None) -> float:
+    """How far (tag sides) the pixels a camera cannot read move a highlight's centroid.
+
+    ``frame_u8`` (S, S, 3): the frame's rectified crop (``span`` tag sides across, sRGB).
+    A pixel is blind where the frame is clipped (>= CLIP_LEVEL) in every channel the
+    highlight lights (``highlight_rgb`` > 0; None: all three), since added light cannot show
+    there. Over the highlight's square at displacement ``d`` (2,) tag sides (x right, y up;
+    side ``highlight_ratio`` tag sides), a uniform footprint with blind fraction f, whose
+    blind part's centroid sits r from the square's centre, reads its visible part's centroid
+    ``f |r| / (1 - f)`` off: what a centroid reader suffers, and so a floor under the
+    network's own expected error. 0 where nothing is clipped; inf where all of it is."""
+    S = frame_u8.shape[0]
+    lit = np.ones(3, bool) if highlight_rgb is None else np.asarray(highlight_rgb, float) > 0
+    blind = np.all(frame_u8[..., lit] >= CLIP_LEVEL, axis=-1)
+    if not blind.any():
+        return 0.0
+    t = ((np.arange(S) + 0.5) / S - 0.5) * span  # pixel centres, tag sides
+    x, y = np.meshgrid(t - d[0], -t - d[1])  # (S, S) each, relative to the square's centre (y up)
+    h = 0.5 * highlight_ratio
+    inside = (np.abs(x) <= h) & (np.abs(y) <= h)
+    n = int(inside.sum())
+    b = blind & inside
+    nb = int(b.sum())
+    if nb == 0:
+        return 0.0
+    if nb >= n:
+        return float("inf")
+    r = np.array([x[b].mean(), y[b].mean()])
+    return float(nb / (n - nb) * np.linalg.norm(r))
+
+
 def added_light(x6: np.ndarray) -> np.ndarray:
     """(S, S) uint8: how much light the projector adds over the ambient, ``255 g / (1 + g)``.
 
@@ -180,7 +217,9 @@ class TagPlaneDataset(SceneItems):
     the visibility output learns both answers), re-lit lamps and world, the scene's camera
     pipeline (or a re-drawn one: ``camera``; lamps and world relit up to ``light_level_max``
     when set, else over the dataset's range), a veil with probability ``veil[0]`` (its
-    strength drawn in [0, ``veil[1]``]: gen.core.transport.draw_frame), then the frame and the
+    strength drawn in [0, ``veil[1]``]: gen.core.transport.draw_frame), a lamp's glare with
+    probability ``glare[0]`` (centred anywhere in the window, radius 0.1-0.5 of the window's
+    side, peak log-uniform in [0.3, ``glare[1]``] x the mean ambient), then the frame and the
     ambient frame. ``corners``: ``"jitter"`` rectifies with
     the true tag corners plus Gaussian noise of a std drawn in ``[0, corner_noise_px]``
     (the detector's error, so the network learns to read the tag's own position in the
@@ -197,7 +236,8 @@ class TagPlaneDataset(SceneItems):
     def __init__(self, root, scenes, n: int, seed: int, inp: TagPlaneInput, coarse_fraction: float = 0.2,
                  corner_noise_px: float = 0.5, do_augment: bool = True, corners: str = "jitter",
                  relight: bool = True, camera: CameraRedraw | None = None, masks: bool = False,
-                 veil: tuple[float, float] = (0.0, 0.0), light_level_max: float = 0.0):
+                 veil: tuple[float, float] = (0.0, 0.0), light_level_max: float = 0.0,
+                 glare: tuple[float, float] = (0.0, 0.0)):
         from gen.core.dataset_format import load_manifest, read_labels
 
         self.root = Path(root)
@@ -225,6 +265,7 @@ class TagPlaneDataset(SceneItems):
         self.do_augment, self.corners = do_augment, corners
         self.camera, self.masks = camera, masks
         self.veil_fraction, self.veil_max = veil
+        self.glare_fraction, self.glare_max = glare
         self.epoch = 0
 
     def draw_scene(self, rng: np.random.Generator) -> str:
@@ -259,8 +300,15 @@ class TagPlaneDataset(SceneItems):
         region = tag_plane_window(tag_corners_px(spec), span * 1.05, self.inp.size, spec.camera.width,
                                   spec.camera.height, margin=12) or (0, 0, spec.camera.width, spec.camera.height)
         shrink = min(1.0, r_tag)
+        glare = None
+        if self.glare_fraction > 0:  # five draws, only when glare is on (else the stream is as before)
+            u = rng.random(5)
+            if u[0] < self.glare_fraction:
+                x0, y0, x1, y1 = region
+                glare = (x0 + u[1] * (x1 - x0), y0 + u[2] * (y1 - y0), (0.1 + 0.4 * u[3]) * max(x1 - x0, y1 - y0),
+                         float(0.3 * (self.glare_max / 0.3) ** u[4]))
         img, row, amb = draw_frame(comp, rng, r_tag * spec.tag.size_m, self.dof, self.rot_rad * shrink, pipeline=pipe,
-                                   region=region, relight=self.relight, ambient=True, veil=veil)
+                                   region=region, relight=self.relight, ambient=True, veil=veil, glare=glare)
         return img, amb, region[:2], row, coarse, rng
 
     def __getitem__(self, i):

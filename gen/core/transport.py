@@ -519,7 +519,8 @@ def load_compositor(scene_dir) -> Compositor:
 
 def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m: float, dof: str = "xy",
                rot_range_rad: float = 0.0, pipeline=None, T_cam_from_tag: np.ndarray | None = None,
-               region=None, relight=None, ambient: bool = False, offset=None, veil: float = 0.0):
+               region=None, relight=None, ambient: bool = False, offset=None, veil: float = 0.0,
+               glare: tuple[float, float, float, float] | None = None):
     """An on-the-fly training frame: a new offset, composited (milliseconds).
 
     ``relight`` (a LightRanges or gen.config.RandomizeConfig, e.g. :func:`relight_ranges`) re-draws the
@@ -537,6 +538,11 @@ def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m:
     light (linear RGB, the room's colour) to every pixel of both frames, before the camera: a
     sheen that the projector's light does not change, as a glossy surface's reflection of the
     room or a lens's veiling glare (it lowers the added light's contrast most on dark ink).
+    ``glare`` (x px, y px, radius px, peak): a lamp's reflection on a glossy tag or table,
+    light the projector does not change either: ``peak`` x the window's mean ambient (linear
+    RGB, the room's colour) times ``exp(-r² / 2 radius²)`` about the frame pixel (x, y),
+    added to both frames before the camera; a peak of tens clips the camera there, so the
+    highlight's light cannot show (train.tagplane.blind_shift).
     """
     from gen.core.camera_pipeline import CameraPipeline, apply
     from gen.core.pattern import highlight_emission, highlight_support
@@ -555,9 +561,17 @@ def draw_frame(compositor: Compositor, rng: np.random.Generator, offset_range_m:
     size = (spec.camera.width, spec.camera.height)
     room = compositor.ambient(gains, region) if ambient and region is not None else None  # shared by both frames
     sheen = None
-    if veil > 0:
+    if veil > 0 or glare is not None:
         lit = room if room is not None else compositor.ambient(gains, region)
-        sheen = np.float32(veil) * lit.reshape(-1, 3).mean(axis=0).astype(np.float32)
+        mean = lit.reshape(-1, 3).mean(axis=0).astype(np.float32)
+        sheen = np.float32(veil) * mean
+        if glare is not None:
+            gx, gy, radius, peak = (float(v) for v in glare)
+            h, w = lit.shape[:2]
+            xs = np.arange(w, dtype=np.float32) + np.float32(origin[0] - gx)
+            ys = np.arange(h, dtype=np.float32) + np.float32(origin[1] - gy)
+            r2 = (xs[None, :] ** 2 + ys[:, None] ** 2) / np.float32(radius * radius)
+            sheen = sheen + (np.float32(peak) * np.exp(np.float32(-0.5) * r2))[..., None] * mean
     veiled = (lambda x: x) if sheen is None else (lambda x: x + sheen)  # noqa: E731
     img = apply(veiled(compositor.composite(emission, region, gains, support=support, ambient=room)), pipeline, rng,
                 origin=origin, frame_size=size)
