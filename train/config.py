@@ -84,7 +84,8 @@ class TrainConfig:
     """tagplane: fraction of training items given a lamp's glare (gen.core.transport.draw_frame's
     ``glare``): a soft spot of the room's light, which the projector does not change, added to
     both frames, as a lamp's reflection on a glossy tag; the brightest clip the camera, so the
-    network learns to read the highlight around what it cannot see. 0 = never."""
+    network learns to read the highlight around what it cannot see. 0 = never (the default:
+    0.25 was tried on trial seed 8 and not kept, docs/design.md, "Lamp glare")."""
     tp_glare: float = 30.0
     """tagplane: largest glare peak, as a multiple of the window's mean ambient light (each
     item draws its peak log-uniformly in [0.3, this]; tens clip the camera)."""
