@@ -155,17 +155,22 @@ def _run(net_fn, xs: list, batch: int, resize: int | None = None) -> np.ndarray:
     return np.concatenate(outs).astype(np.float64)
 
 
+def _units(axes) -> tuple[np.ndarray, list[int]]:
+    """(scale (n,), translation axes' indices): m -> mm for x, y, z; rad stays rad."""
+    return (np.array([1e3 if a in ("x", "y", "z") else 1.0 for a in axes]),
+            [j for j, a in enumerate(axes) if a in ("x", "y", "z")])
+
+
 def axis_errors(preds_m: np.ndarray, labels_m: np.ndarray, axes) -> dict:
     """Per-axis open-loop error in mm (rad for rotations): MAE, RMSE, bias, median |e|."""
     e = np.asarray(preds_m) - np.asarray(labels_m)
+    scale, t = _units(axes)
     out = {}
     for j, a in enumerate(axes):
-        s = 1e3 if a in ("x", "y", "z") else 1.0
-        ej = e[:, j] * s
+        ej = e[:, j] * scale[j]
         out[a] = {"mae": float(np.mean(np.abs(ej))), "rmse": float(np.sqrt(np.mean(ej ** 2))),
                   "bias": float(np.mean(ej)), "median_abs": float(np.median(np.abs(ej))),
-                  "units": "mm" if s == 1e3 else "rad"}
-    t = [j for j, a in enumerate(axes) if a in ("x", "y", "z")]
+                  "units": "mm" if scale[j] == 1e3 else "rad"}
     l2 = np.linalg.norm(e[:, t], axis=1) * 1e3
     out["l2_mm"] = {"mean": float(l2.mean()), "median": float(np.median(l2)), "p95": float(np.percentile(l2, 95))}
     out["frames"] = int(len(e))
@@ -178,8 +183,7 @@ def per_frame(dom: Domain, axes) -> list[dict]:
     dof's axes (prediction - label; mm, rad for rotations), ``error_l2_mm`` (translation),
     and for tag-plane models ``sigma_mm``, the network's own expected error. What the
     aggregates of :func:`axis_errors` summarize, so a p95 can be traced to its frames."""
-    s = np.array([1e3 if a in ("x", "y", "z") else 1.0 for a in axes])
-    t = [j for j, a in enumerate(axes) if a in ("x", "y", "z")]
+    s, t = _units(axes)
     out = []
     for k, r in enumerate(dom.rows):
         lab = np.asarray(r["label"], float)

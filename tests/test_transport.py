@@ -279,7 +279,7 @@ def test_a_veil_adds_the_same_room_light_to_both_frames(small_spec, renderers, k
     plain = draw_frame(comp, np.random.default_rng(7), 0.01, "xy", pipeline=cam, region=region, ambient=True)
     veiled = draw_frame(comp, np.random.default_rng(7), 0.01, "xy", pipeline=cam, region=region, ambient=True, **extra)
     assert veiled[1] == plain[1]
-    assert np.max(sheen, axis=tuple(range(np.ndim(sheen) - 1))).min() > 0.01  # well above the quantisation
+    assert np.reshape(sheen, (-1, 3)).max(axis=0).min() > 0.01  # well above the quantisation, in every channel
     def half_step(u8):  # half an sRGB code step in linear light (slope of the curve, 2 % margin)
         x = u8.astype(np.float64) / 255.0
         slope = np.where(x <= 0.04045, 1 / 12.92, 2.4 / 1.055 * ((x + 0.055) / 1.055) ** 1.4)
