@@ -46,7 +46,7 @@ def main():
         ox, oy = origin
         big = lambda a: np.pad(a, ((oy, 0), (ox, 0), (0, 0)))  # noqa: E731
         t = time.perf_counter()
-        dp, p, s = pred.displacement(big(img), big(amb), c)
+        dp, p, s = pred.displacement(big(img), big(amb), c, tag=(row["tag_family"], row["tag_id"]))
         t_pred += time.perf_counter() - t
         size = row["tag_size_m"]
         rows.append((np.linalg.norm(d), np.linalg.norm(dp - d) * size * 1e3, p, s * size * 1e3,

@@ -98,7 +98,8 @@ class ModelPolicy:
             for coarse in (False, True):
                 d, p, sigma = self.predictor.displacement(ctx.image, ctx.ambient, ctx.tag_corners_px, coarse=coarse,
                                                           highlight_ratio=ctx.rig.highlight.size_m / tag.size_m,
-                                                          highlight_rgb=ctx.rig.highlight.color)
+                                                          highlight_rgb=ctx.rig.highlight.color,
+                                                          tag=(tag.family, tag.tag_id))
                 if p >= self.p_visible:  # rig-invariant: the trial's own dof
                     self.last_sigma_m = sigma * tag.size_m
                     return correction_from_displacement(d * tag.size_m, _tag_pose(ctx), ctx.T_believed,

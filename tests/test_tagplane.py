@@ -341,6 +341,110 @@ def test_added_light_is_the_same_on_ink_and_paper_in_any_colour():
         assert a[~lit].max() == 0
 
 
+def test_tag_pattern_is_the_tags_own_cells_where_the_crop_shows_them():
+    """Known answers: at span 1.25 and 80 px a cell is exactly 8 px and the black square starts
+    at px 8, so the pattern is OpenCV's bit matrix blown up 8x, half a cell (4 px) of paper
+    around it, unknown beyond. And a tag warped into a frame by a homography, rectified with
+    its corners (train.roi.tag_plane_crop), is dark on every ``ink_core`` pixel and bright on
+    every ``paper_core`` one: the cores keep 0.3 cell (3 crop px, about 2 frame px here) from
+    any edge, farther than bilinear sampling reaches (1 px), so they read the pure values
+    (thresholds at 20 % and 80 % of the range); a mirrored pattern fails this."""
+    import cv2
+
+    from gen.core.tagimage import aruco_dictionary
+    from train.roi import tag_plane_crop
+    from train.tagplane import tag_pattern
+
+    bits = cv2.aruco.generateImageMarker(aruco_dictionary("tag36h11"), 7, 8, borderBits=1) > 127
+    p = tag_pattern("tag36h11", 7, 1.25, 80)
+    np.testing.assert_array_equal(p.paper[8:72, 8:72], np.kron(bits, np.ones((8, 8))))
+    assert np.all(p.paper[4:8, 4:76] == 1.0) and np.all(p.paper[72:76, 4:76] == 1.0)
+    assert np.all(np.isnan(p.paper[:4])) and np.all(np.isnan(p.paper[:, 76:]))
+    assert p.margin_px == 2 and not p.paper.flags.writeable
+
+    ppc = 24  # the tag drawn at 24 px a cell with a one-cell white margin
+    tag = np.pad(cv2.aruco.generateImageMarker(aruco_dictionary("tag36h11"), 7, 8 * ppc, borderBits=1), ppc,
+                 constant_values=255)
+    a, b = ppc - 0.5, 9 * ppc - 0.5  # the black square's edges in the drawing's pixels
+    corners = np.array([[150.0, 120.0], [262.0, 131.0], [255.0, 236.0], [142.0, 228.0]])  # aruco order
+    H = cv2.getPerspectiveTransform(np.float32([[a, a], [b, a], [b, b], [a, b]]), corners.astype(np.float32))
+    frame = cv2.warpPerspective(tag, H, (400, 360), flags=cv2.INTER_LINEAR, borderValue=255)
+    crop = tag_plane_crop(np.repeat(frame[..., None], 3, axis=2), corners, 2.0, 160)[..., 0].astype(float)
+    p = tag_pattern("tag36h11", 7, 2.0, 160)
+    assert p.margin_px == 3 and p.ink_core.sum() > 2000 and p.paper_core.sum() > 400
+    assert crop[p.ink_core].max() < 0.2 * 255 and crop[p.paper_core].min() > 0.8 * 255
+    flipped = p.ink_core[::-1]
+    assert crop[flipped].max() > 0.8 * 255
+
+
+def _glossy_crop(spot: float, inp):
+    """(x6 uint8, pattern, lit, frame and ambient in linear light): a crop of tag36h11 id 0,
+    room light L = 0.2 on paper (albedo 0.8), ink (0.1) and table (0.4); a red projector
+    square adding P = 2 L over the tag and its margin (|x|, |y| <= 0.55 tag sides); a lamp's
+    mirror image, a Gaussian of peak ``spot`` (linear, sigma 14 px) at (0.1, 0.25) tag sides,
+    added alike to ink, paper and both frames (nothing clips: paper under the peak with the
+    projector reads 0.88 at ``spot`` 0.4)."""
+    from gen.core.camera_pipeline import linear_to_srgb, to_u8
+
+    pat = inp.pattern("tag36h11", 0)
+    S = inp.size
+    t = ((np.arange(S) + 0.5) / S - 0.5) * inp.span
+    x, y = np.meshgrid(t, -t)
+    albedo = np.where(np.isfinite(pat.paper), 0.1 + 0.7 * np.nan_to_num(pat.paper), 0.4)
+    lit = (np.abs(x) <= 0.55) & (np.abs(y) <= 0.55)
+    r2 = ((x - 0.1) ** 2 + (y - 0.25) ** 2) / (14 * inp.span / S) ** 2
+    amb = (albedo * 0.2 + spot * np.exp(-0.5 * r2))[..., None] * np.ones(3)
+    frame = amb + (albedo * 0.4 * lit)[..., None] * np.array([1.0, 0.0, 0.0])
+    x6 = np.concatenate([to_u8(linear_to_srgb(frame)), to_u8(linear_to_srgb(amb))], axis=2)
+    return x6, pat, lit, frame, amb
+
+
+def _srgb_step(v):
+    """The linear size of one 8-bit sRGB level at linear value ``v``."""
+    from gen.core.camera_pipeline import linear_to_srgb, srgb_to_linear
+
+    s = linear_to_srgb(np.asarray(v, float))
+    return srgb_to_linear(np.minimum(s + 1 / 255, 1.0)) - srgb_to_linear(s)
+
+
+def test_added_light_keeps_its_ratio_under_a_lamps_reflection_on_a_glossy_tag():
+    """Known answer, per pixel: with the tag's pattern the ambient is read as at most 1.5x its
+    cell's lower-quartile level (train.tagplane.specular_free_ambient), so on the scene's own
+    linear light the channel must read 255 g / (1 + g) with g = (I - A) / min(A, 1.5 q_cell),
+    q_cell the lower quartile of the linear ambient over the ink (or paper) cores. Tolerance
+    per pixel: half an 8-bit level of the frame and of the ambient (their linear size at each
+    pixel's brightness, :func:`_srgb_step`) moves g by g (dD / D + dA / A), which moves the
+    channel by 255 dg / (1 + g)^2, plus its own rounding (0.5); under the reflection's peak
+    that is a few levels on ink (its difference is 0.04 against a 0.4 ambient).
+    What this buys: under a reflection of peak 0.4 (2.5x the paper's room light, 20x the
+    ink's) the plain channel on ink falls under 40 (g ~ 0.1 instead of 2), the clamped one
+    stays above 127.5 (g > 1) on every core pixel the projector lights. Outside the
+    tag's known area, and with no reflection at all, the channel is the plain one, bit for bit."""
+    from train.tagplane import TagPlaneInput, added_light
+
+    inp = TagPlaneInput(added_light=True)
+    x6, pat, lit, I, A = _glossy_crop(0.4, inp)
+    core = (pat.ink_core | pat.paper_core) & lit
+    plain, clamped = added_light(x6).astype(float), added_light(x6, pat).astype(float)
+    A, D = A[..., 0], I[..., 0] - A[..., 0]
+    q = np.where(pat.near_paper, np.quantile(A[pat.paper_core], 0.25), np.quantile(A[pat.ink_core], 0.25))
+    A_eff, I, D = np.minimum(A, 1.5 * q)[core], I[..., 0][core], D[core]  # the lit core pixels (D > 0)
+    g = D / A_eff
+    want = 255.0 * g / (1.0 + g)
+    dg = g * (0.5 * (_srgb_step(I) + _srgb_step(A[core])) / D + 0.5 * _srgb_step(A_eff) / A_eff)
+    tol = 255.0 * dg / (1.0 + g) ** 2 + 0.5
+    err = np.abs(clamped[core] - want) - tol
+    assert err.max() <= 0.0, (float(err.max()), float(tol.max()))
+    assert plain[core].min() < 40 and clamped[core].min() > 255 * 1.0 / 2.0
+    unknown = ~np.isfinite(pat.paper)
+    np.testing.assert_array_equal(clamped[unknown], plain[unknown])
+    x0, pat, *_ = _glossy_crop(0.0, inp)
+    np.testing.assert_array_equal(added_light(x0, pat), added_light(x0))
+    np.testing.assert_array_equal(added_light(x6, pat, clamp=0.0), added_light(x6))
+    # the network's input: its seventh channel is the clamped one when the pattern is given
+    np.testing.assert_array_equal(np.round(inp.tensor(x6, pat)[6].numpy() * 255), clamped)
+
+
 def test_rgb_weights_onto_seven_channels(tmp_path):
     """An RGB backbone's first filters (ImageNet's, or any torchvision state dict) go onto the
     frame and the ambient frame, halved on each so a frame equal to its ambient gives the RGB

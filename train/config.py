@@ -38,6 +38,12 @@ class TrainConfig:
     tp_added_light: bool = True
     """tagplane: a seventh input channel, the projector's light over the ambient's per pixel
     (train.tagplane.added_light: albedo- and colour-invariant), computed from the two crops."""
+    tp_specular_clamp: float = 1.5
+    """tagplane, added light: where the tag's cells are known (its family and id), the ambient
+    is read as at most this many times the tag's own ink or paper level, so that a lamp's
+    mirror image on a glossy tag does not sink the projector's ratio to the room's light
+    there (train.tagplane.specular_free_ambient; docs/design.md, "Specular ambient"). A
+    multiple of the level, >= 1; 0: off. Recorded in the checkpoint and used at inference."""
     tp_prior: bool = True
     """tagplane, centroid head: the footprints start from an analytic estimate (the added
     light thresholded for the highlight, the detected tag's square for the tag) and the
@@ -164,6 +170,9 @@ class TrainConfig:
             out.append(("tp_light_level_max", "must lie in [0, 100] (0 = the dataset's range)", self.tp_light_level_max))
         if not 0 <= self.tp_veil_fraction <= 1:
             out.append(("tp_veil_fraction", "must lie in [0, 1]", self.tp_veil_fraction))
+        if not (self.tp_specular_clamp == 0 or 1 <= self.tp_specular_clamp <= 100):
+            out.append(("tp_specular_clamp", "must be 0 (off) or lie in [1, 100] (multiple of the tag's own level)",
+                        self.tp_specular_clamp))
         if not 0 <= self.tp_glare_fraction <= 1:
             out.append(("tp_glare_fraction", "must lie in [0, 1]", self.tp_glare_fraction))
         if not 0.3 <= self.tp_glare <= 1000:

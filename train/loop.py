@@ -46,6 +46,7 @@ def make_meta(cfg: TrainConfig, backbone: str | None = None, weights: str | None
 
         meta.update(tp_size=cfg.tp_size, tp_span=cfg.tp_span, tp_coarse_span=cfg.tp_coarse_span,
                     in_channels=TagPlaneInput(cfg.tp_size, cfg.tp_span, cfg.tp_coarse_span, cfg.tp_added_light).channels,
+                    tp_specular_clamp=cfg.tp_specular_clamp,
                     tp_head=cfg.tp_head, tp_prior=cfg.tp_head == "centroid" and cfg.tp_prior,
                     output="[dx, dy] displacement of the highlight from the tag centre in the tag plane, percent "
                            "of the crop side (x right, y up); vis logit; log_sigma")
@@ -127,7 +128,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
         old = ck["meta"]
         if old["dof"] != meta["dof"]:
             raise ProcamError("--data", f"dof {meta['dof']!r} does not match the run's model ({old['dof']!r})", cfg.data)
-        for k in ("input", "backbone", "tp_size", "tp_span", "tp_coarse_span", "in_channels", "tp_head", "tp_prior"):
+        for k in ("input", "backbone", "tp_size", "tp_span", "tp_coarse_span", "in_channels", "tp_head", "tp_prior",
+                  "tp_specular_clamp"):
             was, now = meta_value(old, k), meta_value(meta, k)  # a key the run's meta lacks: its default
             if was != now:  # the model or its targets' units would change under it
                 raise ProcamError("--resume", f"the run was trained with {k} = {was!r}, this command asks "

@@ -15,7 +15,7 @@ from gen.core.errors import ProcamError
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 _KEYS = {"model", "optimizer", "scheduler", "epoch", "step", "meta", "best"}  # what save_checkpoint writes
-META_DEFAULTS = {"tp_head": "pooled", "tp_prior": False, "in_channels": 6}
+META_DEFAULTS = {"tp_head": "pooled", "tp_prior": False, "in_channels": 6, "tp_specular_clamp": 1.5}
 """What a key means when a checkpoint's meta lacks it (one written before the key existed, or a
 full/roi run, which has none of them)."""
 
@@ -353,6 +353,9 @@ def check_checkpoint(ck, field: str, path) -> dict:
             raise bad("meta.tp_prior must be true or false")
         if meta_value(meta, "tp_prior") and (meta_value(meta, "tp_head") != "centroid" or meta["in_channels"] != 7):
             raise bad("meta.tp_prior needs meta.tp_head centroid and meta.in_channels 7")
+        c = meta_value(meta, "tp_specular_clamp")
+        if isinstance(c, bool) or not isinstance(c, num) or not (c == 0 or c >= 1):
+            raise bad("meta.tp_specular_clamp must be 0 (off) or a number >= 1")
     with torch.device("meta"):
         want = {k: v.shape for k, v in build_model(meta).state_dict().items()}
     got = {k: v.shape for k, v in ck["model"].items()}

@@ -35,19 +35,21 @@ class Predictor:
     @torch.no_grad()
     def displacement(self, img_rgb: np.ndarray, ambient_rgb: np.ndarray, tag_corners_px: np.ndarray,
                      coarse: bool = False, highlight_ratio: float = 1.0,
-                     highlight_rgb=None) -> tuple[np.ndarray, float, float]:
+                     highlight_rgb=None, tag: tuple[str, int] | None = None) -> tuple[np.ndarray, float, float]:
         """Tag-plane models: ``(d (2,), p_visible, sigma)``: the highlight's displacement from
         the tag's centre in the tag plane in tag sides (x right, y up), the probability that
         its centre is in the view, and the expected absolute error of ``d`` (tag sides): the
         network's own, or where clipped pixels hide part of the highlight's square (side
         ``highlight_ratio`` tag sides, colour ``highlight_rgb``) the larger shift they cause
-        (:func:`train.tagplane.blind_shift`). ``coarse``: the wider view (recovery step)."""
+        (:func:`train.tagplane.blind_shift`). ``coarse``: the wider view (recovery step).
+        ``tag``: (family, id), so the added light knows the tag's ink and paper
+        (train.tagplane.tag_pattern; None: not known, the ambient as it is)."""
         from .tagplane import blind_shift
 
         if not self.tagplane:
             raise ProcamError("--model", "is not a tag-plane model (input tagplane)", self.meta["input"])
         x6 = self.inp.crop_pair(img_rgb, ambient_rgb, tag_corners_px, coarse)
-        x = self.inp.tensor(x6)[None].to(self.device)
+        x = self.inp.tensor(x6, self.inp.pattern(*(tag or (None, None)), coarse=coarse))[None].to(self.device)
         o = self.model(x, coarse=coarse)[0].float().cpu().numpy().astype(np.float64)
         span = self.inp.coarse_span if coarse else self.inp.span
         d = o[:2] / 100.0 * span
@@ -126,15 +128,18 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
     if amb.shape != img.shape:
         raise ProcamError("--ambient", f"must have the image's size {img.shape[1]}x{img.shape[0]}",
                           f"{amb.shape[1]}x{amb.shape[0]}")
-    from gen.core.detect import find_tag
+    from gen.core.detect import detect_tags, find_tag
 
+    if tag_id is None:  # the first tag found; its id tells the added light the tag's cells
+        found = detect_tags(amb, tag_family)
+        tag_id = found[0].tag_id if found else None
     corners = find_tag(amb, tag_family, tag_id)
     if corners is None:
         raise ProcamError("--ambient", "no AprilTag found in it", str(ambient_path))
     out = {"model": str(model_path), "image": str(image_path), "ambient": str(ambient_path), "dof": pred.dof,
            "tag_corners_px": corners.tolist()}
     for view, coarse in (("fine", False), ("coarse", True)):
-        d, p, sigma = pred.displacement(img, amb, corners, coarse=coarse)
+        d, p, sigma = pred.displacement(img, amb, corners, coarse=coarse, tag=(tag_family, tag_id))
         out[view] = {"displacement_m": [float(v) * tag_size_m for v in d], "p_visible": p,
                      "expected_error_m": sigma * tag_size_m}
     out["units"] = "displacement of the highlight from the tag centre in the tag plane, m (tag frame: x right, y up)"

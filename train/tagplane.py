@@ -12,6 +12,7 @@ docs/design.md#the-learned-corrector.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,11 +22,19 @@ import torch
 from gen.core.errors import ProcamError
 
 from .data import SceneItems
+from .model import META_DEFAULTS, meta_value
 from .roi import augment, tag_plane_crop, tag_plane_window
 
 #: A highlight counts as visible in a crop when its centre lies at least this many
 #: highlight sides inside the crop's edge (a quarter: at least a quarter of it is in view).
 VIS_INSET = 0.25
+
+#: Ambient above this many times the tag's own level for its kind of cell (ink or paper)
+#: counts as a lamp's mirror image in the added light (:func:`added_light`): a matte tag's
+#: room light varies across it by far less (a lamp's fall-off over one tag side), while a
+#: reflection adds the lamp's image to ink and paper alike (12x the ink's level, 2.7x the
+#: paper's, on the pseudo-real proxy's trial 19; docs/design.md, "Specular ambient").
+SPECULAR_CLAMP = META_DEFAULTS["tp_specular_clamp"]  # 1.5; checkpoints from before the key read it too
 
 
 @dataclass(frozen=True)
@@ -42,24 +51,38 @@ class TagPlaneInput:
     added_light: bool = False
     """Append a seventh channel, :func:`added_light` (the projector's light over the ambient's,
     albedo- and colour-invariant), computed from the two rectified crops."""
+    specular_clamp: float = SPECULAR_CLAMP
+    """Added light, where the tag's pattern is known: the ambient is read as at most this many
+    times the tag's own ink or paper level (a lamp's reflection raises it, the projector's
+    light does not follow; :func:`added_light`). 0: off (the ambient as it is)."""
 
     @classmethod
     def from_meta(cls, meta: dict) -> "TagPlaneInput":
-        """The input a tag-plane checkpoint's meta describes."""
+        """The input a tag-plane checkpoint's meta describes (a checkpoint from before
+        ``tp_specular_clamp`` reads the default: the same input wherever no reflection is)."""
         return cls(int(meta["tp_size"]), float(meta["tp_span"]), float(meta["tp_coarse_span"]),
-                   int(meta.get("in_channels", 6)) == 7)
+                   int(meta_value(meta, "in_channels")) == 7, float(meta_value(meta, "tp_specular_clamp")))
 
     @property
     def channels(self) -> int:
         """The network's input channels: frame, ambient frame (3 + 3), and added light (1)."""
         return 7 if self.added_light else 6
 
-    def tensor(self, x6: np.ndarray) -> torch.Tensor:
+    def tensor(self, x6: np.ndarray, pattern: "TagPattern | None" = None) -> torch.Tensor:
         """(channels, S, S) float32 in [0, 1]: the network's input from a :meth:`crop_pair`
-        (after any augmentation, so the added light sees the same pixels)."""
+        (after any augmentation, so the added light sees the same pixels); ``pattern``: the
+        tag's own cells in that view (:meth:`pattern`; None: not known)."""
         if self.added_light:
-            x6 = np.concatenate([x6, added_light(x6)[..., None]], axis=2)
+            al = added_light(x6, pattern if self.specular_clamp > 0 else None, self.specular_clamp)
+            x6 = np.concatenate([x6, al[..., None]], axis=2)
         return to_tensor6(x6)
+
+    def pattern(self, family: str | None, tag_id: int | None, coarse: bool = False) -> "TagPattern | None":
+        """The tag's cells in the fine (or coarse) view (:func:`tag_pattern`); None when the
+        family or id is not known."""
+        if family is None or tag_id is None:
+            return None
+        return tag_pattern(family, int(tag_id), self.coarse_span if coarse else self.span, self.size)
 
     def crop_pair(self, img: np.ndarray, amb: np.ndarray, corners_px: np.ndarray, coarse: bool = False,
                   origin=(0, 0)) -> np.ndarray:
@@ -148,7 +171,77 @@ def blind_shift(frame_u8: np.ndarray, d: np.ndarray, span: float, highlight_rati
     return float(nb / (n - nb) * np.linalg.norm(r))
 
 
-def added_light(x6: np.ndarray) -> np.ndarray:
+@dataclass(frozen=True)
+class TagPattern:
+    """Where a rectified view (S, S) shows the tag's ink and paper, from its family and id.
+
+    Each cell is shrunk by ``margin_px`` for the ``*_core`` maps (the camera's blur and the
+    detected corners' error stay off them), and grown by it for ``near_paper``."""
+
+    paper: np.ndarray
+    """(S, S) float32: paper's share of each pixel (1 paper, 0 ink), NaN beyond half a cell
+    of white margin around the black square (the tag's own paper, then the table)."""
+    paper_core: np.ndarray
+    """(S, S) bool: pure paper, ``margin_px`` from any ink."""
+    ink_core: np.ndarray
+    """(S, S) bool: pure ink, ``margin_px`` from any paper."""
+    near_paper: np.ndarray
+    """(S, S) bool: within ``margin_px`` of paper, inside the known area."""
+    margin_px: int
+    """The shrink and growth (crop px): 0.3 of a cell, at least 1."""
+
+
+@functools.lru_cache(maxsize=32)
+def tag_pattern(family: str, tag_id: int, span: float, size: int) -> TagPattern:
+    """The tag's ink and paper in a view of ``span`` tag sides at ``size`` px (upright, as
+    train.roi.tag_plane_crop_matrix: row 0 at the tag's top), by area over 8 x 8 sub-pixels.
+    The bit pattern is OpenCV's (gen.core.tagimage), the black square 1 tag side across."""
+    import cv2
+
+    from gen.core.tagimage import CELLS, aruco_dictionary
+
+    cells, sup = CELLS[family], 8
+    marker = cv2.aruco.generateImageMarker(aruco_dictionary(family), tag_id, cells, borderBits=1) > 127
+    t = ((np.arange(size * sup) + 0.5) / (size * sup) - 0.5) * span  # sub-pixel centres, tag sides
+    col = np.floor((t + 0.5) * cells).astype(int)  # x right
+    row = np.floor((0.5 + t) * cells).astype(int)  # y down the crop = the tag's rows from its top
+    inside = ((row >= 0) & (row < cells))[:, None] & ((col >= 0) & (col < cells))[None, :]
+    v = np.where(inside, marker[row.clip(0, cells - 1)[:, None], col.clip(0, cells - 1)[None, :]], True).astype(np.float32)
+    lim = 0.5 + 0.5 / cells
+    known = (np.abs(t) <= lim)[:, None] & (np.abs(t) <= lim)[None, :]
+    v[~known] = np.nan
+    paper = v.reshape(size, sup, size, sup).mean(axis=(1, 3))
+    m = max(1, int(round(0.3 * size / span / cells)))
+    k = np.ones((2 * m + 1, 2 * m + 1), np.uint8)
+    ok = np.isfinite(paper)
+    paper_core = cv2.erode(((paper >= 1.0) & ok).astype(np.uint8), k, borderValue=0) > 0
+    ink_core = cv2.erode(((paper <= 0.0) & ok).astype(np.uint8), k, borderValue=0) > 0
+    near_paper = (cv2.dilate(((paper > 0.0) & ok).astype(np.uint8), k) > 0) & ok
+    for a in (paper, paper_core, ink_core, near_paper):
+        a.setflags(write=False)
+    return TagPattern(paper, paper_core, ink_core, near_paper, m)
+
+
+def specular_free_ambient(amb_lin: np.ndarray, pattern: TagPattern, clamp: float = SPECULAR_CLAMP) -> np.ndarray:
+    """(S, S, 3) linear: the ambient with a lamp's mirror image taken off the tag.
+
+    A specular reflection adds the lamp's image to ink and paper alike, while the
+    projector's light is scaled by the albedo, so P / A sinks there (on ink most). Where
+    the pattern is known, the ambient is read as at most ``clamp`` times its cell's own
+    level, per channel: the lower quartile over ``ink_core`` for pixels all ink, over
+    ``paper_core`` for those within ``margin_px`` of paper (a reflection only adds light, so
+    the lower quartile is the unreflected level while it covers under three quarters of
+    either). Elsewhere, or with fewer than 16 pixels of either, as it is."""
+    if int(pattern.paper_core.sum()) < 16 or int(pattern.ink_core.sum()) < 16:
+        return amb_lin
+    lp = np.quantile(amb_lin[pattern.paper_core], 0.25, axis=0)  # (3,)
+    li = np.quantile(amb_lin[pattern.ink_core], 0.25, axis=0)
+    level = np.where(pattern.near_paper[..., None], lp, li)
+    level = np.where(np.isfinite(pattern.paper)[..., None], clamp * level, np.inf)
+    return np.minimum(amb_lin, level)
+
+
+def added_light(x6: np.ndarray, pattern: TagPattern | None = None, clamp: float = SPECULAR_CLAMP) -> np.ndarray:
     """(S, S) uint8: how much light the projector adds over the ambient, ``255 g / (1 + g)``.
 
     ``x6`` (S, S, 6) uint8: frame and ambient frame (sRGB). In linear light a surface of
@@ -157,11 +250,15 @@ def added_light(x6: np.ndarray) -> np.ndarray:
     and paper (the quantity gen.core.detect.redness thresholds); g is its largest channel,
     so any highlight colour counts. Where the ambient is darker than the difference's noise
     the denominator is 3 sigma of that noise (per channel, 1.4826 MAD over the crop).
-    ``g / (1 + g)`` keeps every ratio of projector to room light in [0, 1)."""
+    ``g / (1 + g)`` keeps every ratio of projector to room light in [0, 1). With the tag's
+    ``pattern`` the denominator is :func:`specular_free_ambient`'s: under a lamp's
+    reflection the ink and paper keep the ratio they have elsewhere (``clamp`` <= 0: off)."""
     from gen.core.camera_pipeline import srgb_to_linear
 
     lin, amb = srgb_to_linear(x6[..., :3]), srgb_to_linear(x6[..., 3:])
     d = lin - amb
+    if pattern is not None and clamp > 0:
+        amb = specular_free_ambient(amb, pattern, clamp)
     med = np.median(d.reshape(-1, 3), axis=0)
     sigma = 1.4826 * np.median(np.abs(d.reshape(-1, 3) - med), axis=0)
     g = np.max(d / np.maximum(amb, np.maximum(2e-3, 3.0 * sigma)), axis=2).clip(min=0.0)
@@ -335,7 +432,7 @@ class TagPlaneDataset(SceneItems):
         span = inp.coarse_span if coarse else inp.span
         vis = is_visible(d, span, row["highlight_size_m"] / row["tag_size_m"])
         t = torch.tensor(d / span * 100.0, dtype=torch.float32)
-        item = (inp.tensor(x), t, torch.tensor(float(vis)), torch.tensor(float(coarse)), torch.tensor(found))
+        item = (inp.tensor(x, inp.pattern(row["tag_family"], row["tag_id"], coarse)), t, torch.tensor(float(vis)), torch.tensor(float(coarse)), torch.tensor(found))
         if self.masks:
             item += (torch.from_numpy(footprints(row, c, span, inp.size)),)
         return item
