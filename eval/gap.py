@@ -123,14 +123,15 @@ def _tagplane_preds(predictor, dom: Domain, ambients: list) -> tuple[np.ndarray,
         size = r["tag_size_m"]
         hl = dict(highlight_ratio=r["highlight_size_m"] / size, highlight_rgb=r["highlight_color"],
                   tag=(r["tag_family"], r["tag_id"]))
-        d, p, sigma = predictor.displacement(img, amb, c, **hl)
+        fine = predictor.tagplane_input(img, amb, c, tag=hl["tag"])
+        d, p, sigma = predictor.displacement(img, amb, c, inputs=fine, **hl)
         if p < 0.5:
             d, _, sigma = predictor.displacement(img, amb, c, coarse=True, **hl)
         sigmas.append(sigma * size)
         T_cam_from_tag = tag_pose_from_corners(c, np.asarray(r["K_cam"], float), size)
         preds.append(correction_from_displacement(d * size, T_cam_from_tag, np.asarray(r["T_proj_from_cam_believed"],
                                                                                        float), predictor.axes))
-        xs.append(predictor.inp.tensor(predictor.inp.crop_pair(img, amb, c), predictor.inp.pattern(*hl["tag"])))
+        xs.append(fine[1])
     return np.array(preds), xs, sigmas
 
 

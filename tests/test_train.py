@@ -124,6 +124,7 @@ def test_tagplane_kill_and_resume_with_persistent_workers(tiny_ds, tmp_path):
     ck = _kill_and_resume(args, tmp_path)
     assert ck["meta"]["input"] == "tagplane" and ck["meta"]["tp_span"] == 2.0 and ck["meta"]["backbone"] == "resnet18"
     assert ck["meta"]["tp_head"] == "centroid" and ck["meta"]["in_channels"] == 7
+    assert ck["meta"]["tp_specular_clamp"] == 1.5  # recorded: the added light at inference reads it
     # resuming with another crop would change the targets' units under the model: refused
     r = run_cli("train", *args, "--tp-span", "3.0", "--epochs", "4", "--out", tmp_path / "b", "--resume")
     assert r.returncode == 2 and "tp_span" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
@@ -218,6 +219,8 @@ def test_train_bad_input(tiny_ds, tmp_path):
     corrupt.mkdir()
     (corrupt / "manifest.json").write_text("{not json")
     assert "--data" in fails("--data", corrupt, "--out", tmp_path / "r2")
+    err = fails("--data", tiny_ds, "--out", tmp_path / "r6", "--tp-specular-clamp", "0.5")
+    assert "tp_specular_clamp" in err and "0.5" in err and not (tmp_path / "r6").exists()
     if not torch.cuda.is_available():
         assert "--device" in fails("--data", tiny_ds, "--out", tmp_path / "r3", "--device", "cuda")
     # corrupt checkpoint

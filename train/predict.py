@@ -32,10 +32,19 @@ class Predictor:
             self.transform = InputTransform.from_meta(self.meta, train=False)
             self.transform_given = InputTransform.from_meta(self.meta, train=False, corners="label")  # e.g. from an ambient frame
 
+    def tagplane_input(self, img_rgb: np.ndarray, ambient_rgb: np.ndarray, tag_corners_px: np.ndarray,
+                       coarse: bool = False, tag: tuple[str, int] | None = None):
+        """Tag-plane models: ``(x6 (S, S, 6) uint8, x (channels, S, S) float32 tensor)``: the
+        rectified frame and ambient frame, and the network's input made from them (with the
+        tag's cells when ``tag`` = (family, id) is given: train.tagplane.tag_pattern)."""
+        x6 = self.inp.crop_pair(img_rgb, ambient_rgb, tag_corners_px, coarse)
+        return x6, self.inp.tensor(x6, self.inp.pattern(*(tag or (None, None)), coarse=coarse))
+
     @torch.no_grad()
     def displacement(self, img_rgb: np.ndarray, ambient_rgb: np.ndarray, tag_corners_px: np.ndarray,
                      coarse: bool = False, highlight_ratio: float = 1.0,
-                     highlight_rgb=None, tag: tuple[str, int] | None = None) -> tuple[np.ndarray, float, float]:
+                     highlight_rgb=None, tag: tuple[str, int] | None = None,
+                     inputs=None) -> tuple[np.ndarray, float, float]:
         """Tag-plane models: ``(d (2,), p_visible, sigma)``: the highlight's displacement from
         the tag's centre in the tag plane in tag sides (x right, y up), the probability that
         its centre is in the view, and the expected absolute error of ``d`` (tag sides): the
@@ -43,14 +52,14 @@ class Predictor:
         ``highlight_ratio`` tag sides, colour ``highlight_rgb``) the larger shift they cause
         (:func:`train.tagplane.blind_shift`). ``coarse``: the wider view (recovery step).
         ``tag``: (family, id), so the added light knows the tag's ink and paper
-        (train.tagplane.tag_pattern; None: not known, the ambient as it is)."""
+        (train.tagplane.tag_pattern; None: not known, the ambient as it is). ``inputs``: this
+        view's :meth:`tagplane_input`, when the caller has it already."""
         from .tagplane import blind_shift
 
         if not self.tagplane:
             raise ProcamError("--model", "is not a tag-plane model (input tagplane)", self.meta["input"])
-        x6 = self.inp.crop_pair(img_rgb, ambient_rgb, tag_corners_px, coarse)
-        x = self.inp.tensor(x6, self.inp.pattern(*(tag or (None, None)), coarse=coarse))[None].to(self.device)
-        o = self.model(x, coarse=coarse)[0].float().cpu().numpy().astype(np.float64)
+        x6, x = inputs if inputs is not None else self.tagplane_input(img_rgb, ambient_rgb, tag_corners_px, coarse, tag)
+        o = self.model(x[None].to(self.device), coarse=coarse)[0].float().cpu().numpy().astype(np.float64)
         span = self.inp.coarse_span if coarse else self.inp.span
         d = o[:2] / 100.0 * span
         sigma = max(float(np.exp(o[3]) / 100.0 * self.inp.span),
