@@ -97,6 +97,20 @@ def trial_rng(seed: int, i: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(1, i)))
 
 
+def draw_trial(cfg, seed: int, i: int):
+    """Trial ``i`` of ``seed``: ``(spec, camera pipeline, factors, initial offset o0, noise
+    seed)``, every draw from :func:`trial_rng` in this order (the scene, the offset, the seed
+    of the trial's sensor noise)."""
+    from gen.randomize import sample_config
+    from gen.core.draws import draw_offset
+
+    rng = trial_rng(seed, i)
+    spec, pipe, factors = sample_config(cfg, rng)
+    seq = cfg.sequence
+    o0 = draw_offset(rng, seq.dof, seq.offset_range_m, seq.rot_range_rad)
+    return spec, pipe, factors, o0, int(rng.integers(0, 2**63 - 1))
+
+
 def calibrated_plane(spec, ecfg: EvalConfig, i: int) -> tuple[np.ndarray, float]:
     """The table plane (n (3,), d m; ``n · X = d`` in the camera frame) that trial ``i``'s rig
     calibrated: the tag's true plane, offset along its normal by N(0, ``ecfg.plane_sigma_m``)
@@ -120,17 +134,12 @@ def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool =
     :meth:`eval.rig.RigView.from_spec`); a policy with ``needs_truth = True`` (the oracle)
     is also handed the true extrinsic through ``set_truth``. ``tag_poses``: run the policies
     once per tag-pose source (default ``(ecfg.tag_pose,)``) on the same render."""
-    from gen.randomize import sample_config
     from gen.render import FrameRenderer, lock_exposure
-    from gen.core.draws import draw_offset
 
     from .rig import RigView, SimRig
 
-    rng = trial_rng(ecfg.seed, i)
-    spec, pipe, factors = sample_config(cfg, rng)
+    spec, pipe, factors, o0, noise_seed = draw_trial(cfg, ecfg.seed, i)
     seq = cfg.sequence
-    o0 = draw_offset(rng, seq.dof, seq.offset_range_m, seq.rot_range_rad)
-    noise_seed = int(rng.integers(0, 2**63 - 1))
     fr = FrameRenderer(spec, cfg.render, ecfg.renderer)
     pipe = lock_exposure(cfg, fr, pipe)  # the camera's auto-exposure, locked for the trial, as in datasets
     T_true = spec.projector.T
