@@ -13,7 +13,7 @@ inside the training ranges:
 
 Prints each trial's readings (mm, x / y in the tag plane) and, per variant, the median
 |reading| over the trials and its ratio to the full scene's (one run, the same trials).
-Costs one bases render per variant and trial (about 15 s at 700² with 2 cores).
+Costs one bases render per variant and trial (15-30 s at 700² with 2 cores).
 
 Usage: .venv/bin/python benchmarks/domain_factors.py --model RUN/best.pt
        [--config configs/pseudo_real.toml] [--seed 8] [--trials 0,1,2] [--captures 8]
