@@ -73,8 +73,7 @@ class TagPlaneInput:
         (after any augmentation, so the added light sees the same pixels); ``pattern``: the
         tag's own cells in that view (:meth:`pattern`; None: not known)."""
         if self.added_light:
-            al = added_light(x6, pattern if self.specular_clamp > 0 else None, self.specular_clamp)
-            x6 = np.concatenate([x6, al[..., None]], axis=2)
+            x6 = np.concatenate([x6, added_light(x6, pattern, self.specular_clamp)[..., None]], axis=2)
         return to_tensor6(x6)
 
     def pattern(self, family: str | None, tag_id: int | None, coarse: bool = False) -> "TagPattern | None":
