@@ -42,6 +42,27 @@ def test_find_tag_in_dim_far_rooms_with_small_tags():
     print(f"plain detector {old}/10, find_tag {new}/10")
 
 
+def test_tag_marker_is_one_bit_pattern_at_every_scale_and_decodes_to_its_id():
+    """gen.core.tagimage.tag_marker, the bit pattern the texture, ECC's template and the
+    tag-plane input share: at p px a cell it is the 1-px-a-cell pattern blown up exactly
+    (np.kron), its one-cell border is all ink, and OpenCV's detector reads it back as its
+    own id (the decoder is the independent check that the pattern is the dictionary's)."""
+    import cv2
+
+    from gen.core.tagimage import CELLS, tag_marker
+
+    for tag_id in (0, 7, 586):
+        one = tag_marker("tag36h11", tag_id)
+        assert one.shape == (CELLS["tag36h11"],) * 2 and set(np.unique(one)) <= {0, 255}
+        assert not one[0].any() and not one[-1].any() and not one[:, 0].any() and not one[:, -1].any()
+        for ppc in (3, 10):
+            np.testing.assert_array_equal(tag_marker("tag36h11", tag_id, ppc), np.kron(one, np.ones((ppc, ppc), np.uint8)))
+        img = np.pad(tag_marker("tag36h11", tag_id, 10), 20, constant_values=255)
+        det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11))
+        _, ids, _ = det.detectMarkers(img)
+        assert ids is not None and ids.ravel().tolist() == [tag_id]
+
+
 def test_find_tag_maps_scaled_corners_back_to_pixel_centres():
     """Corners found on a 2x-upscaled frame map back with (x + 0.5) / 2 - 0.5: on a clean
     synthetic tag the scaled search and the direct one agree within 0.1 px."""

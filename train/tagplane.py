@@ -197,10 +197,10 @@ def tag_pattern(family: str, tag_id: int, span: float, size: int) -> TagPattern:
     The bit pattern is OpenCV's (gen.core.tagimage), the black square 1 tag side across."""
     import cv2
 
-    from gen.core.tagimage import CELLS, aruco_dictionary
+    from gen.core.tagimage import CELLS, tag_marker
 
     cells, sup = CELLS[family], 8
-    marker = cv2.aruco.generateImageMarker(aruco_dictionary(family), tag_id, cells, borderBits=1) > 127
+    marker = tag_marker(family, tag_id) > 127
     t = ((np.arange(size * sup) + 0.5) / (size * sup) - 0.5) * span  # sub-pixel centres, tag sides
     col = np.floor((t + 0.5) * cells).astype(int)  # x right
     row = np.floor((0.5 + t) * cells).astype(int)  # y down the crop = the tag's rows from its top

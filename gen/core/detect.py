@@ -13,7 +13,7 @@ import numpy as np
 
 from gen.core import geometry as geo
 from gen.core.camera_pipeline import srgb_to_linear
-from gen.core.tagimage import aruco_dictionary
+from gen.core.tagimage import aruco_dictionary, tag_marker
 
 
 @dataclass(frozen=True)
@@ -335,7 +335,7 @@ def refine_corners_ecc(image_rgb_u8: np.ndarray, det: Detection, family: str = "
         max_shift_px = max(1.0, 0.25 * edge / cells)
     # the image model's blurred template is sampled twice as finely as the image
     ppc = int(np.clip(round((2 if image_model else 1) * edge / cells), 4, 32 if image_model else 16))
-    marker = cv2.aruco.generateImageMarker(aruco_dictionary(family), det.tag_id, cells * ppc, borderBits=1)
+    marker = tag_marker(family, det.tag_id, ppc)
     m = max(ppc // 2, 2)  # half a cell of margin: the paper's own edge must stay outside
     tmpl = np.pad(marker, m, constant_values=255).astype(np.float32) / 255.0
     a, b = m - 0.5, m + cells * ppc - 0.5  # the black square's edges in template pixels

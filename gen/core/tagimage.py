@@ -15,6 +15,15 @@ def aruco_dictionary(family: str):
     return cv2.aruco.getPredefinedDictionary(_DICTS[family])
 
 
+def tag_marker(family: str, tag_id: int, px_per_cell: int = 1) -> np.ndarray:
+    """(C·p, C·p) uint8: the tag's black square from OpenCV's dictionary, 255 = paper,
+    0 = ink, row 0 at the tag's top; C = CELLS[family] cells across (its 1-cell black
+    border included), each ``px_per_cell`` px wide. The one bit pattern the texture, the
+    detector's ECC template and the tag-plane input all use."""
+    cells = CELLS[family]
+    return cv2.aruco.generateImageMarker(aruco_dictionary(family), int(tag_id), cells * int(px_per_cell), borderBits=1)
+
+
 def tag_texture(tag: TagSpec, px_per_cell: int = 32) -> tuple[np.ndarray, float]:
     """The paper's texture (N, N) float32, 1 = paper, 0 = ink, row 0 at the tag's top.
 
@@ -23,7 +32,7 @@ def tag_texture(tag: TagSpec, px_per_cell: int = 32) -> tuple[np.ndarray, float]
     """
     cells = CELLS[tag.family]
     side = cells * px_per_cell
-    marker = cv2.aruco.generateImageMarker(aruco_dictionary(tag.family), tag.tag_id, side, borderBits=1)
+    marker = tag_marker(tag.family, tag.tag_id, px_per_cell)
     m = int(round(tag.margin_m / (tag.size_m / cells) * px_per_cell))
     img = np.pad(marker, m, constant_values=255).astype(np.float32) / 255.0
     return img, tag.size_m * img.shape[0] / side
