@@ -249,6 +249,7 @@ def test_predict_cli_tagplane_known_answer(small_spec, compositor, tmp_path):
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["view_used"] == "fine"
+    assert (out["tag_family"], out["tag_id"]) == (small_spec.tag.family, small_spec.tag.tag_id)  # found without --tag-id
     np.testing.assert_allclose(out["fine"]["displacement_m"], [0.010, -0.005], atol=1e-7)
     corners = find_tag(amb, "tag36h11", None)
     want = correction_from_displacement(np.array([0.010, -0.005]),
@@ -256,6 +257,10 @@ def test_predict_cli_tagplane_known_answer(small_spec, compositor, tmp_path):
     np.testing.assert_allclose([out["correction"]["x"], out["correction"]["y"]], want, atol=1e-9)
     r = run_cli("predict", "--model", ck, "--image", tmp_path / "img.png", "--device", "cpu")
     assert r.returncode == 2 and "--ambient" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    other = (small_spec.tag.tag_id + 1) % 587  # a tag the rig does not have
+    r = run_cli("predict", "--model", ck, "--image", tmp_path / "img.png", "--ambient", tmp_path / "amb.png",
+                "--tag-id", str(other), "--device", "cpu")
+    assert r.returncode == 2 and f"no AprilTag {other}" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
 def test_camera_redraw_ranges_and_stream():

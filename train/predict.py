@@ -137,16 +137,15 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
     if amb.shape != img.shape:
         raise ProcamError("--ambient", f"must have the image's size {img.shape[1]}x{img.shape[0]}",
                           f"{amb.shape[1]}x{amb.shape[0]}")
-    from gen.core.detect import detect_tags, find_tag
+    from gen.core.detect import find_tag_detection
 
-    if tag_id is None:  # the first tag found; its id tells the added light the tag's cells
-        found = detect_tags(amb, tag_family)
-        tag_id = found[0].tag_id if found else None
-    corners = find_tag(amb, tag_family, tag_id)
-    if corners is None:
-        raise ProcamError("--ambient", "no AprilTag found in it", str(ambient_path))
+    det = find_tag_detection(amb, tag_family, tag_id)  # tag_id None: the first found, whose id tells its cells
+    if det is None:
+        raise ProcamError("--ambient", "no AprilTag found in it" if tag_id is None else f"no AprilTag {tag_id} found in it",
+                          str(ambient_path))
+    corners, tag_id = det.corners_px, det.tag_id
     out = {"model": str(model_path), "image": str(image_path), "ambient": str(ambient_path), "dof": pred.dof,
-           "tag_corners_px": corners.tolist()}
+           "tag_family": tag_family, "tag_id": int(tag_id), "tag_corners_px": corners.tolist()}
     for view, coarse in (("fine", False), ("coarse", True)):
         d, p, sigma = pred.displacement(img, amb, corners, coarse=coarse, tag=(tag_family, tag_id))
         out[view] = {"displacement_m": [float(v) * tag_size_m for v in d], "p_visible": p,

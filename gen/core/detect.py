@@ -510,7 +510,18 @@ def find_tag(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: boo
              scales: tuple[float, ...] = (1.0, 2.0, 0.5), mask_glare: bool = True,
              image_model: bool = True, channels: bool = True, max_shift_px: float | None = None) -> np.ndarray | None:
     """Corners (4, 2) px of tag ``tag_id`` (None: the first tag found) in an sRGB uint8 frame,
-    as a rig finds it; or None.
+    as a rig finds it; or None. :func:`find_tag_detection`'s corners."""
+    det = find_tag_detection(image_rgb_u8, family, tag_id, ecc=ecc, scales=scales, mask_glare=mask_glare,
+                             image_model=image_model, channels=channels, max_shift_px=max_shift_px)
+    return None if det is None else det.corners_px
+
+
+def find_tag_detection(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: bool = True,
+                       scales: tuple[float, ...] = (1.0, 2.0, 0.5), mask_glare: bool = True,
+                       image_model: bool = True, channels: bool = True,
+                       max_shift_px: float | None = None) -> Detection | None:
+    """Tag ``tag_id`` (None: the first tag found, whichever pass finds it) in an sRGB uint8
+    frame as a rig finds it: its id and corners (4, 2) px; or None.
 
     Tries :func:`detect_tags` on the frame as it is, then metered exposures of it
     (:func:`_metered_grays`, made once), each at ``scales`` (2: small, far tags get cells of
@@ -549,9 +560,7 @@ def find_tag(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: boo
             det = hit(_detect(g, family, "apriltag"), s)
             if det is not None:
                 break
-    if det is None:
-        return None
-    if not ecc:
-        return det.corners_px
-    return refine_corners_ecc(image_rgb_u8, det, family, max_shift_px=max_shift_px, mask_glare=mask_glare,
-                              image_model=image_model)
+    if det is None or not ecc:
+        return det
+    return Detection(det.tag_id, refine_corners_ecc(image_rgb_u8, det, family, max_shift_px=max_shift_px,
+                                                    mask_glare=mask_glare, image_model=image_model))
