@@ -52,13 +52,12 @@ def main():
     args = ap.parse_args()
     from tqdm import tqdm
 
-    from eval.closed_loop import draw_trial
+    from eval.closed_loop import draw_trial, trial_capture
     from eval.config import EvalConfig
-    from eval.rig import RigView, SimRig
+    from eval.rig import RigView
     from gen.config import load_config
     from gen.core.camera_pipeline import capture
     from gen.core.detect import find_tag
-    from gen.render import FrameRenderer, lock_exposure
     from train.predict import Predictor
 
     cfg = load_config(args.config)
@@ -71,11 +70,8 @@ def main():
         row = []
         for name in VARIANTS:
             spec, pipe = variant(name, spec0, pipe0)
-            fr = FrameRenderer(spec, cfg.render, renderer)
-            pipe = lock_exposure(cfg, fr, pipe)
+            fr, pipe, amb = trial_capture(cfg, spec, pipe, noise_seed, renderer, args.captures)
             view = RigView.from_spec(spec, cfg.sequence.dof)
-            black = np.zeros((spec.projector.height, spec.projector.width, 3), np.float32)
-            amb = SimRig(spec, fr, pipe, np.random.default_rng(noise_seed), args.captures).project_capture(black)
             img = capture(fr.frame(spec.projector.T, spec.T_cam_from_tag), pipe, np.random.default_rng(noise_seed + 1),
                           args.captures)
             c = find_tag(amb, view.tag.family, view.tag.tag_id)

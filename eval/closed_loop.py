@@ -111,6 +111,21 @@ def draw_trial(cfg, seed: int, i: int):
     return spec, pipe, factors, o0, int(rng.integers(0, 2**63 - 1))
 
 
+def trial_capture(cfg, spec, pipe, noise_seed: int, renderer: str, captures: int = 1):
+    """A trial's rig before any pattern: ``(FrameRenderer, camera pipeline with the exposure
+    locked as in datasets, ambient frame (H, W, 3) uint8 of ``captures`` averaged looks with
+    the projector black)``; the sensor noise from ``default_rng(noise_seed)``."""
+    from gen.render import FrameRenderer, lock_exposure
+
+    from .rig import SimRig
+
+    fr = FrameRenderer(spec, cfg.render, renderer)
+    pipe = lock_exposure(cfg, fr, pipe)  # the camera's auto-exposure, locked for the trial, as in datasets
+    black = np.zeros((spec.projector.height, spec.projector.width, 3), np.float32)
+    amb = SimRig(spec, fr, pipe, np.random.default_rng(noise_seed), captures).project_capture(black)
+    return fr, pipe, amb
+
+
 def calibrated_plane(spec, ecfg: EvalConfig, i: int) -> tuple[np.ndarray, float]:
     """The table plane (n (3,), d m; ``n · X = d`` in the camera frame) that trial ``i``'s rig
     calibrated: the tag's true plane, offset along its normal by N(0, ``ecfg.plane_sigma_m``)
@@ -134,18 +149,13 @@ def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool =
     :meth:`eval.rig.RigView.from_spec`); a policy with ``needs_truth = True`` (the oracle)
     is also handed the true extrinsic through ``set_truth``. ``tag_poses``: run the policies
     once per tag-pose source (default ``(ecfg.tag_pose,)``) on the same render."""
-    from gen.render import FrameRenderer, lock_exposure
-
-    from .rig import RigView, SimRig
+    from .rig import RigView
 
     spec, pipe, factors, o0, noise_seed = draw_trial(cfg, ecfg.seed, i)
     seq = cfg.sequence
-    fr = FrameRenderer(spec, cfg.render, ecfg.renderer)
-    pipe = lock_exposure(cfg, fr, pipe)  # the camera's auto-exposure, locked for the trial, as in datasets
+    fr, pipe, amb = trial_capture(cfg, spec, pipe, noise_seed, ecfg.renderer, ecfg.captures)
     T_true = spec.projector.T
     view = (rig_view or RigView.from_spec)(spec, seq.dof)
-    black = np.zeros((spec.projector.height, spec.projector.width, 3), np.float32)
-    amb = SimRig(spec, fr, pipe, np.random.default_rng(noise_seed), ecfg.captures).project_capture(black)
     # the tag is found once per trial, in the ambient frame (the highlight can hide its code)
     tag_det = find_tag(amb, view.tag.family, view.tag.tag_id, image_model=ecfg.tag_refine == "image-model")
     results = []

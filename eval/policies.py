@@ -8,8 +8,10 @@ import numpy as np
 
 from gen.core import geometry as geo
 from gen.core.geometry import correction_from_displacement
-from gen.core.detect import (highlight_corners, highlight_displacement, highlight_region, tag_plane_points,
-                        tag_pose_from_corners)
+from gen.core.camera_pipeline import srgb_to_linear
+from gen.core.detect import (highlight_corners, highlight_displacement, highlight_region, specular_free_ambient_frame,
+                             tag_plane_points, tag_pose_from_corners)
+from gen.core.tagimage import SPECULAR_CLAMP
 
 
 class OraclePolicy:
@@ -41,23 +43,44 @@ class GeometricPolicy:
     projector centre by c moves the landing point by ``Δ = (I - r nᵀ / nᵀr) c``; c is the
     least-squares (minimum-norm) solution over the dof's translation axes. Rotations are
     not observable from one square and are left at 0 for 6dof.
+
+    The highlight's strength is a ratio to the ambient, which a lamp's mirror image on a
+    glossy tag raises under part of the highlight; as for the tag-plane model, the tag's own
+    cells (the rig's family and id, placed by the detected corners) bound the ambient there
+    to ``specular_clamp`` times its ink's or paper's level (gen.core.detect.
+    specular_free_ambient_frame; 0 = off). docs/design.md, "Specular ambient".
     """
 
     name = "geometric"
 
-    def __init__(self, dof: str):
+    def __init__(self, dof: str, specular_clamp: float = SPECULAR_CLAMP):
         self.axes = geo.DOF_AXES[dof]
+        self.specular_clamp = specular_clamp
+        self._level = (None, None)  # ((ambient frame, corners), ambient level) of the last trial
+
+    def ambient_level(self, ctx) -> np.ndarray | None:
+        """(H, W, 3) linear: the ambient to divide by (the tag's level under a reflection), or
+        None (no clamp); once per ambient frame and tag corners."""
+        if self.specular_clamp <= 0 or ctx.ambient is None or ctx.tag_corners_px is None:
+            return None
+        key = (ctx.ambient, np.asarray(ctx.tag_corners_px, float).tobytes())  # holds the frame: its id stays its own
+        if self._level[0] is None or self._level[0][0] is not key[0] or self._level[0][1] != key[1]:
+            tag = ctx.rig.tag
+            self._level = (key, specular_free_ambient_frame(srgb_to_linear(ctx.ambient), ctx.tag_corners_px,
+                                                            tag.family, tag.tag_id, self.specular_clamp))
+        return self._level[1]
 
     def __call__(self, ctx) -> np.ndarray | None:
         rig = ctx.rig
         tag_px = ctx.tag_corners_px
-        hl = highlight_corners(ctx.image, tag_px, rig.highlight.color, ambient_rgb_u8=ctx.ambient)
+        level = self.ambient_level(ctx)
+        hl = highlight_corners(ctx.image, tag_px, rig.highlight.color, ambient_rgb_u8=ctx.ambient, ambient_level=level)
         if hl is not None:
             d_tag = highlight_displacement(hl, tag_px, rig.tag.size_m)  # the target is (0, 0)
         else:
             # no clean quadrilateral (cut by the image's edge or an object): step towards the
             # centroid, in the tag plane, of the part that is in view; the next frames refine it
-            seg = highlight_region(ctx.image, rig.highlight.color, ctx.ambient)
+            seg = highlight_region(ctx.image, rig.highlight.color, ctx.ambient, level)
             if seg is None:
                 return None  # nothing in view is lit by the highlight: lost
             ys, xs = np.nonzero(seg[1])

@@ -63,6 +63,92 @@ def test_tag_marker_is_one_bit_pattern_at_every_scale_and_decodes_to_its_id():
         assert ids is not None and ids.ravel().tolist() == [tag_id]
 
 
+def _glossy_tag_frame(spot: float):
+    """(frame, ambient) sRGB uint8 400 x 360, the tag-plane position (tx, ty) of each pixel
+    (tag sides, x right, y up) and the true corners: tag36h11 id 7 seen through a homography
+    (about 14 px a cell), 4 x 4 supersampled; room light 0.2 on paper (albedo 0.8), ink (0.1,
+    one cell of white margin) and table (0.4); a red projector square adding 0.4 x albedo over
+    |x|, |y| <= 0.55 tag sides (its edges on the margin); a lamp's mirror image, a Gaussian of
+    peak ``spot`` (linear, sigma 0.15 tag side) at (0.4, 0.1), added alike to both frames."""
+    import cv2
+
+    from gen.core.camera_pipeline import linear_to_srgb, to_u8
+    from gen.core.tagimage import tag_marker
+
+    corners = np.array([[150.0, 120.0], [262.0, 131.0], [255.0, 236.0], [142.0, 228.0]])
+    sq = np.float32([[-0.5, 0.5], [0.5, 0.5], [0.5, -0.5], [-0.5, -0.5]])
+    Hinv = np.linalg.inv(cv2.getPerspectiveTransform(sq, corners.astype(np.float32)).astype(float))
+    bits = tag_marker("tag36h11", 7) > 127
+    yy, xx = np.mgrid[0:360, 0:400].astype(float)
+
+    def plane(px, py):
+        q = Hinv @ np.stack([px.ravel(), py.ravel(), np.ones(px.size)])
+        return (q[0] / q[2]).reshape(px.shape), (q[1] / q[2]).reshape(px.shape)
+
+    alb, lit, sub = np.zeros_like(xx), np.zeros_like(xx), 4
+    for k in range(sub * sub):
+        tx, ty = plane(xx + (k % sub + 0.5) / sub - 0.5, yy + (k // sub + 0.5) / sub - 0.5)
+        col, row = np.floor((tx + 0.5) * 8).astype(int), np.floor((0.5 - ty) * 8).astype(int)
+        inside = (col >= 0) & (col < 8) & (row >= 0) & (row < 8)
+        paper = np.where(inside, bits[row.clip(0, 7), col.clip(0, 7)], True)
+        on_tag = (np.abs(tx) <= 0.625) & (np.abs(ty) <= 0.625)
+        alb += np.where(on_tag, np.where(paper, 0.8, 0.1), 0.4) / sub**2
+        lit += ((np.abs(tx) <= 0.55) & (np.abs(ty) <= 0.55)) / sub**2
+    tx, ty = plane(xx, yy)
+    amb = (alb * 0.2 + spot * np.exp(-0.5 * ((tx - 0.4) ** 2 + (ty - 0.1) ** 2) / 0.15**2))[..., None] * np.ones(3)
+    frame = amb + (alb * 0.4 * lit)[..., None] * np.array([1.0, 0.0, 0.0])
+    return to_u8(linear_to_srgb(frame)), to_u8(linear_to_srgb(amb)), (tx, ty), corners
+
+
+def test_geometric_reads_the_ambient_under_a_lamps_reflection_as_the_tags_own_level():
+    """gen.core.detect.specular_free_ambient_frame, the tag-plane model's specular clamp laid
+    on the frame for the geometric baseline's ratio (redness). Known answers on a synthetic
+    glossy tag: with no reflection the ambient comes back bit for bit; beyond the pattern's
+    known area (half a cell of margin, plus 1.5 px for the nearest-pixel warp) it is unchanged
+    under the reflection too; deep inside ink and paper cells (0.3 cell plus 1.5 px from any
+    edge) it is at most 1.5x the cell kind's unreflected level, 0.02 and 0.16 (+ 5 % for the
+    8-bit rounding of 0.02 in sRGB: one level there is 0.0012), where the reflection raised
+    it above 0.12 and 0.3 (on 60 and 7 pixels). What it buys: with the highlight's edge under the reflection the
+    worst corner found is 0.90 px off with the plain ratio and 0.46 px with the clamp (the 1.5x
+    allowance leaves the plateau there at 2/3 of its unreflected value, so the half-level edge
+    sits about a quarter pixel in); asserted as under 0.6 px against over 0.75. With no
+    reflection the worst corner is 0.16 px off either way (the contour's 1/8 px grid and the
+    sides' line fits)."""
+    from gen.core.camera_pipeline import srgb_to_linear
+    from gen.core.detect import highlight_corners, specular_free_ambient_frame
+
+    img0, amb0, _, corners = _glossy_tag_frame(0.0)
+    a0 = srgb_to_linear(amb0)
+    np.testing.assert_array_equal(specular_free_ambient_frame(a0, corners, "tag36h11", 7), a0)
+    img, amb, (tx, ty), _ = _glossy_tag_frame(0.4)
+    a = srgb_to_linear(amb)
+    lvl = specular_free_ambient_frame(a, corners, "tag36h11", 7)
+    px = 1.0 / 112  # a frame pixel in tag sides (the tag spans about 112 px)
+    far = np.maximum(np.abs(tx), np.abs(ty)) > 0.5625 + 1.5 * px
+    np.testing.assert_array_equal(lvl[far], a[far])
+    u, v = (tx + 0.5) * 8, (0.5 - ty) * 8  # cell coordinates
+    deep = (np.abs(u - np.floor(u) - 0.5) < 0.5 - 0.3 - 1.5 * 8 * px) & (np.abs(v - np.floor(v) - 0.5) < 0.5 - 0.3 - 1.5 * 8 * px)
+    from gen.core.tagimage import tag_marker
+
+    bits = tag_marker("tag36h11", 7) > 127
+    inside = (u >= 0) & (u < 8) & (v >= 0) & (v < 8)
+    paper = bits[np.floor(v).astype(int).clip(0, 7), np.floor(u).astype(int).clip(0, 7)]
+    ink_core, paper_core = deep & inside & ~paper, deep & inside & paper
+    hot = a[..., 0] > 0.1 + 0.02
+    assert (ink_core & hot).sum() > 20 and (paper_core & (a[..., 0] > 0.3)).sum() >= 5  # not vacuous
+    assert lvl[ink_core].max() <= 1.5 * 0.02 * 1.05 and lvl[paper_core].max() <= 1.5 * 0.16 * 1.05
+    truth = np.array([[-0.55, 0.55], [0.55, 0.55], [0.55, -0.55], [-0.55, -0.55]])
+    import cv2
+
+    H = cv2.getPerspectiveTransform(np.float32([[-0.5, 0.5], [0.5, 0.5], [0.5, -0.5], [-0.5, -0.5]]),
+                                    corners.astype(np.float32))
+    truth = cv2.perspectiveTransform(truth[None].astype(np.float32), H)[0]
+    plain = highlight_corners(img, corners, (1.0, 0.0, 0.0), ambient_rgb_u8=amb)
+    clamped = highlight_corners(img, corners, (1.0, 0.0, 0.0), ambient_rgb_u8=amb, ambient_level=lvl)
+    e_plain, e_clamp = (float(np.abs(c - truth).max()) for c in (plain, clamped))
+    assert e_clamp < 0.6 < 0.75 < e_plain, (e_clamp, e_plain)
+
+
 def test_find_tag_maps_scaled_corners_back_to_pixel_centres():
     """Corners found on a 2x-upscaled frame map back with (x + 0.5) / 2 - 0.5: on a clean
     synthetic tag the scaled search and the direct one agree within 0.1 px."""

@@ -5,6 +5,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from gen.core.errors import ProcamError
+from gen.core.tagimage import SPECULAR_CLAMP
 
 
 @dataclass(frozen=True)
@@ -38,7 +39,7 @@ class TrainConfig:
     tp_added_light: bool = True
     """tagplane: a seventh input channel, the projector's light over the ambient's per pixel
     (train.tagplane.added_light: albedo- and colour-invariant), computed from the two crops."""
-    tp_specular_clamp: float = 1.5
+    tp_specular_clamp: float = SPECULAR_CLAMP
     """tagplane, added light: where the tag's cells are known (its family and id), the ambient
     is read as at most this many times the tag's own ink or paper level, so that a lamp's
     mirror image on a glossy tag does not sink the projector's ratio to the room's light

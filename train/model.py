@@ -11,11 +11,12 @@ import torch.nn as nn
 import torchvision
 
 from gen.core.errors import ProcamError
+from gen.core.tagimage import SPECULAR_CLAMP
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 _KEYS = {"model", "optimizer", "scheduler", "epoch", "step", "meta", "best"}  # what save_checkpoint writes
-META_DEFAULTS = {"tp_head": "pooled", "tp_prior": False, "in_channels": 6, "tp_specular_clamp": 1.5}
+META_DEFAULTS = {"tp_head": "pooled", "tp_prior": False, "in_channels": 6, "tp_specular_clamp": SPECULAR_CLAMP}
 """What a key means when a checkpoint's meta lacks it (one written before the key existed, or a
 full/roi run, which has none of them)."""
 

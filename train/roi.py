@@ -4,6 +4,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from gen.core.tagimage import tag_plane_crop_matrix  # noqa: F401 (re-exported: the crop's geometry)
+
 
 def roi_crop(img: np.ndarray, corners_px: np.ndarray, tag_size_m: float, side_m: float, size: int) -> np.ndarray:
     """Crop (size, size, 3) centred on the tag, covering ``side_m`` metres of the tag plane.
@@ -43,22 +45,6 @@ def augment(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     if sigma > 0:
         x = x + rng.standard_normal(x.shape, dtype=np.float32) * np.float32(sigma)
     return np.clip(x, 0, 255).astype(np.uint8)
-
-
-def tag_plane_crop_matrix(corners_px: np.ndarray, span: float, size: int) -> np.ndarray:
-    """M (3, 3): crop px (col, row, 1) -> image px, for a crop rectified to the tag plane.
-
-    The crop covers ``span`` tag sides on each axis, centred on the tag, upright (the tag's
-    +y up, as in :func:`gen.core.geometry.square_corners`); crop pixel centres are at integers
-    (OpenCV). Plane coordinates are in tag units (the tag's side = 1): crop pixel
-    (c, r) <-> ``x = ((c + 0.5) / size - 0.5) * span``, ``y = (0.5 - (r + 0.5) / size) * span``.
-    The homography comes from ``corners_px`` (4, 2), aruco order.
-    """
-    obj = (np.array([[-0.5, 0.5], [0.5, 0.5], [0.5, -0.5], [-0.5, -0.5]]))
-    H = cv2.getPerspectiveTransform(obj.astype(np.float32), np.asarray(corners_px, np.float32)).astype(np.float64)
-    k = span / size
-    A = np.array([[k, 0.0, (0.5 / size - 0.5) * span], [0.0, -k, (0.5 - 0.5 / size) * span], [0.0, 0.0, 1.0]])
-    return H @ A
 
 
 def tag_plane_crop(img: np.ndarray, corners_px: np.ndarray, span: float, size: int,

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from gen.core.errors import ProcamError
+from gen.core.tagimage import TagPattern, specular_free_ambient, tag_pattern  # noqa: F401 (re-exported)
 
 from .data import SceneItems
 from .model import META_DEFAULTS, meta_value
@@ -168,76 +169,6 @@ def blind_shift(frame_u8: np.ndarray, d: np.ndarray, span: float, highlight_rati
         return float("inf")
     r = np.array([x[b].mean(), y[b].mean()])
     return float(nb / (n - nb) * np.linalg.norm(r))
-
-
-@dataclass(frozen=True)
-class TagPattern:
-    """Where a rectified view (S, S) shows the tag's ink and paper, from its family and id.
-
-    Each cell is shrunk by ``margin_px`` for the ``*_core`` maps (the camera's blur and the
-    detected corners' error stay off them), and grown by it for ``near_paper``."""
-
-    paper: np.ndarray
-    """(S, S) float32: paper's share of each pixel (1 paper, 0 ink), NaN beyond half a cell
-    of white margin around the black square (the tag's own paper, then the table)."""
-    paper_core: np.ndarray
-    """(S, S) bool: pure paper, ``margin_px`` from any ink."""
-    ink_core: np.ndarray
-    """(S, S) bool: pure ink, ``margin_px`` from any paper."""
-    near_paper: np.ndarray
-    """(S, S) bool: within ``margin_px`` of paper, inside the known area."""
-    margin_px: int
-    """The shrink and growth (crop px): 0.3 of a cell, at least 1."""
-
-
-@functools.lru_cache(maxsize=32)
-def tag_pattern(family: str, tag_id: int, span: float, size: int) -> TagPattern:
-    """The tag's ink and paper in a view of ``span`` tag sides at ``size`` px (upright, as
-    train.roi.tag_plane_crop_matrix: row 0 at the tag's top), by area over 8 x 8 sub-pixels.
-    The bit pattern is OpenCV's (gen.core.tagimage), the black square 1 tag side across."""
-    import cv2
-
-    from gen.core.tagimage import CELLS, tag_marker
-
-    cells, sup = CELLS[family], 8
-    marker = tag_marker(family, tag_id) > 127
-    t = ((np.arange(size * sup) + 0.5) / (size * sup) - 0.5) * span  # sub-pixel centres, tag sides
-    col = np.floor((t + 0.5) * cells).astype(int)  # x right
-    row = np.floor((0.5 + t) * cells).astype(int)  # y down the crop = the tag's rows from its top
-    inside = ((row >= 0) & (row < cells))[:, None] & ((col >= 0) & (col < cells))[None, :]
-    v = np.where(inside, marker[row.clip(0, cells - 1)[:, None], col.clip(0, cells - 1)[None, :]], True).astype(np.float32)
-    lim = 0.5 + 0.5 / cells
-    known = (np.abs(t) <= lim)[:, None] & (np.abs(t) <= lim)[None, :]
-    v[~known] = np.nan
-    paper = v.reshape(size, sup, size, sup).mean(axis=(1, 3))
-    m = max(1, int(round(0.3 * size / span / cells)))
-    k = np.ones((2 * m + 1, 2 * m + 1), np.uint8)
-    ok = np.isfinite(paper)
-    paper_core = cv2.erode(((paper >= 1.0) & ok).astype(np.uint8), k, borderValue=0) > 0
-    ink_core = cv2.erode(((paper <= 0.0) & ok).astype(np.uint8), k, borderValue=0) > 0
-    near_paper = (cv2.dilate(((paper > 0.0) & ok).astype(np.uint8), k) > 0) & ok
-    for a in (paper, paper_core, ink_core, near_paper):
-        a.setflags(write=False)
-    return TagPattern(paper, paper_core, ink_core, near_paper, m)
-
-
-def specular_free_ambient(amb_lin: np.ndarray, pattern: TagPattern, clamp: float = SPECULAR_CLAMP) -> np.ndarray:
-    """(S, S, 3) linear: the ambient with a lamp's mirror image taken off the tag.
-
-    A specular reflection adds the lamp's image to ink and paper alike, while the
-    projector's light is scaled by the albedo, so P / A sinks there (on ink most). Where
-    the pattern is known, the ambient is read as at most ``clamp`` times its cell's own
-    level, per channel: the lower quartile over ``ink_core`` for pixels all ink, over
-    ``paper_core`` for those within ``margin_px`` of paper (a reflection only adds light, so
-    the lower quartile is the unreflected level while it covers under three quarters of
-    either). Elsewhere, or with fewer than 16 pixels of either, as it is."""
-    if int(pattern.paper_core.sum()) < 16 or int(pattern.ink_core.sum()) < 16:
-        return amb_lin
-    lp = np.quantile(amb_lin[pattern.paper_core], 0.25, axis=0)  # (3,)
-    li = np.quantile(amb_lin[pattern.ink_core], 0.25, axis=0)
-    level = np.where(pattern.near_paper[..., None], lp, li)
-    level = np.where(np.isfinite(pattern.paper)[..., None], clamp * level, np.inf)
-    return np.minimum(amb_lin, level)
 
 
 def added_light(x6: np.ndarray, pattern: TagPattern | None = None, clamp: float = SPECULAR_CLAMP) -> np.ndarray:

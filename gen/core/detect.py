@@ -13,7 +13,8 @@ import numpy as np
 
 from gen.core import geometry as geo
 from gen.core.camera_pipeline import srgb_to_linear
-from gen.core.tagimage import aruco_dictionary, tag_marker
+from gen.core.tagimage import (SPECULAR_CLAMP, aruco_dictionary, specular_free_ambient, tag_marker, tag_pattern,
+                               tag_plane_crop_matrix)
 
 
 @dataclass(frozen=True)
@@ -186,7 +187,36 @@ def _order_like(quad: np.ndarray, reference: np.ndarray) -> np.ndarray:
     return np.roll(quad, -best, axis=0)
 
 
-def redness(image_rgb_u8: np.ndarray, color=(1.0, 0.0, 0.0), ambient_rgb_u8: np.ndarray | None = None) -> np.ndarray:
+def specular_free_ambient_frame(amb_lin: np.ndarray, corners_px: np.ndarray, family: str, tag_id: int,
+                                clamp: float = SPECULAR_CLAMP) -> np.ndarray:
+    """(H, W, 3) linear: a frame's ambient with a lamp's mirror image taken off the tag, by the
+    tag-plane model's own rule (gen.core.tagimage.specular_free_ambient) laid on the frame.
+
+    The tag's pattern (family, id) is placed by the homography of its corners (4, 2) px: the
+    ambient is rectified to a view of 1.25 tag sides at about the frame's own resolution, the
+    lower-quartile levels of ink and paper are read over the pattern's cores there, and in the
+    frame every pixel the pattern knows (the black square and half a cell of margin) is read
+    as at most ``clamp`` times its kind's level (paper's within 0.3 cell of paper, else ink's);
+    the rest of the frame as it is. ``clamp`` <= 0: ``amb_lin`` unchanged."""
+    if clamp <= 0:
+        return amb_lin
+    c = np.asarray(corners_px, float)
+    edge = float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+    span = 1.25  # the known area reaches 0.5 + 0.5 / cells tag sides from the centre
+    size = int(np.clip(round(edge * span), 32, 1024))
+    pat = tag_pattern(family, int(tag_id), span, size)
+    M = tag_plane_crop_matrix(c, span, size)  # crop px -> frame px
+    crop = cv2.warpPerspective(amb_lin.astype(np.float32), M, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    level = specular_free_ambient(np.full_like(crop, np.inf), pat, clamp, levels_from=crop)  # (S, S, 3) clamp x level, inf unknown
+    H, W = amb_lin.shape[:2]
+    big = np.float32(np.finfo(np.float32).max)
+    frame_level = cv2.warpPerspective(np.minimum(level, big), M, (W, H), flags=cv2.INTER_NEAREST,
+                                      borderMode=cv2.BORDER_CONSTANT, borderValue=(float(big),) * 3)
+    return np.minimum(amb_lin, frame_level.reshape(amb_lin.shape))
+
+
+def redness(image_rgb_u8: np.ndarray, color=(1.0, 0.0, 0.0), ambient_rgb_u8: np.ndarray | None = None,
+            ambient_level: np.ndarray | None = None) -> np.ndarray:
     """Albedo-invariant highlight strength (H, W) float32 from an sRGB uint8 image.
 
     In linear light, a neutral surface of albedo a under ambient A and highlight P in
@@ -198,6 +228,9 @@ def redness(image_rgb_u8: np.ndarray, color=(1.0, 0.0, 0.0), ambient_rgb_u8: np.
     floor, ink, under strong sensor noise), so the denominator is at least 3 σ, σ being the
     noise of the frame difference measured where the highlight adds nothing: the other
     channels (robust σ, 1.4826 MAD). There the strength is the added light over the noise.
+    ``ambient_level`` (H, W, 3) linear: the ambient to divide by instead of the reference
+    frame's own (:func:`specular_free_ambient_frame`: the tag's level under a lamp's mirror
+    image); the difference is still taken against ``ambient_rgb_u8``.
     """
     lin = srgb_to_linear(image_rgb_u8)
     c = int(np.argmax(color))
@@ -208,20 +241,21 @@ def redness(image_rgb_u8: np.ndarray, color=(1.0, 0.0, 0.0), ambient_rgb_u8: np.
         if others:
             d = (lin[..., others] - amb_rgb[..., others]).ravel()
             floor = max(floor, 3.0 * 1.4826 * float(np.median(np.abs(d - np.median(d)))))
-        amb = amb_rgb[..., c]
-        return (lin[..., c] - amb) / np.maximum(amb, floor)
+        den = (amb_rgb if ambient_level is None else ambient_level)[..., c]
+        return (lin[..., c] - amb_rgb[..., c]) / np.maximum(den, floor)
     denom = np.max(lin[..., others], axis=-1) if others else lin.mean(axis=-1)
     return lin[..., c] / np.maximum(denom, 2e-3) - 1.0
 
 
 def highlight_region(image_rgb_u8: np.ndarray, color=(1.0, 0.0, 0.0),
-                     ambient_rgb_u8: np.ndarray | None = None):
+                     ambient_rgb_u8: np.ndarray | None = None, ambient_level: np.ndarray | None = None):
     """(strength (H, W) float32, mask (H, W) bool of the highlight's largest piece), or None.
 
     The whole frame is segmented (:func:`redness`, against the ambient frame when given), so
     a highlight that lies partly on the paper and partly on the table, or is cut by an
-    object, is still found; None only when nothing in view is lit by it."""
-    s = cv2.medianBlur(redness(image_rgb_u8, color, ambient_rgb_u8).astype(np.float32), 3)
+    object, is still found; None only when nothing in view is lit by it. ``ambient_level``:
+    as :func:`redness`."""
+    s = cv2.medianBlur(redness(image_rgb_u8, color, ambient_rgb_u8, ambient_level).astype(np.float32), 3)
     # the pieces are chosen on a smoothed copy (σ 1 px: sensor noise averaged over ~6 px, so
     # noise specks do not outgrow a faint highlight); the strength returned, which corners
     # are fitted on, stays unsmoothed (smoothing moves an edge that lies on ink/paper)
@@ -242,16 +276,18 @@ def highlight_region(image_rgb_u8: np.ndarray, color=(1.0, 0.0, 0.0),
 
 def highlight_corners(image_rgb_u8: np.ndarray, reference_corners: np.ndarray,
                       color=(1.0, 0.0, 0.0), upsample: int = 8,
-                      ambient_rgb_u8: np.ndarray | None = None) -> np.ndarray | None:
+                      ambient_rgb_u8: np.ndarray | None = None,
+                      ambient_level: np.ndarray | None = None) -> np.ndarray | None:
     """Corners (4, 2) of the projected highlight quadrilateral, ordered like ``reference_corners``.
 
     The highlight strength (:func:`redness`) is thresholded at half of its robust
     maximum on an ``upsample``-times bilinear grid around the region; each side is a
     least-squares line through the contour points away from the corners, and the corners
     are the sides' intersections. Returns None when no quadrilateral is found.
-    ``ambient_rgb_u8``: optional frame with the projector black (see :func:`redness`).
+    ``ambient_rgb_u8``: optional frame with the projector black, ``ambient_level`` the
+    ambient to divide by (see :func:`redness`).
     """
-    seg = highlight_region(image_rgb_u8, color, ambient_rgb_u8)
+    seg = highlight_region(image_rgb_u8, color, ambient_rgb_u8, ambient_level)
     if seg is None:
         return None
     s, comp = seg
