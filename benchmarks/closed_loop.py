@@ -4,7 +4,8 @@ Part 1 (always, unless --skip-cost): one trial at full size, geometric policy, r
 --renderer transport and --renderer cycles: seconds per trial, the ratio, and the estimated
 time of a 30-trial evaluation for each.
 
-Part 2 (--model RUN/best.pt): every policy on the same trials of each domain (default,
+Part 2 (--model RUN/best.pt, or --policies without a model: the baselines alone): every
+policy on the same trials of each domain (default,
 paper, degraded, the pseudo-real proxy's domain, a held-out rig), with the tag pose from
 the detector (and from truth with --tag-pose detector truth; ``plane``: the detector's corners
 with the depth from a calibrated table plane, its offset error --plane-sigma): the learned corrector (and,
@@ -175,7 +176,8 @@ def main():
     ap.add_argument("--tag-refine", default=EvalConfig.tag_refine, choices=["image-model", "plain"],
                     help="the detector's corner refinement (EvalConfig.tag_refine)")
     ap.add_argument("--policies", nargs="*", default=["geometric", "structured-light", "oracle"],
-                    help="baselines beside --model (none: the model alone)")
+                    help="baselines beside --model (none: the model alone); without --model, the baselines alone "
+                         "(geometric-plain: geometric without the specular clamp)")
     ap.add_argument("--seed", type=int, default=100)
     ap.add_argument("--out", default="benchmarks/out/closed_loop")
     ap.add_argument("--skip-cost", action="store_true")
@@ -198,8 +200,8 @@ def main():
 
     if not args.skip_cost:
         cost(load_config(args.config))
-    if not args.model:
-        return
+    if not args.model and not args.policies:
+        return  # the cost table alone
     from eval.closed_loop import format_summary, make_policies
     from eval.policies import ModelPolicy
     from train.predict import Predictor
@@ -213,7 +215,7 @@ def main():
             raise SystemExit(f"--domains: unknown domain {name!r}; known: {', '.join(known)}")
         _, config, n = known[name]
         dof = load_config(config).sequence.dof
-        policies = {"model": ModelPolicy(Predictor(args.model), "model")}
+        policies = {"model": ModelPolicy(Predictor(args.model), "model")} if args.model else {}  # else the baselines alone
         if args.paper_model:
             policies["model (offset)"] = ModelPolicy(Predictor(args.paper_model), "model (offset)")
         policies.update(make_policies(args.policies, dof))

@@ -269,6 +269,8 @@ def make_policies(names, dof: str, model_path=None, device: str = "cpu") -> dict
             out[n] = ModelPolicy(pred)
         elif n == "geometric":
             out[n] = GeometricPolicy(dof)
+        elif n == "geometric-plain":  # the ambient as it is under a lamp's reflection (releases before the clamp)
+            out[n] = GeometricPolicy(dof, specular_clamp=0.0)
         elif n == "oracle":
             out[n] = OraclePolicy(dof)
         elif n == "structured-light":

@@ -4,8 +4,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-POLICIES = ("model", "geometric", "oracle", "structured-light")
-"""Policy names the closed loop knows."""
+POLICIES = ("model", "geometric", "oracle", "structured-light", "geometric-plain")
+"""Policy names the closed loop knows (``geometric-plain``: the geometric baseline without the
+specular clamp, the reader of releases before it, for comparison)."""
 
 
 @dataclass(frozen=True)

@@ -43,7 +43,7 @@ class TrainConfig:
     """tagplane, added light: where the tag's cells are known (its family and id), the ambient
     is read as at most this many times the tag's own ink or paper level, so that a lamp's
     mirror image on a glossy tag does not sink the projector's ratio to the room's light
-    there (train.tagplane.specular_free_ambient; docs/design.md, "Specular ambient"). A
+    there (gen.core.tagimage.specular_free_ambient; docs/design.md, "Specular ambient"). A
     multiple of the level, >= 1; 0: off. Recorded in the checkpoint and used at inference."""
     tp_prior: bool = True
     """tagplane, centroid head: the footprints start from an analytic estimate (the added

@@ -187,7 +187,7 @@ def footprint_displacement(logits: torch.Tensor) -> torch.Tensor:
     """(B, 2): centroid of footprint 0 minus centroid of footprint 1, percent of the crop
     (x right, y up), from logits (B, 2, S, S) weighted by their sigmoid. Crop pixel
     (c, r) sits at ``x = ((c + 0.5) / S - 0.5) * 100``, ``y = (0.5 - (r + 0.5) / S) * 100``
-    (train.roi.tag_plane_crop_matrix)."""
+    (gen.core.tagimage.tag_plane_crop_matrix)."""
     S = logits.shape[-1]
     t = (torch.arange(S, device=logits.device, dtype=torch.float32) + 0.5) / S - 0.5
     p = torch.sigmoid(logits.float())

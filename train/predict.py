@@ -36,7 +36,7 @@ class Predictor:
                        coarse: bool = False, tag: tuple[str, int] | None = None):
         """Tag-plane models: ``(x6 (S, S, 6) uint8, x (channels, S, S) float32 tensor)``: the
         rectified frame and ambient frame, and the network's input made from them (with the
-        tag's cells when ``tag`` = (family, id) is given: train.tagplane.tag_pattern)."""
+        tag's cells when ``tag`` = (family, id) is given: gen.core.tagimage.tag_pattern)."""
         x6 = self.inp.crop_pair(img_rgb, ambient_rgb, tag_corners_px, coarse)
         return x6, self.inp.tensor(x6, self.inp.pattern(*(tag or (None, None)), coarse=coarse))
 
@@ -52,7 +52,7 @@ class Predictor:
         ``highlight_ratio`` tag sides, colour ``highlight_rgb``) the larger shift they cause
         (:func:`train.tagplane.blind_shift`). ``coarse``: the wider view (recovery step).
         ``tag``: (family, id), so the added light knows the tag's ink and paper
-        (train.tagplane.tag_pattern; None: not known, the ambient as it is). ``inputs``: this
+        (gen.core.tagimage.tag_pattern; None: not known, the ambient as it is). ``inputs``: this
         view's :meth:`tagplane_input`, when the caller has it already."""
         from .tagplane import blind_shift
 

@@ -110,7 +110,7 @@ def is_visible(d_tag: np.ndarray, span: float, highlight_ratio: float) -> bool:
 def footprints(row: dict, corners_px: np.ndarray, span: float, size: int) -> np.ndarray:
     """(2, size, size) uint8: the highlight's (0) and the tag's (1) footprint in a crop
     rectified with ``corners_px`` (frame px), as pixel coverage x 255, from a labels row's
-    true corners (train.roi.tag_plane_crop_matrix). Coverage is the product over the quad's
+    true corners (gen.core.tagimage.tag_plane_crop_matrix). Coverage is the product over the quad's
     edges of ``clip(0.5 + signed distance of the pixel centre, 0, 1)``: exact for an
     axis-aligned rectangle, so the footprint's centroid is the quad's to well under 0.01 px
     (a pixel-centre rasteriser is off by up to half its pixel)."""

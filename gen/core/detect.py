@@ -5,6 +5,7 @@ corner order (top-left, top-right, bottom-right, bottom-left of the marker).
 """
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -197,7 +198,8 @@ def specular_free_ambient_frame(amb_lin: np.ndarray, corners_px: np.ndarray, fam
     lower-quartile levels of ink and paper are read over the pattern's cores there, and in the
     frame every pixel the pattern knows (the black square and half a cell of margin) is read
     as at most ``clamp`` times its kind's level (paper's within 0.3 cell of paper, else ink's);
-    the rest of the frame as it is. ``clamp`` <= 0: ``amb_lin`` unchanged."""
+    the rest of the frame as it is. Cores the frame does not show (a tag at its edge) do not
+    count towards the levels. ``clamp`` <= 0: ``amb_lin`` unchanged."""
     if clamp <= 0:
         return amb_lin
     c = np.asarray(corners_px, float)
@@ -206,9 +208,11 @@ def specular_free_ambient_frame(amb_lin: np.ndarray, corners_px: np.ndarray, fam
     size = int(np.clip(round(edge * span), 32, 1024))
     pat = tag_pattern(family, int(tag_id), span, size)
     M = tag_plane_crop_matrix(c, span, size)  # crop px -> frame px
-    crop = cv2.warpPerspective(amb_lin.astype(np.float32), M, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
-    level = specular_free_ambient(np.full_like(crop, np.inf), pat, clamp, levels_from=crop)  # (S, S, 3) clamp x level, inf unknown
     H, W = amb_lin.shape[:2]
+    crop = cv2.warpPerspective(amb_lin.astype(np.float32), M, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    seen = cv2.warpPerspective(np.ones((H, W), np.float32), M, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP) > 0.999
+    pat = dataclasses.replace(pat, paper_core=pat.paper_core & seen, ink_core=pat.ink_core & seen)  # levels from the frame only
+    level = specular_free_ambient(np.full_like(crop, np.inf), pat, clamp, levels_from=crop)  # (S, S, 3) clamp x level, inf unknown
     big = np.float32(np.finfo(np.float32).max)
     frame_level = cv2.warpPerspective(np.minimum(level, big), M, (W, H), flags=cv2.INTER_NEAREST,
                                       borderMode=cv2.BORDER_CONSTANT, borderValue=(float(big),) * 3)
