@@ -47,7 +47,8 @@ class EvalConfig:
     renderer: Literal["transport", "cycles"] = "transport"
     """transport: one Cycles render per trial, composites per iteration; cycles: full renders."""
     policies: tuple[str, ...] = ("model", "geometric", "oracle")
-    """Policies to compare on the same trials."""
+    """Policies to compare on the same trials: model, geometric, oracle, structured-light,
+    geometric-plain (geometric without the specular clamp)."""
     success_m: float = 1e-3
     """A trial succeeds when its final error is below this (m)."""
     tag_pose: Literal["detector", "truth", "plane"] = "detector"
