@@ -5,7 +5,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from gen.core.errors import ProcamError
-from gen.core.tagimage import SPECULAR_CLAMP
+from gen.core.spec import SPECULAR_CLAMP
 
 
 @dataclass(frozen=True)

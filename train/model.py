@@ -11,7 +11,7 @@ import torch.nn as nn
 import torchvision
 
 from gen.core.errors import ProcamError
-from gen.core.tagimage import SPECULAR_CLAMP
+from gen.core.spec import SPECULAR_CLAMP
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

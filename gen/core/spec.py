@@ -138,6 +138,13 @@ class ProjectorSpec(Intrinsics):
         return out
 
 
+SPECULAR_CLAMP = 1.5
+"""The most a tag's ambient may exceed its own ink's or paper's level before it is read as a
+lamp's mirror image (a multiple; gen.core.tagimage.specular_free_ambient, the default of
+train.config.TrainConfig.tp_specular_clamp and of the geometric baseline). Here, with no heavy
+import, so that configs can name it."""
+
+
 @dataclass(frozen=True, kw_only=True)
 class TagSpec:
     family: str = "tag36h11"

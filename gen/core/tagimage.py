@@ -7,14 +7,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from gen.core.spec import TagSpec
+from gen.core.spec import SPECULAR_CLAMP, TagSpec
 
 _DICTS = {"tag36h11": cv2.aruco.DICT_APRILTAG_36h11}
 #: Cells across the black square (6 data bits + a 1-cell black border on each side).
 CELLS = {"tag36h11": 8}
-SPECULAR_CLAMP = 1.5
-"""Default of :func:`specular_free_ambient`: the most the ambient may exceed its kind of
-cell's own level (a multiple); train.config.TrainConfig.tp_specular_clamp's default."""
 
 
 def aruco_dictionary(family: str):
