@@ -7,6 +7,7 @@ scene (the same draws, the same sensor-noise seed) with one factor set back to a
 inside the training ranges:
 
 - ``matte``: tag roughness 0.6 / specular 0.4, table 0.5 / 0.4 (no lamp's mirror image);
+- ``matte-tag``, ``matte-table``: the same for the tag alone, or the table alone;
 - ``projector``: black level 0, gamma 1, no blur (a linear, sharp projector);
 - ``camera``: shot / read noise 0.001 / 0.002, no JPEG, blur 0.5 px;
 - ``white``: every lamp white (no tungsten tint).
@@ -17,6 +18,7 @@ Costs one bases render per variant and trial (15-30 s at 700² with 2 cores).
 
 Usage: .venv/bin/python benchmarks/domain_factors.py --model RUN/best.pt
        [--config configs/pseudo_real.toml] [--seed 8] [--trials 0,1,2] [--captures 8]
+       [--variants full matte-tag matte-table]
 """
 from __future__ import annotations
 
@@ -25,14 +27,19 @@ import dataclasses as dc
 
 import numpy as np
 
-VARIANTS = ("full", "matte", "projector", "camera", "white")
+VARIANTS = ("full", "matte", "matte-tag", "matte-table", "projector", "camera", "white")
+MATTE_TAG = {"roughness": 0.6, "specular": 0.4}
+"""The ``matte`` tag (Principled roughness, specular level): default.toml's middle."""
+MATTE_TABLE = {"roughness": 0.5, "specular": 0.4}
+"""The ``matte`` table."""
 
 
 def variant(name: str, spec, pipe):
     """(spec, pipe) with factor ``name`` set back (see the module's docstring)."""
-    if name == "matte":
-        return dc.replace(spec, tag=dc.replace(spec.tag, roughness=0.6, specular=0.4),
-                          table=dc.replace(spec.table, roughness=0.5, specular=0.4)), pipe
+    if name in ("matte", "matte-tag", "matte-table"):
+        tag = dc.replace(spec.tag, **MATTE_TAG) if name != "matte-table" else spec.tag
+        table = dc.replace(spec.table, **MATTE_TABLE) if name != "matte-tag" else spec.table
+        return dc.replace(spec, tag=tag, table=table), pipe
     if name == "projector":
         return dc.replace(spec, projector=dc.replace(spec.projector, black_level=0.0, gamma=1.0, blur_px=0.0)), pipe
     if name == "camera":
@@ -49,7 +56,10 @@ def main():
     ap.add_argument("--seed", type=int, default=8)
     ap.add_argument("--trials", default="0,1,2,3,4,5")
     ap.add_argument("--captures", type=int, default=8, help="frames averaged per capture (as EvalConfig.captures)")
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS,
+                    help="which variants to render (full is always one: the ratios are to it)")
     args = ap.parse_args()
+    variants = ["full"] + [v for v in args.variants if v != "full"]
     from tqdm import tqdm
 
     from eval.closed_loop import draw_trial, trial_capture
@@ -64,11 +74,11 @@ def main():
     pred = Predictor(args.model, "cpu")
     renderer = EvalConfig().renderer
     trials = [int(t) for t in args.trials.split(",")]
-    reads = {v: [] for v in VARIANTS}
+    reads = {v: [] for v in variants}
     for i in tqdm(trials, desc="trials", unit="trial"):
         spec0, pipe0, _, _, noise_seed = draw_trial(cfg, args.seed, i)
         row = []
-        for name in VARIANTS:
+        for name in variants:
             spec, pipe = variant(name, spec0, pipe0)
             fr, pipe, amb = trial_capture(cfg, spec, pipe, noise_seed, renderer, args.captures)
             view = RigView.from_spec(spec, cfg.sequence.dof)
@@ -88,7 +98,7 @@ def main():
     full = np.nanmedian(reads["full"])
     print(f"\n{args.config}, seed {args.seed}, trials {args.trials}, {args.captures} captures: "
           "median |reading| (mm; the right answer is 0)")
-    for name in VARIANTS:
+    for name in variants:
         m = np.nanmedian(reads[name])
         print(f"{name:10s} {m:7.3f}   ratio to full {m / full:5.2f}x")
 

@@ -59,6 +59,17 @@ class RandomizeConfig:
     """Paper roughness: glossy (low) to matte (1)."""
     tag_specular: Range = (0.2, 0.6)
     """Paper specular level."""
+    glossy_tag_fraction: float = 0.0
+    """Share of scenes whose tag is glossy (photo paper, a laminated print): its roughness and
+    specular level are drawn from glossy_tag_roughness and glossy_tag_specular instead, in
+    [0, 1]. The choice and the two values come from a child generator spawned after every
+    other draw, so a dataset with it has the same scenes, rooms, offsets and noise as without
+    it, and only the chosen tags' gloss differs; 0 (the default) draws nothing."""
+    glossy_tag_roughness: Range = (0.05, 0.15)
+    """Roughness of a glossy tag (Principled roughness; laminate and photo paper)."""
+    glossy_tag_specular: Range = (0.5, 0.9)
+    """Specular level of a glossy tag (0.5 is a 4 % Fresnel reflectance at normal incidence,
+    IOR 1.5; 0.9 about 7 %)."""
     table_textures: tuple[str, ...] = ("plain", "wood", "noise", "voronoi")
     """Procedural table patterns to choose from."""
     table_albedo: Range = (0.06, 0.6)
@@ -172,6 +183,8 @@ class RandomizeConfig:
         bad = [x for x in self.everyday_shapes if x not in DISTRACTOR_SHAPES]
         if bad:
             out.append(("everyday_shapes", f"unknown shapes; known: {', '.join(DISTRACTOR_SHAPES)}", bad))
+        if not 0.0 <= self.glossy_tag_fraction <= 1.0:
+            out.append(("glossy_tag_fraction", "must lie in [0, 1]", self.glossy_tag_fraction))
         if not 0.0 <= self.everyday_fraction <= 1.0:
             out.append(("everyday_fraction", "must lie in [0, 1]", self.everyday_fraction))
         if self.room_wall_distance_m[0] <= 1.0:

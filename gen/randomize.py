@@ -57,7 +57,9 @@ def sample_config(base, rng: np.random.Generator, max_tries: int = 50):
         if response:
             spec = dataclasses.replace(spec, projector=dataclasses.replace(spec.projector, **response))
         spec = _furnish(spec, r, rng)
+        spec = _gloss(spec, r, rng)
         p = spec.projector
+        factors = dict(factors, tag_roughness=spec.tag.roughness)
         factors = dict(factors, projector_black_level=p.black_level, projector_gamma=p.gamma, projector_blur_px=p.blur_px)
         return spec, pipe, factors
     raise ProcamError("randomize", f"no visible scene in {max_tries} draws: {last}")
@@ -119,6 +121,18 @@ def _draw(base, r: RandomizeConfig, rng):
                    camera_distance_m=dist, projector_baseline_m=baseline, n_distractors=len(distractors),
                    n_lights=len(lights), projector_power_scale=power_scale)
     return cfg, factors
+
+
+def _gloss(spec, r: RandomizeConfig, rng: np.random.Generator):
+    """``spec`` with a glossy tag for a ``r.glossy_tag_fraction`` share of scenes, drawn from a
+    child of ``rng`` spawned after :func:`_furnish`'s (``rng`` itself draws nothing more)."""
+    if r.glossy_tag_fraction <= 0:
+        return spec
+    child = rng.spawn(1)[0]
+    if child.random() >= r.glossy_tag_fraction:
+        return spec
+    return dataclasses.replace(spec, tag=dataclasses.replace(
+        spec.tag, roughness=uniform(child, r.glossy_tag_roughness), specular=uniform(child, r.glossy_tag_specular)))
 
 
 def _furnish(spec, r: RandomizeConfig, rng: np.random.Generator):

@@ -106,6 +106,7 @@ def test_a_dataset_of_the_retired_format_is_refused_by_name(tmp_path, clean_run)
     ("[randomize]\nn_lights = [-1, 2]\n", "randomize.n_lights"),
     ("[dataset]\nsequences = -3\n", "dataset.sequences"),
     ("[randomize]\nsparkle = 1\n", "randomize.sparkle"),
+    ("[randomize]\nglossy_tag_fraction = 1.5\n", "randomize.glossy_tag_fraction"),
 ])
 def test_gen_bad_input(tmp_path, toml, field):
     cfg = tmp_path / "bad.toml"
@@ -152,6 +153,38 @@ def test_randomization_varies_within_ranges_and_reproduces():
     assert {len(s.lights) for s, _, _ in specs} == set(range(r.n_lights[0], r.n_lights[1] + 1))
     assert {len(s.distractors) for s, _, _ in specs} == set(range(r.n_distractors[0], r.n_distractors[1] + 1))
     assert len({s.table.color for s, _, _ in specs}) == 40
+
+
+def test_glossy_tags_change_only_the_chosen_tags_gloss():
+    """glossy_tag_fraction draws from a child generator after every other draw: the same
+    scenes, offsets and noise seeds as without it, and only the chosen tags' roughness and
+    specular differ, inside the glossy ranges."""
+    import dataclasses
+
+    from gen.core.draws import draw_offset
+
+    cfg = load_config(DEFAULT_CONFIG)
+    glossy = dataclasses.replace(cfg, randomize=dataclasses.replace(cfg.randomize, glossy_tag_fraction=0.3))
+    r = glossy.randomize
+    n, chosen = 200, 0
+    for i in range(n):
+        rows = []
+        for c in (cfg, glossy):
+            rng = scene_rng(3, i)
+            spec, pipe, factors = sample_config(c, rng)
+            rows.append((spec, pipe, factors, draw_offset(rng, "xy", 0.02), int(rng.integers(0, 2**63 - 1))))
+        (s0, p0, f0, o0, n0), (s1, p1, f1, o1, n1) = rows
+        assert p0 == p1 and np.array_equal(o0, o1) and n0 == n1
+        assert s0.room == s1.room and s0.distractors == s1.distractors
+        plain = dataclasses.replace(s1, tag=dataclasses.replace(s1.tag, roughness=s0.tag.roughness, specular=s0.tag.specular))
+        assert plain.to_json() == s0.to_json()
+        assert f1["tag_roughness"] == s1.tag.roughness
+        if s1.tag != s0.tag:
+            chosen += 1
+            assert r.glossy_tag_roughness[0] <= s1.tag.roughness <= r.glossy_tag_roughness[1]
+            assert r.glossy_tag_specular[0] <= s1.tag.specular <= r.glossy_tag_specular[1]
+    # binomial(200, 0.3): 60 expected, sd 6.5; 40-80 is beyond 3 sd either way
+    assert 40 <= chosen <= 80, chosen
 
 
 def test_transport_and_cycles_datasets_have_identical_labels(tmp_path, clean_run):
