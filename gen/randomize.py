@@ -59,8 +59,8 @@ def sample_config(base, rng: np.random.Generator, max_tries: int = 50):
         spec = _furnish(spec, r, rng)
         spec = _gloss(spec, r, rng)
         p = spec.projector
-        factors = dict(factors, tag_roughness=spec.tag.roughness)
-        factors = dict(factors, projector_black_level=p.black_level, projector_gamma=p.gamma, projector_blur_px=p.blur_px)
+        factors = dict(factors, tag_roughness=spec.tag.roughness, projector_black_level=p.black_level,
+                       projector_gamma=p.gamma, projector_blur_px=p.blur_px)
         return spec, pipe, factors
     raise ProcamError("randomize", f"no visible scene in {max_tries} draws: {last}")
 
