@@ -48,11 +48,35 @@ class DemoConfig:
     own range, the recipe the demo was measured with. With the 60-minute recipe's 4.0 its 96
     steps reached 0.295 mm against geometric's 0.218 on its own 6 trials (12-21; chosen on
     those reported trials, docs/design.md, "Brighter rooms")."""
+    minutes: float = 10.0
+    """The demo's wall-clock budget (min), from its start: training gets what generation left
+    of it, less the closed loop's estimated share (:func:`train_budget_min`), and fits its steps
+    to that (TrainConfig.time_budget_min: fewer than 96 on a slow machine, never more); 0 = no
+    budget (the 96 steps whatever they take)."""
     bases: Literal["throughput", "config"] = "throughput"
     """How the scenes' transport bases are rendered, for the dataset and the trials alike.
     throughput: RenderSettings.throughput_bases (configs/paper.toml's: 4 samples, OIDN fast,
     no light tree; about 3x faster, the highlight's edges at the Cycles floor); config: the
     config's own [render] settings."""
+
+
+#: The closed loop's time per trial over generation's time per sequence: a trial renders its
+#: scene's bases as a sequence does, then runs every policy (the 8.0-min demo of 12-23 in the
+#: README: generation 0:59 for 12 sequences, the loop 1:24 for 6 trials, 2.85; rounded up).
+LOOP_PER_SEQUENCE = 3.0
+#: Seconds kept for what is neither generation, training nor the loop (imports, the report).
+OTHER_S = 30.0
+
+
+def train_budget_min(minutes: float, elapsed_s: float, gen_s_per_sequence: float, trials: int) -> float:
+    """Training's share of a demo of ``minutes`` (min) once ``elapsed_s`` (s) are spent:
+    what is left less the loop's estimate (``trials`` x ``gen_s_per_sequence`` (s) x
+    :data:`LOOP_PER_SEQUENCE`) and :data:`OTHER_S`; at least 1 minute (the demo then runs over
+    its budget and says so); 0 when ``minutes`` is 0 (no budget)."""
+    if minutes <= 0:
+        return 0.0
+    left_s = minutes * 60.0 - elapsed_s - trials * gen_s_per_sequence * LOOP_PER_SEQUENCE - OTHER_S
+    return max(1.0, left_s / 60.0)
 
 
 def demo_scene_config(cfg, demo: DemoConfig):
@@ -78,18 +102,25 @@ def run_demo(args) -> int:
     from train.loop import train
 
     demo = DemoConfig(**flag_values(args, [f.name for f in dataclasses.fields(DemoConfig)]))
+    if not demo.minutes >= 0:
+        from gen.core.errors import ProcamError
+
+        raise ProcamError("--minutes", "must be >= 0 (0: no budget)", demo.minutes)
     out = Path(args.out)
     cfg = demo_scene_config(load_overridden(args), demo)
     t0 = time.perf_counter()
     print(f"[1/3] generating {demo.sequences} sequences -> {out / 'dataset'}", flush=True)
     generate(cfg, out / "dataset", seed=cfg.seed, sequences=demo.sequences)
-    print(f"[2/3] training ResNet-18 (tag plane, CPU) -> {out / 'run'}", flush=True)
+    gen_s = time.perf_counter() - t0
+    budget = train_budget_min(demo.minutes, gen_s, gen_s / demo.sequences, demo.trials)
+    note = f", budget {budget:.1f} min of the demo's {demo.minutes:g}" if budget else ""
+    print(f"[2/3] training ResNet-18 (tag plane, CPU{note}) -> {out / 'run'}", flush=True)
     run = out / "run"
     head = (dict(tp_head="centroid", tp_added_light=True, tp_prior=True, tp_beta=0.05) if demo.head == "centroid"
             else dict(tp_head="pooled", tp_added_light=False, tp_beta=0.5))
     tcfg = TrainConfig(data=str(out / "dataset"), out=str(run), epochs=demo.epochs,
                        frames_per_epoch=demo.frames_per_epoch, val_frames=demo.val_frames, device="cpu", seed=cfg.seed,
-                       lr=demo.lr, tp_light_level_max=demo.light_level_max, **head)
+                       lr=demo.lr, tp_light_level_max=demo.light_level_max, time_budget_min=budget, **head)
     train(tcfg, resume=(run / "last.pt").exists())
     print(f"[3/3] closed loop, {demo.trials} trials x {len(demo.policies)} policies -> {out / 'report'}", flush=True)
     ecfg = from_dict(EvalConfig, {"trials": demo.trials, "seed": cfg.seed, "policies": list(demo.policies)})
@@ -98,7 +129,10 @@ def run_demo(args) -> int:
                         {"config": to_dict(cfg), "eval": to_dict(ecfg), "model": str(run / "best.pt"),
                          "train": to_dict(tcfg), "demo": to_dict(demo), "versions": versions()})
     print(format_summary(summary))
-    print(f"done in {(time.perf_counter() - t0) / 60:.1f} min")
+    took = (time.perf_counter() - t0) / 60
+    over = f", over its {demo.minutes:g}-minute budget (the loop or generation took longer than estimated)" \
+        if demo.minutes and took > demo.minutes else ""
+    print(f"done in {took:.1f} min{over}")
     print(path.resolve())
     return 0
 
@@ -108,7 +142,7 @@ def register(sub) -> None:
     p = sub.add_parser("demo", help="end to end on the default config: generate, train briefly, evaluate, report")
     p.add_argument("--config", default="configs/default.toml", help="scene config (default: configs/default.toml)")
     p.add_argument("--out", default="out/demo", help="folder for dataset/, run/ and report/ (default: out/demo)")
-    for name in ("sequences", "epochs", "frames_per_epoch", "trials", "head", "lr", "bases"):
+    for name in ("sequences", "epochs", "frames_per_epoch", "trials", "head", "lr", "minutes", "bases"):
         add_field_flag(p, DemoConfig, name)
     add_size_overrides(p)
     p.set_defaults(func=run_demo)

@@ -14,7 +14,7 @@ FLAGS = {
     'train': ['--backbone', '--batch-size', '--channels-last', '--config', '--data', '--device', '--epochs', '--frames-per-epoch', '--input', '--lr', '--max-steps', '--no-channels-last', '--no-tp-added-light', '--no-tp-prior', '--out', '--resume', '--roi-size', '--scene-cache-mb', '--seed', '--source', '--threads', '--time-budget-min', '--tp-added-light', '--tp-beta', '--tp-camera-blur-px', '--tp-camera-fraction', '--tp-camera-jpeg-min', '--tp-camera-noise', '--tp-coarse-span', '--tp-glare', '--tp-glare-fraction', '--tp-head', '--tp-light-level-max', '--tp-prior', '--tp-size', '--tp-span', '--tp-specular-clamp', '--tp-veil', '--tp-veil-fraction', '--val-fraction', '--val-frames', '--weights', '--workers'],
     'predict': ['--ambient', '--device', '--image', '--model', '--rig', '--tag-id', '--tag-size'],
     'eval': ['--alpha', '--captures', '--config', '--confirm', '--device', '--eps', '--height', '--max-iters', '--model', '--out', '--plane-sigma', '--policy', '--render-device', '--renderer', '--samples', '--seed', '--step', '--step-rule', '--stop-sigma', '--success', '--tag-pose', '--tag-refine', '--trials', '--width'],
-    'demo': ['--bases', '--config', '--epochs', '--frames-per-epoch', '--head', '--height', '--lr', '--out', '--samples', '--sequences', '--trials', '--width'],
+    'demo': ['--bases', '--config', '--epochs', '--frames-per-epoch', '--head', '--height', '--lr', '--minutes', '--out', '--samples', '--sequences', '--trials', '--width'],
     'preview': ['--n', '--out', 'dataset'],
     'pseudo-real': ['--config', '--dist', '--height', '--out', '--samples', '--seed', '--sequences', '--width'],
     'import-real': ['--out', 'src'],

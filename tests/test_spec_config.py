@@ -127,3 +127,24 @@ def test_override_bases_samples_renders_the_bases_with_that_many():
     assert override(cfg, bases_samples=8).render.samples == cfg.render.samples  # a lower count leaves samples
     with pytest.raises(ProcamError, match="--bases-samples"):
         override(cfg, bases_samples=0)
+
+
+def test_demo_training_budget_known_answers():
+    """The demo's training gets what is left of its minutes once generation is done, less the
+    loop's estimate (trials x generation's time per sequence x LOOP_PER_SEQUENCE) and OTHER_S:
+    10 min, 60 s spent on 12 sequences (5 s each), 6 trials: 600 - 60 - 6 x 5 x 3 - 30 = 420 s,
+    7 min. Never under 1 min; 0 when the demo has no budget."""
+    from procam.demo import LOOP_PER_SEQUENCE, OTHER_S, train_budget_min
+
+    assert (LOOP_PER_SEQUENCE, OTHER_S) == (3.0, 30.0)
+    assert train_budget_min(10.0, 60.0, 5.0, 6) == 7.0
+    assert train_budget_min(10.0, 590.0, 5.0, 6) == 1.0
+    assert train_budget_min(0.0, 60.0, 5.0, 6) == 0.0
+
+
+def test_demo_bad_minutes_is_a_one_line_error(tmp_path):
+    """`procam demo --minutes -1`: exit 2, one line naming the flag and value, nothing written."""
+    r = run_cli("demo", "--minutes", "-1", "--out", tmp_path / "d")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "--minutes" in r.stderr and "-1" in r.stderr
+    assert not (tmp_path / "d").exists()
