@@ -64,8 +64,10 @@ class DemoConfig:
 #: scene's bases as a sequence does, then runs every policy (the 8.0-min demo of 12-23 in the
 #: README: generation 0:59 for 12 sequences, the loop 1:24 for 6 trials, 2.85; rounded up).
 LOOP_PER_SEQUENCE = 3.0
-#: Seconds kept for what is neither generation, training nor the loop (imports, the report).
-OTHER_S = 30.0
+#: Seconds kept for what is neither generation, training nor the loop: the interpreter's
+#: start and imports before the demo's clock starts (about 6 s here), training's set-up, the
+#: report, and a margin (the first budgeted demo, with 30, took 10:06 by `time`).
+OTHER_S = 45.0
 
 
 def train_budget_min(minutes: float, elapsed_s: float, gen_s_per_sequence: float, trials: int) -> float:
