@@ -59,6 +59,22 @@ class DemoConfig:
     no light tree; about 3x faster, the highlight's edges at the Cycles floor); config: the
     config's own [render] settings."""
 
+    def check(self):
+        """(field, problem, value) for each bad size; ``serde.from_dict`` raises the first."""
+        out = []
+        if self.sequences < 2:
+            out.append(("sequences", "must be >= 2 (one or more of them validate)", self.sequences))
+        for n in ("epochs", "frames_per_epoch", "val_frames", "trials"):
+            if getattr(self, n) < 1:
+                out.append((n, "must be >= 1", getattr(self, n)))
+        if not self.lr > 0:
+            out.append(("lr", "must be positive", self.lr))
+        if not 0 <= self.light_level_max <= 100:
+            out.append(("light_level_max", "must lie in [0, 100] (0 = the dataset's range)", self.light_level_max))
+        if not self.minutes >= 0:
+            out.append(("minutes", "must be >= 0 (min; 0 = no budget)", self.minutes))
+        return out
+
 
 #: The closed loop's time per trial over generation's time per sequence: a trial renders its
 #: scene's bases as a sequence does, then runs every policy (the 8.0-min demo of 12-23 in the
@@ -68,6 +84,32 @@ LOOP_PER_SEQUENCE = 3.0
 #: start and imports before the demo's clock starts (about 6 s here), training's set-up, the
 #: report, and a margin (the first budgeted demo, with 30, took 10:06 by `time`).
 OTHER_S = 45.0
+#: Where a demo keeps generation's seconds per sequence, so that a demo resumed over a
+#: finished dataset (whose generation renders nothing) still estimates its loop.
+CLOCK_FILE = "demo_clock.json"
+#: Generation's seconds per sequence assumed when nothing was rendered and no clock was kept
+#: (a dataset from elsewhere): 12-23's slower, busy run (0:59 for 12 sequences), rounded up.
+GEN_S_PER_SEQUENCE_UNKNOWN = 5.0
+
+
+def gen_s_per_sequence(out: Path, gen_s: float, rendered: int) -> float:
+    """Generation's seconds per sequence for the loop's estimate: measured over the
+    ``rendered`` sequences of this run (kept in ``out/CLOCK_FILE``), else the kept figure of the
+    run that rendered them, else :data:`GEN_S_PER_SEQUENCE_UNKNOWN`."""
+    import json
+
+    from gen.core.io import write_json
+
+    path = Path(out) / CLOCK_FILE
+    if rendered > 0:
+        s = gen_s / rendered
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_json(path, {"gen_s_per_sequence": s, "sequences_timed": rendered})
+        return s
+    try:
+        return float(json.loads(path.read_text())["gen_s_per_sequence"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return GEN_S_PER_SEQUENCE_UNKNOWN
 
 
 def train_budget_min(minutes: float, elapsed_s: float, gen_s_per_sequence: float, trials: int) -> float:
@@ -103,18 +145,17 @@ def run_demo(args) -> int:
     from train.config import TrainConfig
     from train.loop import train
 
-    demo = DemoConfig(**flag_values(args, [f.name for f in dataclasses.fields(DemoConfig)]))
-    if not demo.minutes >= 0:
-        from gen.core.errors import ProcamError
+    from gen.sequence import scene_done
 
-        raise ProcamError("--minutes", "must be >= 0 (0: no budget)", demo.minutes)
+    demo = from_dict(DemoConfig, flag_values(args, [f.name for f in dataclasses.fields(DemoConfig)]))
     out = Path(args.out)
     cfg = demo_scene_config(load_overridden(args), demo)
     t0 = time.perf_counter()
     print(f"[1/3] generating {demo.sequences} sequences -> {out / 'dataset'}", flush=True)
+    rendered = sum(not scene_done(out / "dataset", i) for i in range(demo.sequences))
     generate(cfg, out / "dataset", seed=cfg.seed, sequences=demo.sequences)
     gen_s = time.perf_counter() - t0
-    budget = train_budget_min(demo.minutes, gen_s, gen_s / demo.sequences, demo.trials)
+    budget = train_budget_min(demo.minutes, gen_s, gen_s_per_sequence(out, gen_s, rendered), demo.trials)
     note = f", budget {budget:.1f} min of the demo's {demo.minutes:g}" if budget else ""
     print(f"[2/3] training ResNet-18 (tag plane, CPU{note}) -> {out / 'run'}", flush=True)
     run = out / "run"

@@ -142,9 +142,26 @@ def test_demo_training_budget_known_answers():
     assert train_budget_min(0.0, 60.0, 5.0, 6) == 0.0
 
 
-def test_demo_bad_minutes_is_a_one_line_error(tmp_path):
-    """`procam demo --minutes -1`: exit 2, one line naming the flag and value, nothing written."""
-    r = run_cli("demo", "--minutes", "-1", "--out", tmp_path / "d")
+@pytest.mark.parametrize("flag, value, field", [("--minutes", "-1", "minutes"), ("--sequences", "1", "sequences"),
+                                               ("--trials", "0", "trials"), ("--lr", "-0.001", "lr")])
+def test_demo_bad_sizes_are_one_line_errors(tmp_path, flag, value, field):
+    """`procam demo` with a bad size: exit 2, one line naming the field and value, before
+    anything is generated or written (sequences: one of at least two must validate)."""
+    r = run_cli("demo", flag, value, "--out", tmp_path / "d")
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
-    assert "--minutes" in r.stderr and "-1" in r.stderr
+    assert field in r.stderr and value in r.stderr
     assert not (tmp_path / "d").exists()
+
+
+def test_demo_loop_estimate_survives_a_resumed_dataset(tmp_path):
+    """The loop's estimate uses generation's seconds per *rendered* sequence, kept in the
+    demo's folder: 20 s over 4 rendered is 5 s; a resume that renders none (0.3 s) reads the
+    kept 5 s, not 0.3 / 12; with nothing kept, GEN_S_PER_SEQUENCE_UNKNOWN."""
+    from procam.demo import CLOCK_FILE, GEN_S_PER_SEQUENCE_UNKNOWN, gen_s_per_sequence
+
+    assert gen_s_per_sequence(tmp_path / "a", 0.3, 0) == GEN_S_PER_SEQUENCE_UNKNOWN == 5.0
+    (tmp_path / "b").mkdir()
+    assert gen_s_per_sequence(tmp_path / "b", 20.0, 4) == 5.0
+    assert (tmp_path / "b" / CLOCK_FILE).exists()
+    assert gen_s_per_sequence(tmp_path / "b", 0.3, 0) == 5.0
+    assert gen_s_per_sequence(tmp_path / "b", 9.0, 2) == 4.5  # a later run that renders measures anew
