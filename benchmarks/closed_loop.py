@@ -111,7 +111,8 @@ def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int
                       stop_sigma_m=stop_sigma_m, captures=captures)
     head = {"seed": seed, "tag_poses": list(tag_poses), "policies": list(policies), "config": str(config),
             "eps_m": ecfg.eps_m, "confirm": ecfg.confirm, "stop_sigma_m": ecfg.stop_sigma_m, "alpha": ecfg.alpha,
-            "step_rule": ecfg.step_rule, "tag_refine": ecfg.tag_refine, "captures": ecfg.captures}
+            "step_rule": ecfg.step_rule, "tag_refine": ecfg.tag_refine, "captures": ecfg.captures,
+            "square_check_m": getattr(policies.get("model"), "square_check_m", 0.0)}
     if offset_range_m is not None:
         cfg = dataclasses.replace(cfg, sequence=dataclasses.replace(cfg.sequence, offset_range_m=offset_range_m))
         stem += f"_offset{offset_range_m:g}"
@@ -169,6 +170,10 @@ def main():
     ap.add_argument("--stop-sigma", type=float, default=EvalConfig.stop_sigma_m,
                     help="the sigma gate: a model frame counts towards the stop only when its expected error is "
                          "below this (m; 0 = off; eval.config.EvalConfig.stop_sigma_m)")
+    ap.add_argument("--square-check", type=float, default=0.0,
+                    help="the model's square check: where its displacement and the square fit's (the highlight's "
+                         "known side over the tag's known cells) lie farther apart than this (m), the fit's is used "
+                         "and the stop refused (eval.policies.ModelPolicy.square_check_m; 0 = off)")
     ap.add_argument("--captures", type=int, default=EvalConfig.captures,
                     help="camera frames averaged per look (eval.config.EvalConfig.captures)")
     ap.add_argument("--plane-sigma", type=float, default=EvalConfig.plane_sigma_m,
@@ -190,6 +195,8 @@ def main():
         ap.error(f"--offset-range: must be > 0 (m), got {args.offset_range}")
     if args.bases_samples is not None and args.bases_samples <= 0:
         ap.error(f"--bases-samples: must be > 0, got {args.bases_samples}")
+    if not args.square_check >= 0:
+        ap.error(f"--square-check: must be >= 0 (m), got {args.square_check}")
     if not args.stop_sigma >= 0:
         ap.error(f"--stop-sigma: must be >= 0 (m), got {args.stop_sigma}")
     if args.captures < 1:
@@ -200,7 +207,7 @@ def main():
 
     if not args.skip_cost:
         cost(load_config(args.config))
-    if not args.model and not args.policies:
+    if not args.model and not args.paper_model and not args.policies:
         return  # the cost table alone
     from eval.closed_loop import format_summary, make_policies
     from eval.policies import ModelPolicy
@@ -215,7 +222,8 @@ def main():
             raise SystemExit(f"--domains: unknown domain {name!r}; known: {', '.join(known)}")
         _, config, n = known[name]
         dof = load_config(config).sequence.dof
-        policies = {"model": ModelPolicy(Predictor(args.model), "model")} if args.model else {}  # else the baselines alone
+        policies = ({"model": ModelPolicy(Predictor(args.model), "model", square_check_m=args.square_check)}
+                    if args.model else {})  # else the baselines alone
         if args.paper_model:
             policies["model (offset)"] = ModelPolicy(Predictor(args.paper_model), "model (offset)")
         policies.update(make_policies(args.policies, dof))

@@ -106,10 +106,14 @@ class ModelPolicy:
 
     name = "model"
 
-    def __init__(self, predictor, name: str = "model", p_visible: float = 0.5):
+    def __init__(self, predictor, name: str = "model", p_visible: float = 0.5, square_check_m: float = 0.0):
         self.predictor = predictor
         self.name = name
         self.p_visible = p_visible
+        self.square_check_m = square_check_m
+        """Tag-plane models: where the network's displacement and the square fit's lie farther
+        apart than this (m, in the tag plane), the fit's is used and the stop is refused
+        (train.predict.Predictor.displacement's ``square_check``); 0 = off."""
         self.axes = geo.DOF_AXES[predictor.dof]
         self.last_sigma_m: float | None = None
         """The network's expected absolute error of its last displacement (m; tag-plane models)."""
@@ -122,7 +126,8 @@ class ModelPolicy:
                 d, p, sigma = self.predictor.displacement(ctx.image, ctx.ambient, ctx.tag_corners_px, coarse=coarse,
                                                           highlight_ratio=ctx.rig.highlight.size_m / tag.size_m,
                                                           highlight_rgb=ctx.rig.highlight.color,
-                                                          tag=(tag.family, tag.tag_id))
+                                                          tag=(tag.family, tag.tag_id),
+                                                          square_check=self.square_check_m / tag.size_m)
                 if p >= self.p_visible:  # rig-invariant: the trial's own dof
                     self.last_sigma_m = sigma * tag.size_m
                     return correction_from_displacement(d * tag.size_m, _tag_pose(ctx), ctx.T_believed,

@@ -550,3 +550,95 @@ def test_footprint_prior_reads_the_added_light_from_the_detected_tag_centre(tmp_
     ck = {"meta": meta, "model": {}, "optimizer": None, "scheduler": None, "epoch": 0, "step": 0, "best": 1.0}
     with pytest.raises(ProcamError, match="tp_prior needs"):
         check_checkpoint(ck, "--model", tmp_path / "x.pt")
+
+
+def _drawn_pair(paper, tag_shift, centre, ink_gain, noise, rng, side=40.0):
+    """A tag-plane crop pair (S, S, 6) uint8 drawn from the tag's own pattern: the tag moved
+    by ``tag_shift`` px, paper 0.5 and ink 0.04 (linear) in the ambient, a square of ``side``
+    px at ``centre`` (u, v) adding 0.4 on paper and ``ink_gain`` x 0.4 x 0.04 / 0.5 on ink
+    (ink_gain 1: a matte tag, where the projector's light follows the albedo; 0: ink drowned
+    under a glossy tag's reflection), Gaussian noise of ``noise`` (linear) on each frame."""
+    from gen.core.camera_pipeline import linear_to_srgb
+    from gen.core.squarefit import coverage, shift_pattern
+
+    S = paper.shape[0]
+    P = np.nan_to_num(shift_pattern(paper, *tag_shift), nan=1.0)
+    albedo = 0.04 + (0.5 - 0.04) * P
+    m = coverage(S, [centre[1]], side)[:, :1] * coverage(S, [centre[0]], side)[:, 0][None, :]
+    lit = m * 0.4 * (P + ink_gain * (1.0 - P) * 0.04 / 0.5)
+    amb = albedo + rng.normal(0.0, noise, (S, S))
+    img = albedo + lit + rng.normal(0.0, noise, (S, S))
+    to8 = lambda a: np.round(255.0 * linear_to_srgb(np.clip(a, 0.0, 1.0))).astype(np.uint8)
+    return np.concatenate([np.repeat(to8(img)[..., None], 3, 2), np.repeat(to8(amb)[..., None], 3, 2)], axis=2)
+
+
+@pytest.mark.parametrize("ink_gain", [1.0, 0.0])
+def test_square_fit_finds_the_highlight_where_only_its_paper_shows(ink_gain):
+    """Known answer on crops drawn from tag36h11's own cells (80 px, 2 tag sides: 40 px per
+    side): the tag moved by (0.4, -0.3) px, the square at a known place. The fit's
+    displacement (square centre minus fitted tag centre) is within 0.1 px of the truth: the fine
+    grid is 1/8 px with a parabola, and with noise 0.005 per frame over some 1600 paper pixels
+    the statistical error is a few hundredths of a pixel. With the ink drowned, the lit pixels'
+    centroid (what a footprint reader returns) is over 1 px off, the square fit is not."""
+    from gen.core.squarefit import added_difference, fit_square
+    from gen.core.tagimage import tag_pattern
+
+    S, span = 80, 2.0
+    paper = tag_pattern("tag36h11", 0, span, S).paper
+    rng = np.random.default_rng(3)
+    for centre in [(40.0, 40.0), (41.3, 39.1), (37.7, 42.6)]:
+        tag_shift = (0.4, -0.3)
+        x6 = _drawn_pair(paper, tag_shift, centre, ink_gain, 0.005, rng)
+        dI, luma = added_difference(x6)
+        f = fit_square(dI, luma, paper, S / span)
+        want = np.array([centre[0] - (S / 2 + tag_shift[0]), -(centre[1] - (S / 2 + tag_shift[1]))]) * span / S
+        assert np.abs(f.displacement(S, span) - want).max() < 0.1 * span / S, (centre, f)
+        assert np.hypot(f.tag_centre_px[0] - S / 2 - tag_shift[0], f.tag_centre_px[1] - S / 2 - tag_shift[1]) < 0.1
+        if ink_gain == 0.0:
+            w = np.clip(dI, 0, None) * (dI > 0.1)
+            yy, xx = np.mgrid[0:S, 0:S] + 0.5
+            lit_centroid = np.array([(w * xx).sum(), (w * yy).sum()]) / w.sum()
+            assert np.hypot(*(lit_centroid - centre)) > 1.0
+            assert f.gains[2] < 0.1 * f.gains[1]  # the fit says the ink shows nothing
+
+
+def test_model_policy_square_check_takes_the_fit_where_the_network_is_far_off(small_spec, compositor, tmp_path):
+    """Through the real Predictor and policy, on a composited frame (320², tag about 65 px)
+    with the highlight at a known offset: a network fixed at (10, -5) mm is 11 mm from the
+    square fit, so with the check at 1 mm the policy steps by the fit's reading (within
+    0.6 mm of the true displacement, 0.27 mm measured: a fifth of a crop pixel at this
+    checkpoint's 32 px per tag side, about the fit's bias where the highlight's edges meet the
+    ink's, 0.2-0.8 mm on default.toml's renders) and its expected error is at least the 11 mm
+    gap, which the sigma gate refuses; a network that agrees with the fit within 1 mm keeps its
+    own reading and its own sigma (2 mm)."""
+    from eval.policies import ModelPolicy
+    from gen.core.camera_pipeline import CameraPipeline, apply
+    from gen.core.detect import highlight_displacement
+    from gen.core.geometry import correction_from_displacement
+    from gen.core.pattern import highlight_corners_px, highlight_emission, projector_emission
+    from train.predict import Predictor
+
+    T_b = geo.apply_offset(small_spec.projector.T, np.array([0.002, -0.001]))
+    black = projector_emission(small_spec.projector, np.zeros((small_spec.projector.height,
+                                                               small_spec.projector.width, 1), np.float32))
+    rng = np.random.default_rng(0)
+    amb = apply(compositor.composite(black), CameraPipeline(), rng)
+    img = apply(compositor.composite(highlight_emission(small_spec, T_b)), CameraPipeline(), rng)
+    ctx = dataclasses.replace(_ctx(small_spec, T_b), image=img, ambient=amb)
+    d_true = highlight_displacement(highlight_corners_px(small_spec, T_b), tag_corners_px(small_spec),
+                                    small_spec.tag.size_m)
+    J = lambda d: correction_from_displacement(np.asarray(d), small_spec.T_cam_from_tag, T_b, "xy")
+    far = Predictor(_constant_tagplane_checkpoint(tmp_path / "far.pt", [5.0, -2.5, 9.0, 0.0]))
+    off = ModelPolicy(far)
+    np.testing.assert_allclose(off(ctx), J([0.010, -0.005]), atol=1e-9)
+    on = ModelPolicy(far, square_check_m=1e-3)
+    c = on(ctx)
+    d_read = np.linalg.lstsq(np.c_[J([1.0, 0.0]), J([0.0, 1.0])], c, rcond=None)[0]  # J is linear in d
+    print(f"square check's reading vs truth: {1e3 * np.hypot(*(d_read - d_true)):.3f} mm")
+    assert np.hypot(*(d_read - d_true)) < 6e-4, (d_read, d_true)
+    assert on.last_sigma_m > 0.010
+    near_pct = d_true / small_spec.tag.size_m / 2.0 * 100.0  # percent of the 2-tag-side crop
+    near = ModelPolicy(Predictor(_constant_tagplane_checkpoint(tmp_path / "near.pt", [*near_pct, 9.0, 0.0])),
+                       square_check_m=1e-3)
+    np.testing.assert_allclose(near(ctx), J(d_true), atol=1e-9)
+    assert abs(near.last_sigma_m - 0.002) < 1e-9

@@ -44,7 +44,7 @@ class Predictor:
     def displacement(self, img_rgb: np.ndarray, ambient_rgb: np.ndarray, tag_corners_px: np.ndarray,
                      coarse: bool = False, highlight_ratio: float = 1.0,
                      highlight_rgb=None, tag: tuple[str, int] | None = None,
-                     inputs=None) -> tuple[np.ndarray, float, float]:
+                     inputs=None, square_check: float = 0.0) -> tuple[np.ndarray, float, float]:
         """Tag-plane models: ``(d (2,), p_visible, sigma)``: the highlight's displacement from
         the tag's centre in the tag plane in tag sides (x right, y up), the probability that
         its centre is in the view, and the expected absolute error of ``d`` (tag sides): the
@@ -53,7 +53,11 @@ class Predictor:
         (:func:`train.tagplane.blind_shift`). ``coarse``: the wider view (recovery step).
         ``tag``: (family, id), so the added light knows the tag's ink and paper
         (gen.core.tagimage.tag_pattern; None: not known, the ambient as it is). ``inputs``: this
-        view's :meth:`tagplane_input`, when the caller has it already."""
+        view's :meth:`tagplane_input`, when the caller has it already. ``square_check`` > 0
+        (tag sides; fine view, ``tag`` known): where the network's displacement and the square
+        fit's (gen.core.squarefit.read_square, the highlight's known side over the tag's known
+        cells) lie farther apart than this, the fit's is returned and sigma is at least their
+        distance (docs/design.md, "The square check")."""
         from .tagplane import blind_shift
 
         if not self.tagplane:
@@ -64,7 +68,16 @@ class Predictor:
         d = o[:2] / 100.0 * span
         sigma = max(float(np.exp(o[3]) / 100.0 * self.inp.span),
                     blind_shift(x6[..., :3], d, span, highlight_ratio, highlight_rgb))
-        return d, float(1.0 / (1.0 + np.exp(-o[2]))), sigma
+        p = float(1.0 / (1.0 + np.exp(-o[2])))
+        if square_check > 0 and not coarse and tag is not None:
+            from gen.core.squarefit import read_square
+
+            d_sq = read_square(x6, self.inp.pattern(*tag).paper, span, highlight_ratio,
+                               (1.0, 0.0, 0.0) if highlight_rgb is None else highlight_rgb)
+            gap = float(np.linalg.norm(d - d_sq))
+            if gap > square_check:
+                d, sigma = d_sq, max(sigma, gap)
+        return d, p, sigma
 
     @property
     def dof(self) -> str:
