@@ -170,10 +170,10 @@ def main():
     ap.add_argument("--stop-sigma", type=float, default=EvalConfig.stop_sigma_m,
                     help="the sigma gate: a model frame counts towards the stop only when its expected error is "
                          "below this (m; 0 = off; eval.config.EvalConfig.stop_sigma_m)")
-    ap.add_argument("--square-check", type=float, default=0.0,
+    ap.add_argument("--square-check", type=float, default=EvalConfig.square_check_m,
                     help="the model's square check: where its displacement and the square fit's (the highlight's "
                          "known side over the tag's known cells) lie farther apart than this (m), the fit's is used "
-                         "and the stop refused (eval.policies.ModelPolicy.square_check_m; 0 = off)")
+                         "and the stop refused (eval.config.EvalConfig.square_check_m; 0 = off)")
     ap.add_argument("--captures", type=int, default=EvalConfig.captures,
                     help="camera frames averaged per look (eval.config.EvalConfig.captures)")
     ap.add_argument("--plane-sigma", type=float, default=EvalConfig.plane_sigma_m,

@@ -253,7 +253,9 @@ def step_size(ecfg: EvalConfig, reversals: int) -> float:
     return ecfg.alpha if ecfg.step_rule == "constant" else ecfg.alpha / (1 + reversals)
 
 
-def make_policies(names, dof: str, model_path=None, device: str = "cpu") -> dict:
+def make_policies(names, dof: str, model_path=None, device: str = "cpu",
+                  square_check_m: float = EvalConfig.square_check_m) -> dict:
+    """The named policies; the model's with its square check (EvalConfig.square_check_m)."""
     from .policies import GeometricPolicy, ModelPolicy, OraclePolicy
 
     out = {}
@@ -266,7 +268,7 @@ def make_policies(names, dof: str, model_path=None, device: str = "cpu") -> dict
             pred = Predictor(model_path, device)
             if pred.dof != dof:
                 raise ProcamError("--model", f"was trained for dof {pred.dof!r}, the config asks for {dof!r}", str(model_path))
-            out[n] = ModelPolicy(pred)
+            out[n] = ModelPolicy(pred, square_check_m=square_check_m)
         elif n == "geometric":
             out[n] = GeometricPolicy(dof)
         elif n == "geometric-plain":  # the ambient as it is under a lamp's reflection (releases before the clamp)
@@ -370,7 +372,7 @@ def evaluate(cfg, ecfg: EvalConfig, model_path=None, device: str = "cpu",
     """All trials for all policies; frames are kept for the first trial that was not lost (the GIF)."""
     from tqdm import tqdm
 
-    policies = make_policies(ecfg.policies, cfg.sequence.dof, model_path, device)
+    policies = make_policies(ecfg.policies, cfg.sequence.dof, model_path, device, ecfg.square_check_m)
     results, have_frames = [], False
     for i in tqdm(range(ecfg.trials), desc="trials", unit="trial", disable=not progress):
         rs = run_trial(cfg, ecfg, i, policies, keep_frames=not have_frames)

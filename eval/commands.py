@@ -14,7 +14,7 @@ from eval.config import EvalConfig, GapConfig
 
 EVAL_FLAGS = {"trials": ("--trials",), "policies": ("--policy",), "renderer": ("--renderer",),
               "alpha": ("--alpha", "--step"), "eps_m": ("--eps",), "confirm": ("--confirm",),
-              "stop_sigma_m": ("--stop-sigma",), "captures": ("--captures",),
+              "stop_sigma_m": ("--stop-sigma",), "square_check_m": ("--square-check",), "captures": ("--captures",),
               "step_rule": ("--step-rule",), "max_iters": ("--max-iters",),
               "success_m": ("--success",), "tag_pose": ("--tag-pose",),
               "plane_sigma_m": ("--plane-sigma",), "tag_refine": ("--tag-refine",), "seed": ("--seed",)}

@@ -30,6 +30,13 @@ class EvalConfig:
     (``success_m``, the default's value). Such a trial runs on (its steps still averaging) and,
     if it never gets sure, ends at ``max_iters`` as not converged rather than as a false stop.
     0 turns the gate off; policies without a sigma (geometric) are not gated."""
+    square_check_m: float = 1e-3
+    """The tag-plane model's square check (m, in the tag plane): where the network's
+    displacement and the square fit's (gen.core.squarefit: the highlight's known side fitted to
+    its added light over the tag's known cells, which a glossy tag's drowned ink does not
+    mislead) lie farther apart than this, the policy steps by the fit's and reports at least
+    that distance as its expected error, so the sigma gate refuses the stop. The default is the
+    success bar, as for ``stop_sigma_m``; 0 = off (docs/design.md, "The square check")."""
     step_rule: Literal["constant", "kesten"] = "kesten"
     """How the step shrinks. constant: every update applies α·c. kesten (Kesten 1958): update
     k applies α / (1 + n_k)·c, where n_k counts the updates so far whose correction pointed
@@ -82,6 +89,8 @@ class EvalConfig:
             out.append(("captures", "must be >= 1", self.captures))
         if self.confirm < 1:
             out.append(("confirm", "must be >= 1", self.confirm))
+        if not self.square_check_m >= 0:
+            out.append(("square_check_m", "must be >= 0 (m; 0 = off)", self.square_check_m))
         if not self.stop_sigma_m >= 0:
             out.append(("stop_sigma_m", "must be >= 0 (m; 0 = off)", self.stop_sigma_m))
         if not self.eps_m > 0:
