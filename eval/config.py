@@ -4,6 +4,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from gen.core.squarefit import SQUARE_CHECK_M
+
 POLICIES = ("model", "geometric", "oracle", "structured-light", "geometric-plain")
 """Policy names the closed loop knows (``geometric-plain``: the geometric baseline without the
 specular clamp, the reader of releases before it, for comparison)."""
@@ -30,7 +32,7 @@ class EvalConfig:
     (``success_m``, the default's value). Such a trial runs on (its steps still averaging) and,
     if it never gets sure, ends at ``max_iters`` as not converged rather than as a false stop.
     0 turns the gate off; policies without a sigma (geometric) are not gated."""
-    square_check_m: float = 1e-3
+    square_check_m: float = SQUARE_CHECK_M
     """The tag-plane model's square check (m, in the tag plane): where the network's
     displacement and the square fit's (gen.core.squarefit: the highlight's known side fitted to
     its added light over the tag's known cells, which a glossy tag's drowned ink does not

@@ -245,7 +245,7 @@ def test_predict_cli_tagplane_known_answer(small_spec, compositor, tmp_path):
                                                    "T_proj_from_cam_believed": T_b.tolist()}))
     ck = _constant_tagplane_checkpoint(tmp_path / "m.pt", [5.0, -2.5, 9.0, 0.0])
     r = run_cli("predict", "--model", ck, "--image", tmp_path / "img.png", "--ambient", tmp_path / "amb.png",
-                "--rig", tmp_path / "rig.json", "--tag-size", "0.1", "--device", "cpu")
+                "--rig", tmp_path / "rig.json", "--tag-size", "0.1", "--device", "cpu", "--square-check", "0")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["view_used"] == "fine"
@@ -255,6 +255,18 @@ def test_predict_cli_tagplane_known_answer(small_spec, compositor, tmp_path):
     want = correction_from_displacement(np.array([0.010, -0.005]),
                                         tag_pose_from_corners(corners, small_spec.camera.K, 0.1), T_b, "xy")
     np.testing.assert_allclose([out["correction"]["x"], out["correction"]["y"]], want, atol=1e-9)
+    # with the square check (the default, 1 mm): the fixed network is 12 mm from the fit, so the
+    # fine view gives the fit's reading with at least that distance as its expected error. The
+    # fit reads a displacement of a few mm short, towards the tag's own edges (measured here
+    # 0.75 mm of 4.3 mm; docs/design.md, "The square check"): within a quarter of it
+    # (a loop's steps then shrink it to where the fit reads well)
+    r = run_cli("predict", "--model", ck, "--image", tmp_path / "img.png", "--ambient", tmp_path / "amb.png",
+                "--tag-size", "0.1", "--device", "cpu")
+    assert r.returncode == 0, r.stderr
+    fine = json.loads(r.stdout)["fine"]
+    d_true = highlight_displacement(highlight_corners_px(small_spec, T_b), tag_corners_px(small_spec), 0.1)
+    assert np.hypot(*(np.asarray(fine["displacement_m"]) - d_true)) < 0.25 * np.hypot(*d_true), (fine, d_true)
+    assert fine["expected_error_m"] > 0.010
     r = run_cli("predict", "--model", ck, "--image", tmp_path / "img.png", "--device", "cpu")
     assert r.returncode == 2 and "--ambient" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     other = (small_spec.tag.tag_id + 1) % 587  # a tag the rig does not have

@@ -12,6 +12,7 @@ import json
 from gen.core.errors import ProcamError
 from gen.core.serde import add_field_flag, flag_values
 from train.config import TrainConfig
+from gen.core.squarefit import SQUARE_CHECK_M
 
 TRAIN_FLAGS = ("data", "out", "backbone", "weights", "input", "tp_head", "tp_added_light", "tp_specular_clamp", "tp_prior", "tp_beta", "tp_size", "tp_span",
                "tp_coarse_span",
@@ -64,7 +65,8 @@ def run_predict(args) -> int:
     from train.predict import predict_image
 
     print(json.dumps(predict_image(args.model, args.image, tag_size_m=args.tag_size, device=args.device,
-                                   ambient_path=args.ambient, rig_path=args.rig, tag_id=args.tag_id), indent=1))
+                                   ambient_path=args.ambient, rig_path=args.rig, tag_id=args.tag_id,
+                                   square_check_m=args.square_check), indent=1))
     return 0
 
 
@@ -81,5 +83,9 @@ def register(sub) -> None:
     p.add_argument("--ambient", help="tagplane models: the same view with the projector black")
     p.add_argument("--rig", help="tagplane models: JSON with K_cam (3x3) and T_proj_from_cam_believed (4x4) -> correction")
     p.add_argument("--tag-id", type=int, help="tag id to look for (default: any)")
+    p.add_argument("--square-check", type=float, default=SQUARE_CHECK_M,
+                   help="tagplane models: where the network's fine displacement and the square fit's lie farther "
+                        "apart than this (m), the fit's is given, with that distance as the expected error "
+                        f"(gen.core.squarefit.SQUARE_CHECK_M; default {SQUARE_CHECK_M:g}; 0 = off)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.set_defaults(func=run_predict)

@@ -127,12 +127,19 @@ def _rig_json(path) -> dict:
 
 
 def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambient_path=None, rig_path=None,
-                  tag_id=None, tag_family="tag36h11") -> dict:
+                  tag_id=None, tag_family="tag36h11", square_check_m: float | None = None) -> dict:
     """One image -> JSON-ready dict. Paper-formulation models: the correction. Tag-plane
     models (need ``ambient_path``, the same view with the projector black): the highlight's
     displacement in the tag plane (m), its visibility and the expected error; with
     ``rig_path`` (K_cam, believed T_proj_from_cam) also the correction, through the
-    geometric Jacobian (gen.core.geometry.correction_from_displacement)."""
+    geometric Jacobian (gen.core.geometry.correction_from_displacement). ``square_check_m``:
+    the fine view's square check (:meth:`Predictor.displacement`; m, 0 = off; None:
+    gen.core.squarefit.SQUARE_CHECK_M), for a highlight the tag's size (red)."""
+    from gen.core.squarefit import SQUARE_CHECK_M
+
+    square_check_m = SQUARE_CHECK_M if square_check_m is None else square_check_m
+    if not square_check_m >= 0:
+        raise ProcamError("--square-check", "must be >= 0 (m; 0 = off)", square_check_m)
     pred = Predictor(model_path, device)
     img = _read(image_path, "--image")
     tag_size_given = tag_size_m
@@ -160,7 +167,8 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
     out = {"model": str(model_path), "image": str(image_path), "ambient": str(ambient_path), "dof": pred.dof,
            "tag_family": tag_family, "tag_id": int(tag_id), "tag_corners_px": corners.tolist()}
     for view, coarse in (("fine", False), ("coarse", True)):
-        d, p, sigma = pred.displacement(img, amb, corners, coarse=coarse, tag=(tag_family, tag_id))
+        d, p, sigma = pred.displacement(img, amb, corners, coarse=coarse, tag=(tag_family, tag_id),
+                                        square_check=square_check_m / tag_size_m)
         out[view] = {"displacement_m": [float(v) * tag_size_m for v in d], "p_visible": p,
                      "expected_error_m": sigma * tag_size_m}
     out["units"] = "displacement of the highlight from the tag centre in the tag plane, m (tag frame: x right, y up)"

@@ -29,10 +29,14 @@ from dataclasses import dataclass
 
 import math
 
-import cv2
 import numpy as np
 
 _erf = np.vectorize(math.erf, otypes=[np.float64])
+
+SQUARE_CHECK_M = 1e-3
+"""The square check's default distance (m, in the tag plane) between the network's reading and
+the fit's beyond which the fit's is taken: the success bar (eval.config.EvalConfig.success_m),
+by definition, as for the sigma gate; kept by the rule of docs/design.md, "The square check"."""
 
 
 @dataclass(frozen=True)
@@ -148,6 +152,8 @@ def fit_square_centre(g: np.ndarray, paper: np.ndarray, side: float, fine: float
 
 def _shift(a: np.ndarray, du: float, dv: float, border: float) -> np.ndarray:
     """``a`` (S, S) moved by (du, dv) px, bilinear; ``border`` where nothing moves in."""
+    import cv2
+
     M = np.float32([[1, 0, du], [0, 1, dv]])
     return cv2.warpAffine(np.asarray(a, np.float32), M, a.shape[::-1], flags=cv2.INTER_LINEAR,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=border)
