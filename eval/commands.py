@@ -20,8 +20,9 @@ EVAL_FLAGS = {"trials": ("--trials",), "policies": ("--policy",), "renderer": ("
               "plane_sigma_m": ("--plane-sigma",), "tag_refine": ("--tag-refine",), "seed": ("--seed",)}
 """EvalConfig field -> its flags (``--step`` is the old name of ``--alpha``)."""
 
-GAP_FLAGS = ("max_sim", "worst", "imagenet_weights", "seed")
-"""The GapConfig fields that have a flag."""
+GAP_FLAGS = {"max_sim": ("--max-sim",), "worst": ("--worst",), "imagenet_weights": ("--imagenet-weights",),
+             "square_check_m": ("--square-check",), "seed": ("--seed",)}
+"""GapConfig field -> its flags."""
 
 
 def run_eval(args) -> int:
@@ -92,7 +93,7 @@ def register(sub) -> None:
     p.add_argument("--sim", help="synthetic dataset (procam gen); its test split is used")
     p.add_argument("--twin", help="the capture's twin (procam twin)")
     p.add_argument("--out", required=True, help="report folder: gap.json, gap.html, worst/")
-    for name in GAP_FLAGS:
-        add_field_flag(p, GapConfig, name)
+    for name, flags in GAP_FLAGS.items():
+        add_field_flag(p, GapConfig, name, *flags)
     p.add_argument("--device", default="cpu", choices=["auto", "cpu", "cuda"], help="torch device")
     p.set_defaults(func=run_gap)

@@ -124,6 +124,9 @@ class GapConfig:
     lists per domain (gap.json keeps every frame's error)."""
     imagenet_weights: str = "imagenet"
     """ImageNet ResNet-50 features: imagenet (torchvision's, if cached), none, or a state-dict PATH."""
+    square_check_m: float = SQUARE_CHECK_M
+    """Tag-plane models: the square check of each frame's fine view, as in the closed loop
+    (EvalConfig.square_check_m; m, 0 = off)."""
 
     def check(self):
         out = []
@@ -134,4 +137,6 @@ class GapConfig:
             out.append(("--folds", "must be >= 2", self.folds))
         if self.tag_margin < 0:
             out.append(("--tag-margin", "must be >= 0", self.tag_margin))
+        if not self.square_check_m >= 0:
+            out.append(("--square-check", "must be >= 0 (m; 0 = off)", self.square_check_m))
         return out

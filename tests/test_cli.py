@@ -19,7 +19,7 @@ FLAGS = {
     'pseudo-real': ['--config', '--dist', '--height', '--out', '--samples', '--seed', '--sequences', '--width'],
     'import-real': ['--out', 'src'],
     'twin': ['--config', '--out', '--real', '--render-device', '--samples'],
-    'gap': ['--device', '--imagenet-weights', '--max-sim', '--model', '--out', '--real', '--seed', '--sim', '--twin', '--worst'],
+    'gap': ['--device', '--imagenet-weights', '--max-sim', '--model', '--out', '--real', '--seed', '--sim', '--square-check', '--twin', '--worst'],
 }
 
 
@@ -71,7 +71,7 @@ def _cases():
 
     yield from (("train", TrainConfig, n, "--" + n.replace("_", "-")) for n in TRAIN_FLAGS)
     yield from (("eval", EvalConfig, n, flags[0]) for n, flags in EVAL_FLAGS.items())
-    yield from (("gap", GapConfig, n, "--" + n.replace("_", "-")) for n in GAP_FLAGS)
+    yield from (("gap", GapConfig, n, flags[0]) for n, flags in GAP_FLAGS.items())
 
 
 @pytest.mark.parametrize("command,cls,field,flag", list(_cases()), ids=lambda v: getattr(v, "__name__", str(v)))
