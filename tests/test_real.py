@@ -336,7 +336,9 @@ def test_gap_with_a_tag_plane_model_known_answer(world, tmp_path):
     the capture's, or for the synthetic set the scene's bases through its camera pipeline)
     becomes a correction through the shared Jacobian with the frame's believed extrinsic.
     With the fixed-output network of tests/test_tagplane.py (10 mm, -5 mm on the tag) the
-    reported open-loop mean absolute error on the real set equals the one recomputed here."""
+    reported open-loop mean absolute error on the real set equals the one recomputed here
+    (with the square check off: it would replace that fixed reading by the fit's, tested in
+    tests/test_tagplane.py)."""
     from test_tagplane import _constant_tagplane_checkpoint
 
     from gen.core.geometry import correction_from_displacement
@@ -345,7 +347,8 @@ def test_gap_with_a_tag_plane_model_known_answer(world, tmp_path):
 
     ck = _constant_tagplane_checkpoint(tmp_path / "tp.pt", [5.0, -2.5, 9.0, 0.0])
     out = tmp_path / "gap"
-    r = run_cli("gap", "--model", ck, "--real", world["real"], "--sim", world["ds"], "--out", out, "--device", "cpu")
+    r = run_cli("gap", "--model", ck, "--real", world["real"], "--sim", world["ds"], "--out", out, "--device", "cpu",
+                "--square-check", "0")
     assert r.returncode == 0, r.stderr
     res = json.loads((out / "gap.json").read_text())
     _, rows = load_real(world["real"], "--real")
