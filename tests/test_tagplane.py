@@ -219,6 +219,19 @@ def test_model_policy_is_unsure_where_clipping_hides_the_highlight(small_spec, t
     assert abs(sigma_with(0, "corner") - 0.002) < 1e-9
 
 
+def _frame_pair(spec, compositor, T_b):
+    """(frame, ambient) uint8 through a clean camera: the highlight placed with the believed
+    extrinsic ``T_b``, and the projector black."""
+    from gen.core.camera_pipeline import CameraPipeline, apply
+    from gen.core.pattern import highlight_emission, projector_emission
+
+    black = projector_emission(spec.projector, np.zeros((spec.projector.height, spec.projector.width, 1), np.float32))
+    rng = np.random.default_rng(0)
+    amb = apply(compositor.composite(black), CameraPipeline(), rng)
+    img = apply(compositor.composite(highlight_emission(spec, T_b)), CameraPipeline(), rng)
+    return img, amb
+
+
 def test_predict_cli_tagplane_known_answer(small_spec, compositor, tmp_path):
     """`procam predict` with a tag-plane model: the tag found in --ambient, the displacement
     read from the network (the fixed-output checkpoint above: (10, -5) mm on the 0.10 m tag),
@@ -229,16 +242,10 @@ def test_predict_cli_tagplane_known_answer(small_spec, compositor, tmp_path):
     import cv2
 
     from gen.core.geometry import correction_from_displacement
-    from gen.core.camera_pipeline import CameraPipeline, apply
     from gen.core.detect import find_tag, tag_pose_from_corners
-    from gen.core.pattern import highlight_emission, projector_emission
 
     T_b = geo.apply_offset(small_spec.projector.T, np.array([0.004, -0.002]))
-    black = projector_emission(small_spec.projector, np.zeros((small_spec.projector.height,
-                                                               small_spec.projector.width, 1), np.float32))
-    rng = np.random.default_rng(0)
-    amb = apply(compositor.composite(black), CameraPipeline(), rng)
-    img = apply(compositor.composite(highlight_emission(small_spec, T_b)), CameraPipeline(), rng)
+    img, amb = _frame_pair(small_spec, compositor, T_b)
     for name, a in (("img.png", img), ("amb.png", amb)):
         cv2.imwrite(str(tmp_path / name), cv2.cvtColor(a, cv2.COLOR_RGB2BGR))
     (tmp_path / "rig.json").write_text(json.dumps({"K_cam": small_spec.camera.K.tolist(),
@@ -624,18 +631,11 @@ def test_model_policy_square_check_takes_the_fit_where_the_network_is_far_off(sm
     gap, which the sigma gate refuses; a network that agrees with the fit within 1 mm keeps its
     own reading and its own sigma (2 mm)."""
     from eval.policies import ModelPolicy
-    from gen.core.camera_pipeline import CameraPipeline, apply
-    from gen.core.detect import highlight_displacement
     from gen.core.geometry import correction_from_displacement
-    from gen.core.pattern import highlight_corners_px, highlight_emission, projector_emission
     from train.predict import Predictor
 
     T_b = geo.apply_offset(small_spec.projector.T, np.array([0.002, -0.001]))
-    black = projector_emission(small_spec.projector, np.zeros((small_spec.projector.height,
-                                                               small_spec.projector.width, 1), np.float32))
-    rng = np.random.default_rng(0)
-    amb = apply(compositor.composite(black), CameraPipeline(), rng)
-    img = apply(compositor.composite(highlight_emission(small_spec, T_b)), CameraPipeline(), rng)
+    img, amb = _frame_pair(small_spec, compositor, T_b)
     ctx = dataclasses.replace(_ctx(small_spec, T_b), image=img, ambient=amb)
     d_true = highlight_displacement(highlight_corners_px(small_spec, T_b), tag_corners_px(small_spec),
                                     small_spec.tag.size_m)
