@@ -11,8 +11,8 @@ import json
 
 from gen.core.errors import ProcamError
 from gen.core.serde import add_field_flag, flag_values
-from train.config import TrainConfig
 from gen.core.squarefit import SQUARE_CHECK_M
+from train.config import TrainConfig
 
 TRAIN_FLAGS = ("data", "out", "backbone", "weights", "input", "tp_head", "tp_added_light", "tp_specular_clamp", "tp_prior", "tp_beta", "tp_size", "tp_span",
                "tp_coarse_span",

@@ -186,15 +186,14 @@ def fit_tag_shift(ambient_luma: np.ndarray, paper: np.ndarray, reach: float = 2.
     known = np.isfinite(paper).astype(np.float32)
     P = np.nan_to_num(paper, nan=0.0).astype(np.float32)
     best = (0.0, 0.0)
-    for step, span, centre in ((0.5, reach, (0.0, 0.0)), (0.125, 0.5, None)):
-        c = best if centre is None else centre
-        offs = np.arange(-span, span + 1e-9, step)
-        score = np.array([[_tag_r2(A, P, known, c[0] + du, c[1] + dv) for du in offs] for dv in offs])
+    for step, half, refine in ((0.5, reach, False), (0.125, 0.5, True)):  # coarse, then fine about it
+        offs = np.arange(-half, half + 1e-9, step)
+        score = np.array([[_tag_r2(A, P, known, best[0] + du, best[1] + dv) for du in offs] for dv in offs])
         if not np.isfinite(score).any():
             return 0.0, 0.0
         j, i, dj, di = _peak(score)
-        best = (c[0] + offs[i] + (di * step if centre is None else 0.0),
-                c[1] + offs[j] + (dj * step if centre is None else 0.0))
+        k = step if refine else 0.0  # the parabola only on the fine grid
+        best = (best[0] + offs[i] + di * k, best[1] + offs[j] + dj * k)
     return float(best[0]), float(best[1])
 
 
