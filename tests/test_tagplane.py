@@ -621,6 +621,62 @@ def test_square_fit_finds_the_highlight_where_only_its_paper_shows(ink_gain):
             assert f.gains[2] < 0.1 * f.gains[1]  # the fit says the ink shows nothing
 
 
+def test_square_fit_leaves_out_clipped_pixels():
+    """Known answer: a white margin (2.5 px wide here) clipped in both frames (sRGB 255, as a
+    warm lamp's light clips red on some of the pseudo-real proxy's margins, docs/design.md
+    "The square's side and clipped pixels") hides the edges of a square displaced 2 px onto
+    it, so the added light there reads 0. Fitted over every pixel, the square is pulled back
+    towards the tag by more than 0.5 px (the margin says "unlit"); over the readable pixels only
+    (squarefit.readable) its edges are pinned by the matte ink border they cross, the side
+    stays nominal (the hidden edge cannot move it: SIDE_TEST), and it lands within 0.15 px (the
+    1/8 px grid and parabola, as above, with fewer pixels: some 40 border pixels per edge)."""
+    from gen.core.squarefit import SIDE_STEPS, added_difference, fit_square, readable
+    from gen.core.tagimage import tag_pattern
+
+    S, span = 80, 2.0
+    paper = tag_pattern("tag36h11", 0, span, S).paper
+    t = (np.arange(S) + 0.5) / S * span - span / 2
+    margin = np.isfinite(paper) & ~((np.abs(t)[:, None] < 0.5) & (np.abs(t)[None, :] < 0.5))
+    rng = np.random.default_rng(5)
+    for centre in [(42.0, 38.0), (38.0, 41.0)]:
+        x6 = _drawn_pair(paper, (0.0, 0.0), centre, 1.0, 0.005, rng)
+        x6[margin] = 255
+        dI, luma = added_difference(x6)
+        want = np.array([centre[0] - S / 2, -(centre[1] - S / 2)]) * span / S
+        every = fit_square(dI, luma, paper, S / span).displacement(S, span)
+        ok = readable(x6[..., :3])
+        assert not ok[margin].any() and ok[~margin].all()
+        kept = fit_square(dI, luma, paper, S / span, ok, sides=SIDE_STEPS).displacement(S, span)
+        assert np.abs(every - want).max() > 0.5 * span / S, (centre, every, want)
+        assert np.abs(kept - want).max() < 0.15 * span / S, (centre, kept, want)
+
+
+def test_square_fit_takes_the_side_the_projector_shows():
+    """Known answer: a projector's response shrinks the lit square (its gamma darkens the
+    blurred rim; on the pseudo-real proxy 2-3 px of 80), drawn here as a square 1 px short of
+    the nominal 40 px, displaced (1.5, -1.0) px. Its edge over the white margin shows 12 times
+    more than the one over the matte ink, so with the side held nominal the fit lines up the
+    margin's edge and reads the centre about half the shortfall (0.5 px) towards that side: over
+    0.3 px off. With the side searched (SIDE_STEPS, 0.25 px here) it takes 39 px
+    within a step and lands within 0.15 px (the grid and parabola, as above)."""
+    from gen.core.squarefit import SIDE_STEPS, added_difference, fit_square_centre, fit_tag_shift, shift_pattern
+    from gen.core.tagimage import tag_pattern
+
+    S, span = 80, 2.0
+    paper = tag_pattern("tag36h11", 0, span, S).paper
+    rng = np.random.default_rng(11)
+    centre = (41.5, 41.0)
+    x6 = _drawn_pair(paper, (0.0, 0.0), centre, 1.0, 0.005, rng, side=39.0)
+    dI, luma = added_difference(x6)
+    pat = shift_pattern(paper, *fit_tag_shift(luma, paper))
+    held = fit_square_centre(dI, pat, S / span)  # the square check's reader: the nominal side
+    free = fit_square_centre(dI, pat, S / span, sides=SIDE_STEPS)
+    assert held[3] == (40.0, 40.0)
+    assert np.abs(np.subtract(held[0], centre)).max() > 0.3, held
+    assert np.abs(np.subtract(free[0], centre)).max() < 0.15, free
+    assert np.abs(np.subtract(free[3], 39.0)).max() <= 0.25 + 1e-9, free
+
+
 def test_model_policy_square_check_takes_the_fit_where_the_network_is_far_off(small_spec, compositor, tmp_path):
     """Through the real Predictor and policy, on a composited frame (320², tag about 65 px)
     with the highlight at a known offset: a network fixed at (10, -5) mm is 11 mm from the

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from gen.core.errors import ProcamError
-from gen.core.tagimage import TagPattern, specular_free_ambient, tag_pattern  # noqa: F401 (re-exported)
+from gen.core.tagimage import CLIP_LEVEL, TagPattern, specular_free_ambient, tag_pattern  # noqa: F401 (re-exported)
 
 from .data import SceneItems
 from .model import META_DEFAULTS, meta_value
@@ -132,11 +132,6 @@ def footprints(row: dict, corners_px: np.ndarray, span: float, size: int) -> np.
             cov *= np.clip(0.5 + d, 0.0, 1.0)
         out[k] = np.round(cov * 255.0)
     return out
-
-
-#: sRGB level from which a pixel counts as clipped: a flat clipped area comes back from a
-#: JPEG round trip at quality 60 up to about 4 levels under 255.
-CLIP_LEVEL = 250
 
 
 def blind_shift(frame_u8: np.ndarray, d: np.ndarray, span: float, highlight_ratio: float = 1.0,

@@ -27,11 +27,19 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import math
-
 import numpy as np
 
-_erf = np.vectorize(math.erf, otypes=[np.float64])
+from gen.core.tagimage import CLIP_LEVEL
+
+def _erf(x: np.ndarray) -> np.ndarray:
+    """erf, vectorised: Abramowitz and Stegun 7.1.26 (absolute error under 1.5e-7, far under
+    a coverage's noise; math.erf element by element cost most of a fit)."""
+    x = np.asarray(x, np.float64)
+    a = np.abs(x)
+    t = 1.0 / (1.0 + 0.3275911 * a)
+    y = 1.0 - t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429)))) \
+        * np.exp(-a * a)
+    return np.sign(x) * y
 
 SQUARE_CHECK_M = 1e-3
 """The square check's default distance (m, in the tag plane) between the network's reading and
@@ -52,6 +60,8 @@ class SquareFit:
     of surface (units of ``g``)."""
     explained: float
     """The fraction of ``g``'s variance about its mean that the fit explains (0-1)."""
+    side_px: tuple[float, float] = (0.0, 0.0)
+    """The side the fit took along u and v (crop px; :data:`SIDE_STEPS`)."""
 
     def displacement(self, size: int, span: float) -> np.ndarray:
         """(2,) the square's centre from the tag's, tag sides (x right, y up), in a crop of
@@ -74,19 +84,26 @@ def coverage(size: int, centres: np.ndarray, side: float, blur: float = 0.0) -> 
     return 0.5 * (_erf((r + side / 2) * k) - _erf((r - side / 2) * k))
 
 
-def _regions(paper: np.ndarray):
+def _regions(paper: np.ndarray, weight: np.ndarray | None = None):
+    """(P, I, T, W): paper, ink and beyond-the-pattern coverage (S, S), each times the pixel's
+    weight W (S, S; 0 or 1: :func:`readable`; None: all 1), and W."""
     known = np.isfinite(paper)
+    W = np.ones(paper.shape) if weight is None else np.asarray(weight, np.float64)
     P = np.where(known, paper, 0.0).astype(np.float64)
     I = np.where(known, 1.0 - P, 0.0)
-    return P, I, (~known).astype(np.float64)
+    return P * W, I * W, (~known) * W, W
 
 
-def _scores(g: np.ndarray, regions, side: float, us: np.ndarray, vs: np.ndarray, ridge: float, blur: float = 0.0):
-    """(explained (nv, nu), gains (nv, nu, 4)) for every candidate centre (us[i], vs[j])."""
+def _scores(g: np.ndarray, regions, side, us: np.ndarray, vs: np.ndarray, ridge: float, blur: float = 0.0):
+    """(explained (nv, nu), gains (nv, nu, 4)) for every candidate centre (us[i], vs[j]) of a
+    square of ``side`` px (or (along u, along v)), by least squares over the pixels
+    :func:`_regions`' weight keeps (binary, so ``W R_k R_l`` is the product of the weighted
+    regions)."""
     S = g.shape[0]
-    Cu, Cv = coverage(S, us, side, blur), coverage(S, vs, side, blur)
+    su, sv = (side, side) if np.ndim(side) == 0 else side
+    Cu, Cv = coverage(S, us, su, blur), coverage(S, vs, sv, blur)
     Cu2, Cv2 = Cu * Cu, Cv * Cv
-    P, I, T = regions
+    P, I, T, W = regions
     R = (P, I, T)
 
     def corr(M, a=Cv, b=Cu):
@@ -95,9 +112,9 @@ def _scores(g: np.ndarray, regions, side: float, us: np.ndarray, vs: np.ndarray,
     shape = (len(vs), len(us))
     G = np.zeros(shape + (4, 4))
     v = np.zeros(shape + (4,))
-    G[..., 0, 0] = g.size
-    v[..., 0] = g.sum()
-    cross = {(0, 0): P * P, (0, 1): P * I, (1, 1): I * I, (2, 2): T}
+    G[..., 0, 0] = W.sum()
+    v[..., 0] = (W * g).sum()
+    cross = {(0, 0): P * P, (0, 1): P * I, (1, 1): I * I, (2, 2): T}  # T is binary: T * T = T
     for k, Rk in enumerate(R):
         G[..., 0, k + 1] = G[..., k + 1, 0] = corr(Rk)
         v[..., k + 1] = corr(Rk * g)
@@ -122,32 +139,85 @@ def _peak(score: np.ndarray) -> tuple[int, int, float, float]:
     return int(j), int(i), dv, du
 
 
+def _peak_height(score: np.ndarray) -> float:
+    """The score's maximum with the parabolas of :func:`_peak` through it (each axis adds
+    ``(a - c)^2 / (8 |a - 2b + c|)``), so fits on the same grid compare at their sub-cell
+    optimum, not at whichever falls nearer a grid point."""
+    j, i, dv, du = _peak(score)
+    h = float(score[j, i])
+    for off, a, c in ((du, score[j, i - 1] if i > 0 else None, score[j, i + 1] if i < score.shape[1] - 1 else None),
+                      (dv, score[j - 1, i] if j > 0 else None, score[j + 1, i] if j < score.shape[0] - 1 else None)):
+        if off != 0.0:
+            h += float((a - c) ** 2 / (8.0 * abs(a - 2 * score[j, i] + c)))
+    return h
+
+
 BLURS = (0.0, 0.5, 1.0, 1.5, 2.0)
 """The projector defocus stds (crop px) the fine search tries; the best explains most."""
+SIDE_STEPS = tuple(k / 160 for k in range(-6, 3))
+"""Changes of the square's side for :func:`fit_square_centre`'s ``sides`` (fractions of the
+nominal, both axes alike: -3.75 % to +1.25 %, 0.5 px steps at 80 px). A projector's response
+shrinks the lit square: its blur acts on the pattern's values and its gamma then darkens the
+blurred rim, so the edge's half level sits inside the drawn one (on the pseudo-real proxy's
+trials, gamma 2.2 after a 0.8 px blur, the best side was 2-3 px short of 80). Measured in the
+closed loop and not kept as the check's default (docs/design.md, "The square's side and
+clipped pixels")."""
+SIDE_TEST = 9.0
+"""A side other than the nominal is taken only where it explains more than this many times
+the residual variance per pixel more of the added light (a likelihood-ratio test of one
+more parameter at about 3 sigma), so where an edge cannot be seen (a clipped margin, a
+drowned ink) the side stays nominal instead of following noise."""
 
 
 def fit_square_centre(g: np.ndarray, paper: np.ndarray, side: float, fine: float = 0.125,
-                      ridge: float = 1e-6, blurs=BLURS) -> tuple[tuple[float, float], tuple[float, ...], float]:
-    """``((u, v), gains, explained)``: the centre (crop px) of the square of ``side`` px that
-    best explains the added light ``g`` (S, S) over ``paper`` (S, S: paper coverage in [0, 1],
-    NaN beyond the pattern's known region; gen.core.tagimage.tag_pattern's ``paper``).
+                      ridge: float = 1e-6, blurs=BLURS, weight: np.ndarray | None = None, sides=(0.0,)
+                      ) -> tuple[tuple[float, float], tuple[float, ...], float, tuple[float, float]]:
+    """``((u, v), gains, explained, (side_u, side_v))``: the centre (crop px) of the square of
+    about ``side`` px that best explains the added light ``g`` (S, S) over ``paper`` (S, S:
+    paper coverage in [0, 1], NaN beyond the pattern's known region;
+    gen.core.tagimage.tag_pattern's ``paper``), over the pixels ``weight`` (S, S, bool; None:
+    all) keeps (:func:`readable`), and the side it took on each axis.
 
-    Searched on whole pixels over the crop, then at ``fine`` px within 1.5 px of the best,
-    with a parabola through the best and its neighbours. Gains as :class:`SquareFit`;
-    ``explained`` as its field."""
+    Searched on whole pixels over the crop with the nominal side, then at ``fine`` px within
+    1.5 px of the best: the defocus of ``blurs`` that explains most; with ``sides`` other than
+    0 (changes of the side, fractions of ``side``, both axes alike: :data:`SIDE_STEPS`) the
+    side that explains most where it passes :data:`SIDE_TEST`, with the defocus again; and a
+    parabola through the best centre and its neighbours. Gains as :class:`SquareFit`;
+    ``explained`` as its field. The defaults (every pixel, the nominal side) are the square
+    check's reader (:func:`read_square`)."""
     g = np.asarray(g, np.float64)
     S = g.shape[0]
-    R = _regions(paper)
+    R = _regions(paper, weight)
+    g = g * R[3]  # ignored pixels add nothing to any sum
     grid = np.arange(S + 1, dtype=np.float64)
     sc, _ = _scores(g, R, side, grid, grid, ridge)
     j, i, _, _ = _peak(sc)
     loc = np.arange(-1.5, 1.5 + 1e-9, fine)
     us, vs = grid[i] + loc, grid[j] + loc
-    sc, theta = max((_scores(g, R, side, us, vs, ridge, b) for b in blurs), key=lambda st: float(st[0].max()))
+    n = float(R[3].sum())
+
+    def run(b, sd):
+        sc, theta = _scores(g, R, sd, us, vs, ridge, b)
+        return float(sc.max()), sc, theta, b, sd
+
+    def best_blur(sd):
+        return max((run(b, sd) for b in blurs), key=lambda r: r[0])
+
+    best = best_blur((side, side))
+    alts = [run(best[3], (side * (1 + k),) * 2) for k in sides if k != 0]
+    if alts:  # compared at their sub-cell peaks, against the residual variance per pixel
+        height = lambda r: _peak_height(r[1])  # noqa: E731
+        noise = max(float((g * g).sum()) - height(best), 0.0) / max(n, 1.0)
+        alt = max(alts, key=height)
+        if height(alt) - height(best) > SIDE_TEST * noise:
+            best = best_blur(alt[4])
+    _, sc, theta, _, sides_px = best
     j, i, dv, du = _peak(sc)
-    var = float(((g - g.mean()) ** 2).sum())
-    expl = float((sc[j, i] - g.sum() ** 2 / g.size) / var) if var > 0 and np.isfinite(sc[j, i]) else 0.0
-    return (float(us[i] + du * fine), float(vs[j] + dv * fine)), tuple(float(t) for t in theta[j, i]), expl
+    mean = g.sum() / max(n, 1.0)
+    var = float((R[3] * (g - mean) ** 2).sum())
+    expl = float((sc[j, i] - g.sum() ** 2 / n) / var) if var > 0 and np.isfinite(sc[j, i]) else 0.0
+    return ((float(us[i] + du * fine), float(vs[j] + dv * fine)), tuple(float(t) for t in theta[j, i]), expl,
+            (float(sides_px[0]), float(sides_px[1])))
 
 
 def _shift(a: np.ndarray, du: float, dv: float, border: float) -> np.ndarray:
@@ -197,14 +267,17 @@ def fit_tag_shift(ambient_luma: np.ndarray, paper: np.ndarray, reach: float = 2.
     return float(best[0]), float(best[1])
 
 
-def fit_square(added: np.ndarray, ambient_luma: np.ndarray, paper: np.ndarray, side: float) -> SquareFit:
-    """The square of ``side`` px (the highlight's side in crop px) in a tag-plane crop:
+def fit_square(added: np.ndarray, ambient_luma: np.ndarray, paper: np.ndarray, side: float,
+               weight: np.ndarray | None = None, sides=(0.0,)) -> SquareFit:
+    """The square of about ``side`` px (the highlight's side in crop px) in a tag-plane crop:
     ``added`` (S, S) the added light, ``ambient_luma`` (S, S) the ambient crop's luma (any
-    linear-ish scale), ``paper`` the tag's pattern (:func:`fit_square_centre`)."""
+    linear-ish scale), ``paper`` the tag's pattern; ``weight`` (the pixels fitted over) and
+    ``sides`` (the side's changes tried) as :func:`fit_square_centre`'s."""
     S = added.shape[0]
     du, dv = fit_tag_shift(ambient_luma, paper)
-    (u, v), gains, expl = fit_square_centre(added, shift_pattern(paper, du, dv), side)
-    return SquareFit((u, v), (S / 2 + du, S / 2 + dv), gains, expl)
+    (u, v), gains, expl, side_px = fit_square_centre(added, shift_pattern(paper, du, dv), side, weight=weight,
+                                                     sides=sides)
+    return SquareFit((u, v), (S / 2 + du, S / 2 + dv), gains, expl, side_px)
 
 
 def added_difference(x6: np.ndarray, highlight_rgb=(1.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
@@ -229,3 +302,17 @@ def read_square(x6: np.ndarray, paper: np.ndarray, span: float, highlight_ratio:
     S = x6.shape[0]
     dI, luma = added_difference(x6, highlight_rgb)
     return fit_square(dI, luma, paper, S / span * highlight_ratio).displacement(S, span)
+
+
+def readable(frame_u8: np.ndarray, highlight_rgb=(1.0, 0.0, 0.0)) -> np.ndarray:
+    """(S, S) bool: the pixels whose added light the frame ``frame_u8`` (S, S, 3, sRGB) can
+    show: none of the channels the highlight lights (``highlight_rgb`` > 0) is clipped (at or
+    over gen.core.tagimage.CLIP_LEVEL). Where one is, the frame cannot rise with the
+    projector's light, so the difference reads short: a bright margin under a warm lamp,
+    clipped in red, shows a red highlight's edge nowhere (docs/design.md, "The square's side
+    and clipped pixels"; :func:`fit_square`'s ``weight``, not the check's default). The
+    ambient is at most the frame, so the frame's clipping covers it."""
+    lit = np.asarray(highlight_rgb, np.float64).reshape(3) > 0
+    if not lit.any():
+        lit = np.ones(3, bool)
+    return ~np.any(np.asarray(frame_u8)[..., lit] >= CLIP_LEVEL, axis=-1)

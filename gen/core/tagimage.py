@@ -9,6 +9,10 @@ import numpy as np
 
 from gen.core.spec import SPECULAR_CLAMP, TagSpec
 
+#: sRGB level from which a pixel counts as clipped: a flat clipped area comes back from a
+#: JPEG round trip at quality 60 up to about 4 levels under 255.
+CLIP_LEVEL = 250
+
 _DICTS = {"tag36h11": cv2.aruco.DICT_APRILTAG_36h11}
 #: Cells across the black square (6 data bits + a 1-cell black border on each side).
 CELLS = {"tag36h11": 8}
