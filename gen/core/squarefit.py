@@ -29,8 +29,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gen.core.tagimage import CLIP_LEVEL
-
 def _erf(x: np.ndarray) -> np.ndarray:
     """erf, vectorised: Abramowitz and Stegun 7.1.26 (absolute error under 1.5e-7, far under
     a coverage's noise; math.erf element by element cost most of a fit)."""
@@ -312,6 +310,8 @@ def readable(frame_u8: np.ndarray, highlight_rgb=(1.0, 0.0, 0.0)) -> np.ndarray:
     clipped in red, shows a red highlight's edge nowhere (docs/design.md, "The square's side
     and clipped pixels"; :func:`fit_square`'s ``weight``, not the check's default). The
     ambient is at most the frame, so the frame's clipping covers it."""
+    from gen.core.tagimage import CLIP_LEVEL  # here: this module is imported by configs, which load no cv2
+
     lit = np.asarray(highlight_rgb, np.float64).reshape(3) > 0
     if not lit.any():
         lit = np.ones(3, bool)
