@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+
 def _erf(x: np.ndarray) -> np.ndarray:
     """erf, vectorised: Abramowitz and Stegun 7.1.26 (absolute error under 1.5e-7, far under
     a coverage's noise; math.erf element by element cost most of a fit)."""
@@ -38,6 +39,7 @@ def _erf(x: np.ndarray) -> np.ndarray:
     y = 1.0 - t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429)))) \
         * np.exp(-a * a)
     return np.sign(x) * y
+
 
 SQUARE_CHECK_M = 1e-3
 """The square check's default distance (m, in the tag plane) between the network's reading and
