@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 
 from eval.config import EvalConfig
+from gen.core.squarefit import SQUARE_READER, SQUARE_READERS
 
 #: (name, config, trials): issue 14's table (30 trials on paper.toml, 20 on each other).
 DOMAINS = (("default", "configs/default.toml", 20), ("paper", "configs/paper.toml", 30),
@@ -112,7 +113,8 @@ def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int
     head = {"seed": seed, "tag_poses": list(tag_poses), "policies": list(policies), "config": str(config),
             "eps_m": ecfg.eps_m, "confirm": ecfg.confirm, "stop_sigma_m": ecfg.stop_sigma_m, "alpha": ecfg.alpha,
             "step_rule": ecfg.step_rule, "tag_refine": ecfg.tag_refine, "captures": ecfg.captures,
-            "square_check_m": getattr(policies.get("model"), "square_check_m", 0.0)}
+            "square_check_m": getattr(policies.get("model"), "square_check_m", 0.0),
+            "square_reader": getattr(policies.get("model"), "square_reader", None) or SQUARE_READER}
     if offset_range_m is not None:
         cfg = dataclasses.replace(cfg, sequence=dataclasses.replace(cfg.sequence, offset_range_m=offset_range_m))
         stem += f"_offset{offset_range_m:g}"
@@ -174,6 +176,9 @@ def main():
                     help="the model's square check: where its displacement and the square fit's (the highlight's "
                          "known side over the tag's known cells) lie farther apart than this (m), the fit's is used "
                          "and the stop refused (eval.config.EvalConfig.square_check_m; 0 = off)")
+    ap.add_argument("--square-reader", default=EvalConfig.square_reader, choices=SQUARE_READERS,
+                    help="the square check's fit: nominal (the drawn side, every pixel) or side (the side searched, "
+                         "clipped pixels left out; eval.config.EvalConfig.square_reader)")
     ap.add_argument("--captures", type=int, default=EvalConfig.captures,
                     help="camera frames averaged per look (eval.config.EvalConfig.captures)")
     ap.add_argument("--plane-sigma", type=float, default=EvalConfig.plane_sigma_m,
@@ -222,7 +227,8 @@ def main():
             raise SystemExit(f"--domains: unknown domain {name!r}; known: {', '.join(known)}")
         _, config, n = known[name]
         dof = load_config(config).sequence.dof
-        policies = ({"model": ModelPolicy(Predictor(args.model), "model", square_check_m=args.square_check)}
+        policies = ({"model": ModelPolicy(Predictor(args.model), "model", square_check_m=args.square_check,
+                                           square_reader=args.square_reader)}
                     if args.model else {})  # else the baselines alone
         if args.paper_model:
             policies["model (offset)"] = ModelPolicy(Predictor(args.paper_model), "model (offset)")

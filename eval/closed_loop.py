@@ -254,8 +254,10 @@ def step_size(ecfg: EvalConfig, reversals: int) -> float:
 
 
 def make_policies(names, dof: str, model_path=None, device: str = "cpu",
-                  square_check_m: float = EvalConfig.square_check_m) -> dict:
-    """The named policies; the model's with its square check (EvalConfig.square_check_m)."""
+                  square_check_m: float = EvalConfig.square_check_m,
+                  square_reader: str = EvalConfig.square_reader) -> dict:
+    """The named policies; the model's with its square check (EvalConfig.square_check_m and
+    square_reader)."""
     from .policies import GeometricPolicy, ModelPolicy, OraclePolicy
 
     out = {}
@@ -268,7 +270,7 @@ def make_policies(names, dof: str, model_path=None, device: str = "cpu",
             pred = Predictor(model_path, device)
             if pred.dof != dof:
                 raise ProcamError("--model", f"was trained for dof {pred.dof!r}, the config asks for {dof!r}", str(model_path))
-            out[n] = ModelPolicy(pred, square_check_m=square_check_m)
+            out[n] = ModelPolicy(pred, square_check_m=square_check_m, square_reader=square_reader)
         elif n == "geometric":
             out[n] = GeometricPolicy(dof)
         elif n == "geometric-plain":  # the ambient as it is under a lamp's reflection (releases before the clamp)
@@ -372,7 +374,8 @@ def evaluate(cfg, ecfg: EvalConfig, model_path=None, device: str = "cpu",
     """All trials for all policies; frames are kept for the first trial that was not lost (the GIF)."""
     from tqdm import tqdm
 
-    policies = make_policies(ecfg.policies, cfg.sequence.dof, model_path, device, ecfg.square_check_m)
+    policies = make_policies(ecfg.policies, cfg.sequence.dof, model_path, device, ecfg.square_check_m,
+                             ecfg.square_reader)
     results, have_frames = [], False
     for i in tqdm(range(ecfg.trials), desc="trials", unit="trial", disable=not progress):
         rs = run_trial(cfg, ecfg, i, policies, keep_frames=not have_frames)

@@ -14,14 +14,15 @@ from eval.config import EvalConfig, GapConfig
 
 EVAL_FLAGS = {"trials": ("--trials",), "policies": ("--policy",), "renderer": ("--renderer",),
               "alpha": ("--alpha", "--step"), "eps_m": ("--eps",), "confirm": ("--confirm",),
-              "stop_sigma_m": ("--stop-sigma",), "square_check_m": ("--square-check",), "captures": ("--captures",),
+              "stop_sigma_m": ("--stop-sigma",), "square_check_m": ("--square-check",),
+              "square_reader": ("--square-reader",), "captures": ("--captures",),
               "step_rule": ("--step-rule",), "max_iters": ("--max-iters",),
               "success_m": ("--success",), "tag_pose": ("--tag-pose",),
               "plane_sigma_m": ("--plane-sigma",), "tag_refine": ("--tag-refine",), "seed": ("--seed",)}
 """EvalConfig field -> its flags (``--step`` is the old name of ``--alpha``)."""
 
 GAP_FLAGS = {"max_sim": ("--max-sim",), "worst": ("--worst",), "imagenet_weights": ("--imagenet-weights",),
-             "square_check_m": ("--square-check",), "seed": ("--seed",)}
+             "square_check_m": ("--square-check",), "square_reader": ("--square-reader",), "seed": ("--seed",)}
 """GapConfig field -> its flags."""
 
 

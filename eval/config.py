@@ -4,7 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from gen.core.squarefit import SQUARE_CHECK_M
+from gen.core.squarefit import SQUARE_CHECK_M, SQUARE_READER, SQUARE_READERS
 
 POLICIES = ("model", "geometric", "oracle", "structured-light", "geometric-plain")
 """Policy names the closed loop knows (``geometric-plain``: the geometric baseline without the
@@ -39,6 +39,10 @@ class EvalConfig:
     mislead) lie farther apart than this, the policy steps by the fit's and reports at least
     that distance as its expected error, so the sigma gate refuses the stop. The default is the
     success bar, as for ``stop_sigma_m``; 0 = off (docs/design.md, "The square check")."""
+    square_reader: Literal["nominal", "side"] = SQUARE_READER
+    """The square check's fit (gen.core.squarefit.SQUARE_READERS): nominal, the highlight's drawn
+    side over every pixel; side, its side searched over the pixels the frame does not clip
+    (docs/design.md, "The square's side and clipped pixels")."""
     step_rule: Literal["constant", "kesten"] = "kesten"
     """How the step shrinks. constant: every update applies α·c. kesten (Kesten 1958): update
     k applies α / (1 + n_k)·c, where n_k counts the updates so far whose correction pointed
@@ -93,6 +97,8 @@ class EvalConfig:
             out.append(("confirm", "must be >= 1", self.confirm))
         if not self.square_check_m >= 0:
             out.append(("square_check_m", "must be >= 0 (m; 0 = off)", self.square_check_m))
+        if self.square_reader not in SQUARE_READERS:
+            out.append(("square_reader", f"must be one of {', '.join(SQUARE_READERS)}", self.square_reader))
         if not self.stop_sigma_m >= 0:
             out.append(("stop_sigma_m", "must be >= 0 (m; 0 = off)", self.stop_sigma_m))
         if not self.eps_m > 0:
@@ -127,6 +133,8 @@ class GapConfig:
     square_check_m: float = SQUARE_CHECK_M
     """Tag-plane models: the square check of each frame's fine view, as in the closed loop
     (EvalConfig.square_check_m; m, 0 = off)."""
+    square_reader: Literal["nominal", "side"] = SQUARE_READER
+    """The square check's fit, as in the closed loop (EvalConfig.square_reader)."""
 
     def check(self):
         out = []
@@ -139,4 +147,6 @@ class GapConfig:
             out.append(("--tag-margin", "must be >= 0", self.tag_margin))
         if not self.square_check_m >= 0:
             out.append(("--square-check", "must be >= 0 (m; 0 = off)", self.square_check_m))
+        if self.square_reader not in SQUARE_READERS:
+            out.append(("--square-reader", f"must be one of {', '.join(SQUARE_READERS)}", self.square_reader))
         return out

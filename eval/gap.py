@@ -111,7 +111,8 @@ def _ambients(dom: Domain, root, rng: np.random.Generator) -> list:
     return out
 
 
-def _tagplane_preds(predictor, dom: Domain, ambients: list, square_check_m: float = 0.0) -> tuple[np.ndarray, list, list]:
+def _tagplane_preds(predictor, dom: Domain, ambients: list, square_check_m: float = 0.0,
+                    square_reader: str | None = None) -> tuple[np.ndarray, list, list]:
     """Corrections (N, n) m of a tag-plane model (fine view, with its square check of
     ``square_check_m``; the coarse one where the fine says it cannot see), through the shared
     Jacobian with each row's believed extrinsic, the network inputs (for the feature
@@ -125,7 +126,8 @@ def _tagplane_preds(predictor, dom: Domain, ambients: list, square_check_m: floa
         hl = dict(highlight_ratio=r["highlight_size_m"] / size, highlight_rgb=r["highlight_color"],
                   tag=(r["tag_family"], r["tag_id"]))
         fine = predictor.tagplane_input(img, amb, c, tag=hl["tag"])
-        d, p, sigma = predictor.displacement(img, amb, c, inputs=fine, square_check=square_check_m / size, **hl)
+        d, p, sigma = predictor.displacement(img, amb, c, inputs=fine, square_check=square_check_m / size,
+                                             square_reader=square_reader, **hl)
         if p < 0.5:
             d, _, sigma = predictor.displacement(img, amb, c, coarse=True, **hl)
         sigmas.append(sigma * size)
@@ -333,7 +335,8 @@ def gap_report(model_path, real_root, out, sim_root=None, twin_root=None, cfg: G
     roots = {"real": real_root, "sim": sim_root, "twin": twin_root}
     for d in tqdm(doms, desc="domains", unit="set", disable=not progress):
         if pred.tagplane:  # displacement -> correction with each frame's believed extrinsic
-            d.preds_m, xs, d.sigmas_m = _tagplane_preds(pred, d, _ambients(d, roots[d.name], rng), cfg.square_check_m)
+            d.preds_m, xs, d.sigmas_m = _tagplane_preds(pred, d, _ambients(d, roots[d.name], rng), cfg.square_check_m,
+                                                          cfg.square_reader)
         else:
             xs = _inputs(pred, d)
             d.preds_m = _run(pred.model, xs, cfg.batch_size) / scale

@@ -106,7 +106,8 @@ class ModelPolicy:
 
     name = "model"
 
-    def __init__(self, predictor, name: str = "model", p_visible: float = 0.5, square_check_m: float = 0.0):
+    def __init__(self, predictor, name: str = "model", p_visible: float = 0.5, square_check_m: float = 0.0,
+                 square_reader: str | None = None):
         self.predictor = predictor
         self.name = name
         self.p_visible = p_visible
@@ -114,6 +115,8 @@ class ModelPolicy:
         """Tag-plane models: where the network's displacement and the square fit's lie farther
         apart than this (m, in the tag plane), the fit's is used and the stop is refused
         (train.predict.Predictor.displacement's ``square_check``); 0 = off."""
+        self.square_reader = square_reader
+        """The square check's fit (gen.core.squarefit.SQUARE_READERS; None: SQUARE_READER)."""
         self.axes = geo.DOF_AXES[predictor.dof]
         self.last_sigma_m: float | None = None
         """The network's expected absolute error of its last displacement (m; tag-plane models)."""
@@ -127,7 +130,8 @@ class ModelPolicy:
                                                           highlight_ratio=ctx.rig.highlight.size_m / tag.size_m,
                                                           highlight_rgb=ctx.rig.highlight.color,
                                                           tag=(tag.family, tag.tag_id),
-                                                          square_check=self.square_check_m / tag.size_m)
+                                                          square_check=self.square_check_m / tag.size_m,
+                                                          square_reader=self.square_reader)
                 if p >= self.p_visible:  # rig-invariant: the trial's own dof
                     self.last_sigma_m = sigma * tag.size_m
                     return correction_from_displacement(d * tag.size_m, _tag_pose(ctx), ctx.T_believed,

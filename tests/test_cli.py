@@ -12,14 +12,14 @@ FLAGS = {
     'render-frame': ['--config', '--height', '--offset', '--out', '--samples', '--seed', '--width'],
     'gen': ['--address', '--config', '--executor', '--height', '--out', '--recycle-every', '--render-device', '--renderer', '--resume', '--samples', '--seed', '--sequences', '--threads', '--width', '--workers'],
     'train': ['--backbone', '--batch-size', '--channels-last', '--config', '--data', '--device', '--epochs', '--frames-per-epoch', '--input', '--lr', '--max-steps', '--no-channels-last', '--no-tp-added-light', '--no-tp-prior', '--out', '--resume', '--roi-size', '--scene-cache-mb', '--seed', '--source', '--threads', '--time-budget-min', '--tp-added-light', '--tp-beta', '--tp-camera-blur-px', '--tp-camera-fraction', '--tp-camera-jpeg-min', '--tp-camera-noise', '--tp-coarse-span', '--tp-glare', '--tp-glare-fraction', '--tp-head', '--tp-light-level-max', '--tp-prior', '--tp-size', '--tp-span', '--tp-specular-clamp', '--tp-veil', '--tp-veil-fraction', '--val-fraction', '--val-frames', '--weights', '--workers'],
-    'predict': ['--ambient', '--device', '--image', '--model', '--rig', '--square-check', '--tag-id', '--tag-size'],
-    'eval': ['--alpha', '--captures', '--config', '--confirm', '--device', '--eps', '--height', '--max-iters', '--model', '--out', '--plane-sigma', '--policy', '--render-device', '--renderer', '--samples', '--seed', '--square-check', '--step', '--step-rule', '--stop-sigma', '--success', '--tag-pose', '--tag-refine', '--trials', '--width'],
+    'predict': ['--ambient', '--device', '--image', '--model', '--rig', '--square-check', '--square-reader', '--tag-id', '--tag-size'],
+    'eval': ['--alpha', '--captures', '--config', '--confirm', '--device', '--eps', '--height', '--max-iters', '--model', '--out', '--plane-sigma', '--policy', '--render-device', '--renderer', '--samples', '--seed', '--square-check', '--square-reader', '--step', '--step-rule', '--stop-sigma', '--success', '--tag-pose', '--tag-refine', '--trials', '--width'],
     'demo': ['--bases', '--config', '--epochs', '--frames-per-epoch', '--head', '--height', '--lr', '--minutes', '--out', '--samples', '--sequences', '--trials', '--width'],
     'preview': ['--n', '--out', 'dataset'],
     'pseudo-real': ['--config', '--dist', '--height', '--out', '--samples', '--seed', '--sequences', '--width'],
     'import-real': ['--out', 'src'],
     'twin': ['--config', '--out', '--real', '--render-device', '--samples'],
-    'gap': ['--device', '--imagenet-weights', '--max-sim', '--model', '--out', '--real', '--seed', '--sim', '--square-check', '--twin', '--worst'],
+    'gap': ['--device', '--imagenet-weights', '--max-sim', '--model', '--out', '--real', '--seed', '--sim', '--square-check', '--square-reader', '--twin', '--worst'],
 }
 
 

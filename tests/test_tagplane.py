@@ -677,6 +677,28 @@ def test_square_fit_takes_the_side_the_projector_shows():
     assert np.abs(np.subtract(free[3], 39.0)).max() <= 0.25 + 1e-9, free
 
 
+def test_read_square_readers():
+    """The check's two readers on the known answer above (a square 1 px short of 40 px,
+    displaced (1.5, -1.0) px): ``nominal`` reads it over 0.3 px off, ``side`` within 0.15 px
+    (the same bounds and reasons as the fits they call); an unknown reader is a one-line
+    error naming the flag."""
+    from gen.core.errors import ProcamError
+    from gen.core.squarefit import SQUARE_READER, read_square
+    from gen.core.tagimage import tag_pattern
+
+    S, span = 80, 2.0
+    paper = tag_pattern("tag36h11", 0, span, S).paper
+    centre = (41.5, 41.0)
+    x6 = _drawn_pair(paper, (0.0, 0.0), centre, 1.0, 0.005, np.random.default_rng(11), side=39.0)
+    want = np.array([centre[0] - S / 2, -(centre[1] - S / 2)]) * span / S
+    px = S / span  # crop px per tag side
+    assert np.abs(read_square(x6, paper, span, 1.0) - read_square(x6, paper, span, 1.0, reader=SQUARE_READER)).max() == 0
+    assert np.abs(read_square(x6, paper, span, 1.0, reader="nominal") - want).max() * px > 0.3
+    assert np.abs(read_square(x6, paper, span, 1.0, reader="side") - want).max() * px < 0.15
+    with pytest.raises(ProcamError, match="--square-reader"):
+        read_square(x6, paper, span, 1.0, reader="widest")
+
+
 def test_model_policy_square_check_takes_the_fit_where_the_network_is_far_off(small_spec, compositor, tmp_path):
     """Through the real Predictor and policy, on a composited frame (320², tag about 65 px)
     with the highlight at a known offset: a network fixed at (10, -5) mm is 11 mm from the

@@ -11,7 +11,7 @@ import json
 
 from gen.core.errors import ProcamError
 from gen.core.serde import add_field_flag, flag_values
-from gen.core.squarefit import SQUARE_CHECK_M
+from gen.core.squarefit import SQUARE_CHECK_M, SQUARE_READER, SQUARE_READERS
 from train.config import TrainConfig
 
 TRAIN_FLAGS = ("data", "out", "backbone", "weights", "input", "tp_head", "tp_added_light", "tp_specular_clamp", "tp_prior", "tp_beta", "tp_size", "tp_span",
@@ -66,7 +66,7 @@ def run_predict(args) -> int:
 
     print(json.dumps(predict_image(args.model, args.image, tag_size_m=args.tag_size, device=args.device,
                                    ambient_path=args.ambient, rig_path=args.rig, tag_id=args.tag_id,
-                                   square_check_m=args.square_check), indent=1))
+                                   square_check_m=args.square_check, square_reader=args.square_reader), indent=1))
     return 0
 
 
@@ -87,5 +87,9 @@ def register(sub) -> None:
                    help="tagplane models: where the network's fine displacement and the square fit's lie farther "
                         "apart than this (m), the fit's is given, with that distance as the expected error "
                         f"(gen.core.squarefit.SQUARE_CHECK_M; default {SQUARE_CHECK_M:g}; 0 = off)")
+    p.add_argument("--square-reader", default=SQUARE_READER, choices=SQUARE_READERS,
+                   help="tagplane models: the square check's fit: nominal (the drawn side, every pixel) or side "
+                        "(the side searched, clipped pixels left out; gen.core.squarefit.SQUARE_READERS; "
+                        f"default {SQUARE_READER})")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.set_defaults(func=run_predict)

@@ -44,7 +44,8 @@ class Predictor:
     def displacement(self, img_rgb: np.ndarray, ambient_rgb: np.ndarray, tag_corners_px: np.ndarray,
                      coarse: bool = False, highlight_ratio: float = 1.0,
                      highlight_rgb=None, tag: tuple[str, int] | None = None,
-                     inputs=None, square_check: float = 0.0) -> tuple[np.ndarray, float, float]:
+                     inputs=None, square_check: float = 0.0, square_reader: str | None = None
+                     ) -> tuple[np.ndarray, float, float]:
         """Tag-plane models: ``(d (2,), p_visible, sigma)``: the highlight's displacement from
         the tag's centre in the tag plane in tag sides (x right, y up), the probability that
         its centre is in the view, and the expected absolute error of ``d`` (tag sides): the
@@ -57,7 +58,8 @@ class Predictor:
         (tag sides; fine view, ``tag`` known): where the network's displacement and the square
         fit's (gen.core.squarefit.read_square, the highlight's known side over the tag's known
         cells) lie farther apart than this, the fit's is returned and sigma is at least their
-        distance (docs/design.md, "The square check")."""
+        distance (docs/design.md, "The square check"); ``square_reader``: the fit
+        (gen.core.squarefit.SQUARE_READERS; None: its default, SQUARE_READER)."""
         from .tagplane import blind_shift
 
         if not self.tagplane:
@@ -70,10 +72,11 @@ class Predictor:
                     blind_shift(x6[..., :3], d, span, highlight_ratio, highlight_rgb))
         p = float(1.0 / (1.0 + np.exp(-o[2])))
         if square_check > 0 and not coarse and tag is not None:
-            from gen.core.squarefit import read_square
+            from gen.core.squarefit import SQUARE_READER, read_square
 
             d_sq = read_square(x6, self.inp.pattern(*tag).paper, span, highlight_ratio,
-                               (1.0, 0.0, 0.0) if highlight_rgb is None else highlight_rgb)
+                               (1.0, 0.0, 0.0) if highlight_rgb is None else highlight_rgb,
+                               square_reader or SQUARE_READER)
             gap = float(np.linalg.norm(d - d_sq))
             if gap > square_check:
                 d, sigma = d_sq, max(sigma, gap)
@@ -127,19 +130,24 @@ def _rig_json(path) -> dict:
 
 
 def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambient_path=None, rig_path=None,
-                  tag_id=None, tag_family="tag36h11", square_check_m: float | None = None) -> dict:
+                  tag_id=None, tag_family="tag36h11", square_check_m: float | None = None,
+                  square_reader: str | None = None) -> dict:
     """One image -> JSON-ready dict. Paper-formulation models: the correction. Tag-plane
     models (need ``ambient_path``, the same view with the projector black): the highlight's
     displacement in the tag plane (m), its visibility and the expected error; with
     ``rig_path`` (K_cam, believed T_proj_from_cam) also the correction, through the
     geometric Jacobian (gen.core.geometry.correction_from_displacement). ``square_check_m``:
     the fine view's square check (:meth:`Predictor.displacement`; m, 0 = off; None:
-    gen.core.squarefit.SQUARE_CHECK_M), for a highlight the tag's size (red)."""
-    from gen.core.squarefit import SQUARE_CHECK_M
+    gen.core.squarefit.SQUARE_CHECK_M), for a highlight the tag's size (red), with the fit
+    ``square_reader`` (gen.core.squarefit.SQUARE_READERS; None: SQUARE_READER)."""
+    from gen.core.squarefit import SQUARE_CHECK_M, SQUARE_READER, SQUARE_READERS
 
     square_check_m = SQUARE_CHECK_M if square_check_m is None else square_check_m
+    square_reader = SQUARE_READER if square_reader is None else square_reader
     if not square_check_m >= 0:
         raise ProcamError("--square-check", "must be >= 0 (m; 0 = off)", square_check_m)
+    if square_reader not in SQUARE_READERS:
+        raise ProcamError("--square-reader", f"must be one of {', '.join(SQUARE_READERS)}", square_reader)
     pred = Predictor(model_path, device)
     img = _read(image_path, "--image")
     tag_size_given = tag_size_m
@@ -168,7 +176,7 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
            "tag_family": tag_family, "tag_id": int(tag_id), "tag_corners_px": corners.tolist()}
     for view, coarse in (("fine", False), ("coarse", True)):
         d, p, sigma = pred.displacement(img, amb, corners, coarse=coarse, tag=(tag_family, tag_id),
-                                        square_check=square_check_m / tag_size_m)
+                                        square_check=square_check_m / tag_size_m, square_reader=square_reader)
         out[view] = {"displacement_m": [float(v) * tag_size_m for v in d], "p_visible": p,
                      "expected_error_m": sigma * tag_size_m}
     out["units"] = "displacement of the highlight from the tag centre in the tag plane, m (tag frame: x right, y up)"

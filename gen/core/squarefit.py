@@ -162,6 +162,13 @@ blurred rim, so the edge's half level sits inside the drawn one (on the pseudo-r
 trials, gamma 2.2 after a 0.8 px blur, the best side was 2-3 px short of 80). Measured in the
 closed loop and not kept as the check's default (docs/design.md, "The square's side and
 clipped pixels")."""
+SQUARE_READERS = ("nominal", "side")
+"""The square check's readers (:func:`read_square`): nominal, the highlight's drawn side over
+every pixel; side, the side searched (:data:`SIDE_STEPS`) over the pixels the frame can show
+(:func:`readable`)."""
+SQUARE_READER = "nominal"
+"""The square check's default reader (:data:`SQUARE_READERS`; docs/design.md, "The square's
+side and clipped pixels")."""
 SIDE_TEST = 9.0
 """A side other than the nominal is taken only where it explains more than this many times
 the residual variance per pixel more of the added light (a likelihood-ratio test of one
@@ -295,13 +302,19 @@ def added_difference(x6: np.ndarray, highlight_rgb=(1.0, 0.0, 0.0)) -> tuple[np.
 
 
 def read_square(x6: np.ndarray, paper: np.ndarray, span: float, highlight_ratio: float,
-                highlight_rgb=(1.0, 0.0, 0.0)) -> np.ndarray:
+                highlight_rgb=(1.0, 0.0, 0.0), reader: str = SQUARE_READER) -> np.ndarray:
     """(2,) tag sides: the highlight's displacement from the tag in a fine tag-plane crop pair
     ``x6`` of ``span`` tag sides, by the square fit (:func:`fit_square`; ``paper``: the tag's
-    pattern in that view, ``highlight_ratio``: the highlight's side over the tag's)."""
+    pattern in that view, ``highlight_ratio``: the highlight's side over the tag's), with the
+    fit ``reader`` names (:data:`SQUARE_READERS`)."""
+    if reader not in SQUARE_READERS:
+        from gen.core.errors import ProcamError
+
+        raise ProcamError("--square-reader", f"must be one of {', '.join(SQUARE_READERS)}", reader)
     S = x6.shape[0]
     dI, luma = added_difference(x6, highlight_rgb)
-    return fit_square(dI, luma, paper, S / span * highlight_ratio).displacement(S, span)
+    kw = dict(weight=readable(x6[..., :3], highlight_rgb), sides=SIDE_STEPS) if reader == "side" else {}
+    return fit_square(dI, luma, paper, S / span * highlight_ratio, **kw).displacement(S, span)
 
 
 def readable(frame_u8: np.ndarray, highlight_rgb=(1.0, 0.0, 0.0)) -> np.ndarray:
