@@ -166,7 +166,7 @@ SQUARE_READERS = ("nominal", "side")
 """The square check's readers (:func:`read_square`): nominal, the highlight's drawn side over
 every pixel; side, the side searched (:data:`SIDE_STEPS`) over the pixels the frame can show
 (:func:`readable`)."""
-SQUARE_READER = "nominal"
+SQUARE_READER = "side"
 """The square check's default reader (:data:`SQUARE_READERS`; docs/design.md, "The square's
 side and clipped pixels")."""
 SIDE_TEST = 9.0
