@@ -159,9 +159,9 @@ SIDE_STEPS = tuple(k / 160 for k in range(-6, 3))
 nominal, both axes alike: -3.75 % to +1.25 %, 0.5 px steps at 80 px). A projector's response
 shrinks the lit square: its blur acts on the pattern's values and its gamma then darkens the
 blurred rim, so the edge's half level sits inside the drawn one (on the pseudo-real proxy's
-trials, gamma 2.2 after a 0.8 px blur, the best side was 2-3 px short of 80). Measured in the
-closed loop and not kept as the check's default (docs/design.md, "The square's side and
-clipped pixels")."""
+trials, gamma 2.2 after a 0.8 px blur, the best side was 2-3 px short of 80). The square
+check's ``side`` reader searches these (docs/design.md, "The square's side and clipped
+pixels")."""
 SQUARE_READERS = ("nominal", "side")
 """The square check's readers (:func:`read_square`): nominal, the highlight's drawn side over
 every pixel; side, the side searched (:data:`SIDE_STEPS`) over the pixels the frame can show
@@ -191,7 +191,7 @@ def fit_square_centre(g: np.ndarray, paper: np.ndarray, side: float, fine: float
     side that explains most where it passes :data:`SIDE_TEST`, with the defocus again; and a
     parabola through the best centre and its neighbours. Gains as :class:`SquareFit`;
     ``explained`` as its field. The defaults (every pixel, the nominal side) are the square
-    check's reader (:func:`read_square`)."""
+    check's ``nominal`` reader (:func:`read_square`)."""
     g = np.asarray(g, np.float64)
     S = g.shape[0]
     R = _regions(paper, weight)
