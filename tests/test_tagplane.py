@@ -702,14 +702,16 @@ def test_read_square_readers():
 def test_model_policy_square_check_takes_the_fit_where_the_network_is_far_off(small_spec, compositor, tmp_path):
     """Through the real Predictor and policy, on a composited frame (320², tag about 65 px)
     with the highlight at a known offset: a network fixed at (10, -5) mm is 11 mm from the
-    square fit, so with the check at 1 mm the policy steps by the fit's reading (within
-    0.6 mm of the true displacement, 0.27 mm measured: a fifth of a crop pixel at this
+    square fit, so with the check at 1 mm the policy steps by the fit's reading, with either
+    reader (within 0.6 mm of the true displacement, 0.27 mm measured with both: the searched
+    side stays nominal on this render, SIDE_TEST; a fifth of a crop pixel at this
     checkpoint's 32 px per tag side, about the fit's bias where the highlight's edges meet the
     ink's, 0.2-0.8 mm on default.toml's renders) and its expected error is at least the 11 mm
     gap, which the sigma gate refuses; a network that agrees with the fit within 1 mm keeps its
     own reading and its own sigma (2 mm)."""
     from eval.policies import ModelPolicy
     from gen.core.geometry import correction_from_displacement
+    from gen.core.squarefit import SQUARE_READERS
     from train.predict import Predictor
 
     T_b = geo.apply_offset(small_spec.projector.T, np.array([0.002, -0.001]))
@@ -721,12 +723,13 @@ def test_model_policy_square_check_takes_the_fit_where_the_network_is_far_off(sm
     far = Predictor(_constant_tagplane_checkpoint(tmp_path / "far.pt", [5.0, -2.5, 9.0, 0.0]))
     off = ModelPolicy(far)
     np.testing.assert_allclose(off(ctx), J([0.010, -0.005]), atol=1e-9)
-    on = ModelPolicy(far, square_check_m=1e-3)
-    c = on(ctx)
-    d_read = np.linalg.lstsq(np.c_[J([1.0, 0.0]), J([0.0, 1.0])], c, rcond=None)[0]  # J is linear in d
-    print(f"square check's reading vs truth: {1e3 * np.hypot(*(d_read - d_true)):.3f} mm")
-    assert np.hypot(*(d_read - d_true)) < 6e-4, (d_read, d_true)
-    assert on.last_sigma_m > 0.010
+    for reader in SQUARE_READERS:  # either fit the check may read with
+        on = ModelPolicy(far, square_check_m=1e-3, square_reader=reader)
+        c = on(ctx)
+        d_read = np.linalg.lstsq(np.c_[J([1.0, 0.0]), J([0.0, 1.0])], c, rcond=None)[0]  # J is linear in d
+        print(f"square check's reading ({reader}) vs truth: {1e3 * np.hypot(*(d_read - d_true)):.3f} mm")
+        assert np.hypot(*(d_read - d_true)) < 6e-4, (reader, d_read, d_true)
+        assert on.last_sigma_m > 0.010
     near_pct = d_true / small_spec.tag.size_m / 2.0 * 100.0  # percent of the 2-tag-side crop
     near = ModelPolicy(Predictor(_constant_tagplane_checkpoint(tmp_path / "near.pt", [*near_pct, 9.0, 0.0])),
                        square_check_m=1e-3)
