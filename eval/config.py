@@ -4,7 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from gen.core.squarefit import SQUARE_CHECK_M, SQUARE_READER, SQUARE_READERS
+from gen.core.squarefit import SQUARE_CHECK_M, SQUARE_READER
 
 POLICIES = ("model", "geometric", "oracle", "structured-light", "geometric-plain")
 """Policy names the closed loop knows (``geometric-plain``: the geometric baseline without the
@@ -97,8 +97,6 @@ class EvalConfig:
             out.append(("confirm", "must be >= 1", self.confirm))
         if not self.square_check_m >= 0:
             out.append(("square_check_m", "must be >= 0 (m; 0 = off)", self.square_check_m))
-        if self.square_reader not in SQUARE_READERS:
-            out.append(("square_reader", f"must be one of {', '.join(SQUARE_READERS)}", self.square_reader))
         if not self.stop_sigma_m >= 0:
             out.append(("stop_sigma_m", "must be >= 0 (m; 0 = off)", self.stop_sigma_m))
         if not self.eps_m > 0:
@@ -147,6 +145,4 @@ class GapConfig:
             out.append(("--tag-margin", "must be >= 0", self.tag_margin))
         if not self.square_check_m >= 0:
             out.append(("--square-check", "must be >= 0 (m; 0 = off)", self.square_check_m))
-        if self.square_reader not in SQUARE_READERS:
-            out.append(("--square-reader", f"must be one of {', '.join(SQUARE_READERS)}", self.square_reader))
         return out

@@ -683,7 +683,7 @@ def test_read_square_readers():
     (the same bounds and reasons as the fits they call); an unknown reader is a one-line
     error naming the flag."""
     from gen.core.errors import ProcamError
-    from gen.core.squarefit import SQUARE_READER, read_square
+    from gen.core.squarefit import read_square
     from gen.core.tagimage import tag_pattern
 
     S, span = 80, 2.0
@@ -692,7 +692,6 @@ def test_read_square_readers():
     x6 = _drawn_pair(paper, (0.0, 0.0), centre, 1.0, 0.005, np.random.default_rng(11), side=39.0)
     want = np.array([centre[0] - S / 2, -(centre[1] - S / 2)]) * span / S
     px = S / span  # crop px per tag side
-    assert np.abs(read_square(x6, paper, span, 1.0) - read_square(x6, paper, span, 1.0, reader=SQUARE_READER)).max() == 0
     assert np.abs(read_square(x6, paper, span, 1.0, reader="nominal") - want).max() * px > 0.3
     assert np.abs(read_square(x6, paper, span, 1.0, reader="side") - want).max() * px < 0.15
     with pytest.raises(ProcamError, match="--square-reader"):

@@ -140,14 +140,14 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
     the fine view's square check (:meth:`Predictor.displacement`; m, 0 = off; None:
     gen.core.squarefit.SQUARE_CHECK_M), for a highlight the tag's size (red), with the fit
     ``square_reader`` (gen.core.squarefit.SQUARE_READERS; None: SQUARE_READER)."""
-    from gen.core.squarefit import SQUARE_CHECK_M, SQUARE_READER, SQUARE_READERS
+    from gen.core.squarefit import SQUARE_CHECK_M, SQUARE_READER, reader_problem
 
     square_check_m = SQUARE_CHECK_M if square_check_m is None else square_check_m
     square_reader = SQUARE_READER if square_reader is None else square_reader
     if not square_check_m >= 0:
         raise ProcamError("--square-check", "must be >= 0 (m; 0 = off)", square_check_m)
-    if square_reader not in SQUARE_READERS:
-        raise ProcamError("--square-reader", f"must be one of {', '.join(SQUARE_READERS)}", square_reader)
+    if reader_problem(square_reader):  # before the model loads: a bad flag costs nothing
+        raise ProcamError("--square-reader", reader_problem(square_reader), square_reader)
     pred = Predictor(model_path, device)
     img = _read(image_path, "--image")
     tag_size_given = tag_size_m

@@ -169,6 +169,14 @@ every pixel; side, the side searched (:data:`SIDE_STEPS`) over the pixels the fr
 SQUARE_READER = "side"
 """The square check's default reader (:data:`SQUARE_READERS`; docs/design.md, "The square's
 side and clipped pixels")."""
+
+
+def reader_problem(reader) -> str | None:
+    """What is wrong with ``reader`` as a square check's reader (one line), or None: the one
+    check behind every ``--square-reader``."""
+    return None if reader in SQUARE_READERS else f"must be one of {', '.join(SQUARE_READERS)}"
+
+
 SIDE_TEST = 9.0
 """A side other than the nominal is taken only where it explains more than this many times
 the residual variance per pixel more of the added light (a likelihood-ratio test of one
@@ -307,10 +315,10 @@ def read_square(x6: np.ndarray, paper: np.ndarray, span: float, highlight_ratio:
     ``x6`` of ``span`` tag sides, by the square fit (:func:`fit_square`; ``paper``: the tag's
     pattern in that view, ``highlight_ratio``: the highlight's side over the tag's), with the
     fit ``reader`` names (:data:`SQUARE_READERS`)."""
-    if reader not in SQUARE_READERS:
+    if reader_problem(reader):
         from gen.core.errors import ProcamError
 
-        raise ProcamError("--square-reader", f"must be one of {', '.join(SQUARE_READERS)}", reader)
+        raise ProcamError("--square-reader", reader_problem(reader), reader)
     S = x6.shape[0]
     dI, luma = added_difference(x6, highlight_rgb)
     kw = dict(weight=readable(x6[..., :3], highlight_rgb), sides=SIDE_STEPS) if reader == "side" else {}
@@ -323,7 +331,7 @@ def readable(frame_u8: np.ndarray, highlight_rgb=(1.0, 0.0, 0.0)) -> np.ndarray:
     over gen.core.tagimage.CLIP_LEVEL). Where one is, the frame cannot rise with the
     projector's light, so the difference reads short: a bright margin under a warm lamp,
     clipped in red, shows a red highlight's edge nowhere (docs/design.md, "The square's side
-    and clipped pixels"; :func:`fit_square`'s ``weight``, not the check's default). The
+    and clipped pixels"; :func:`fit_square`'s ``weight``, as the check's ``side`` reader uses it). The
     ambient is at most the frame, so the frame's clipping covers it."""
     from gen.core.tagimage import CLIP_LEVEL  # here: this module is imported by configs, which load no cv2
 
