@@ -89,8 +89,6 @@ class EvalConfig:
             out.append(("plane_sigma_m", "must be >= 0 (m)", self.plane_sigma_m))
         if self.max_iters < 1:
             out.append(("max_iters", "must be >= 1", self.max_iters))
-        if self.step_rule not in ("constant", "kesten"):
-            out.append(("step_rule", "must be constant or kesten", self.step_rule))
         if self.captures < 1:
             out.append(("captures", "must be >= 1", self.captures))
         if self.confirm < 1:
