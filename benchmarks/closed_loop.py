@@ -100,7 +100,7 @@ def _record(r) -> dict:
 def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int, offset_range_m=None,
                  plane_sigma_m: float = EvalConfig.plane_sigma_m, tag_refine: str = EvalConfig.tag_refine,
                  bases_samples: int | None = None, stop_sigma_m: float = EvalConfig.stop_sigma_m,
-                 captures: int = EvalConfig.captures):
+                 captures: int = EvalConfig.captures, flat_check_px: float = EvalConfig.flat_check_px):
     from tqdm import tqdm
 
     from eval.closed_loop import TrialResult, run_trial, summarize
@@ -109,11 +109,11 @@ def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int
     cfg = load_config(config)
     stem = name.replace(' ', '_')
     ecfg = EvalConfig(trials=trials, seed=seed, policies=(), plane_sigma_m=plane_sigma_m, tag_refine=tag_refine,
-                      stop_sigma_m=stop_sigma_m, captures=captures)
+                      stop_sigma_m=stop_sigma_m, captures=captures, flat_check_px=flat_check_px)
     head = {"seed": seed, "tag_poses": list(tag_poses), "policies": list(policies), "config": str(config),
             "eps_m": ecfg.eps_m, "confirm": ecfg.confirm, "stop_sigma_m": ecfg.stop_sigma_m, "alpha": ecfg.alpha,
             "step_rule": ecfg.step_rule, "tag_refine": ecfg.tag_refine, "captures": ecfg.captures,
-            "square_check_m": getattr(policies.get("model"), "square_check_m", 0.0),
+            "flat_check_px": ecfg.flat_check_px, "square_check_m": getattr(policies.get("model"), "square_check_m", 0.0),
             "square_reader": getattr(policies.get("model"), "square_reader", None) or SQUARE_READER}
     if offset_range_m is not None:
         cfg = dataclasses.replace(cfg, sequence=dataclasses.replace(cfg.sequence, offset_range_m=offset_range_m))
@@ -181,6 +181,9 @@ def main():
                          "clipped pixels left out; eval.config.EvalConfig.square_reader)")
     ap.add_argument("--captures", type=int, default=EvalConfig.captures,
                     help="camera frames averaged per look (eval.config.EvalConfig.captures)")
+    ap.add_argument("--flat-check", type=float, default=EvalConfig.flat_check_px,
+                    help="the tag's corners from the projector's light alone where the ambient frame's lie farther "
+                         "than this from them (px; 0 = off, the ambient's alone; eval.config.EvalConfig.flat_check_px)")
     ap.add_argument("--plane-sigma", type=float, default=EvalConfig.plane_sigma_m,
                     help="--tag-pose plane: the calibrated table plane's offset error, standard deviation (m)")
     ap.add_argument("--tag-refine", default=EvalConfig.tag_refine, choices=["image-model", "plain"],
@@ -206,6 +209,8 @@ def main():
         ap.error(f"--stop-sigma: must be >= 0 (m), got {args.stop_sigma}")
     if args.captures < 1:
         ap.error(f"--captures: must be >= 1, got {args.captures}")
+    if not args.flat_check >= 0:
+        ap.error(f"--flat-check: must be >= 0 (px), got {args.flat_check}")
     if not args.plane_sigma >= 0:
         ap.error(f"--plane-sigma: must be >= 0 (m), got {args.plane_sigma}")
     from gen.config import load_config
@@ -235,7 +240,7 @@ def main():
         policies.update(make_policies(args.policies, dof))
         tables, wall = domain_table(name, config, args.trials or n, policies, tuple(args.tag_pose), out, args.seed,
                                     args.offset_range, args.plane_sigma, args.tag_refine, args.bases_samples,
-                                    args.stop_sigma, args.captures)
+                                    args.stop_sigma, args.captures, args.flat_check)
         if args.offset_range is not None:
             name = f"{name}, offsets ±{args.offset_range:g} m"
         if args.bases_samples is not None:

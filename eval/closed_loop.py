@@ -19,7 +19,7 @@ import numpy as np
 
 from gen.core import geometry as geo
 from gen.core.camera_pipeline import capture
-from gen.core.detect import find_tag, tag_pose_from_corners, tag_pose_on_plane
+from gen.core.detect import find_tag_checked, tag_pose_from_corners, tag_pose_on_plane
 from gen.core.errors import ProcamError
 
 from eval.config import POLICIES, EvalConfig
@@ -43,7 +43,8 @@ class Context:
     ambient: np.ndarray | None = None
     """The trial's frame with the projector showing black (sRGB uint8)."""
     tag_corners_px: np.ndarray | None = None
-    """The tag's corners detected in ``ambient`` (4, 2) px."""
+    """The tag's detected corners (4, 2) px: in ``ambient``, or in the projector's light where
+    those disagree (EvalConfig.flat_check_px)."""
     T_cam_from_tag: np.ndarray | None = None
     """The tag pose the pattern was placed with (4x4, m): from the detector (or truth with
     ``tag_pose = "truth"``, which isolates the policy's own error)."""
@@ -75,6 +76,9 @@ class TrialResult:
     """The tag was not found in the trial's ambient frame (so every policy is lost)."""
     tag_pose: str = "detector"
     """Where the tag pose came from: detector (OpenCV on the ambient frame) or truth."""
+    tag_source: str = "ambient"
+    """Which frame the tag's corners came from: ambient, flat (the projector's light alone,
+    where the ambient's disagreed: EvalConfig.flat_check_px), none (missed) or truth."""
     wall_s: float = 0.0
     images: int = 0
     factors: dict = field(default_factory=dict)
@@ -126,6 +130,22 @@ def trial_capture(cfg, spec, pipe, noise_seed: int, renderer: str, captures: int
     return fr, pipe, amb
 
 
+FLAT_CAPTURES = 8
+"""Looks averaged into the trial's projector-white frame (:func:`flat_capture`): taken once
+per trial, as the ambient is, and a difference of two frames carries both's noise."""
+
+
+def flat_capture(spec, fr, pipe, noise_seed: int) -> np.ndarray:
+    """(H, W, 3) sRGB uint8: the trial's frame with the projector showing white,
+    :data:`FLAT_CAPTURES` looks averaged, its sensor noise from a stream of its own
+    (``SeedSequence(noise_seed, spawn_key=(3,))``), so no other frame's noise changes."""
+    from .rig import SimRig
+
+    white = np.ones((spec.projector.height, spec.projector.width, 3), np.float32)
+    rng = np.random.default_rng(np.random.SeedSequence(entropy=noise_seed, spawn_key=(3,)))
+    return SimRig(spec, fr, pipe, rng, FLAT_CAPTURES).project_capture(white)
+
+
 def calibrated_plane(spec, ecfg: EvalConfig, i: int) -> tuple[np.ndarray, float]:
     """The table plane (n (3,), d m; ``n · X = d`` in the camera frame) that trial ``i``'s rig
     calibrated: the tag's true plane, offset along its normal by N(0, ``ecfg.plane_sigma_m``)
@@ -156,8 +176,11 @@ def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool =
     fr, pipe, amb = trial_capture(cfg, spec, pipe, noise_seed, ecfg.renderer, ecfg.captures)
     T_true = spec.projector.T
     view = (rig_view or RigView.from_spec)(spec, seq.dof)
-    # the tag is found once per trial, in the ambient frame (the highlight can hide its code)
-    tag_det = find_tag(amb, view.tag.family, view.tag.tag_id, image_model=ecfg.tag_refine == "image-model")
+    # the tag is found once per trial, with the projector black (the highlight can hide its
+    # code), and checked against the projector's light alone (EvalConfig.flat_check_px)
+    flat = flat_capture(spec, fr, pipe, noise_seed) if ecfg.flat_check_px > 0 else None
+    tag_det, tag_source = find_tag_checked(amb, flat, view.tag.family, view.tag.tag_id, ecfg.flat_check_px,
+                                           image_model=ecfg.tag_refine == "image-model")
     results = []
     for pose in tag_poses or (ecfg.tag_pose,):
         if pose == "truth":  # the policy's own error: tag pose and corners from truth
@@ -174,7 +197,8 @@ def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool =
             tag_px = tag_det
             T_cam_from_tag = tag_pose_from_corners(tag_px, view.camera.K, view.tag.size_m)
         for name, policy in policies.items():
-            res = TrialResult(i, name, factors=dict(factors, dof=seq.dof), tag_pose=pose)
+            res = TrialResult(i, name, factors=dict(factors, dof=seq.dof), tag_pose=pose,
+                              tag_source="truth" if pose == "truth" else tag_source)
             _run_policy(res, policy, ecfg, fr, pipe, spec, view, amb, tag_px, T_cam_from_tag,
                         geo.apply_offset(T_true, o0), T_true, noise_seed, keep_frames)
             results.append(res)
@@ -290,7 +314,9 @@ def summarize(results: list[TrialResult], ecfg: EvalConfig) -> list[dict]:
     ``success_rate``: final error below ``success_m`` and not lost. ``false_stops``: the
     policy stopped itself while the error was still at least ``success_m``. ``lost``: it
     said it could not measure (or the tag was not found). ``tag_misses``: trials whose tag
-    the detector did not find in the ambient frame. ``sigma_held``: trials in which the
+    the detector did not find (in the ambient frame, nor in the projector's light).
+    ``tag_from_flat``: trials whose corners came from the projector's light
+    (EvalConfig.flat_check_px). ``sigma_held``: trials in which the
     sigma gate (EvalConfig.stop_sigma_m) refused at least one frame under eps."""
     rows = []
     for name in dict.fromkeys(r.policy for r in results):
@@ -308,6 +334,7 @@ def summarize(results: list[TrialResult], ecfg: EvalConfig) -> list[dict]:
             "false_stops": int(sum(r.false_stop(ecfg.success_m) for r in rs)),
             "lost": int(sum(r.lost for r in rs)),
             "tag_misses": int(sum(r.tag_missed for r in rs)),
+            "tag_from_flat": int(sum(r.tag_source == "flat" for r in rs)),
             "median_iterations": float(np.median(conv)) if conv else float("nan"),
             "diverged": int(sum(r.diverged for r in rs)),
             "hit_max_iters": int(sum((not r.converged) and (not r.lost) for r in rs)),
@@ -324,7 +351,8 @@ SUMMARY_COLUMNS = (("policy", "policy", "{}"), ("trials", "trials", "{}"), ("med
                    ("max_final_error_mm", "max mm", "{:.3f}"), ("median_final_rot_error_mrad", "rot mrad", "{:.3f}"),
                    ("success_rate", "success", "{:.0%}"), ("false_stops", "false stops", "{}"),
                    ("sigma_held", "σ held", "{}"), ("lost", "lost", "{}"),
-                   ("tag_misses", "tag misses", "{}"), ("median_iterations", "iters", "{:g}"),
+                   ("tag_misses", "tag misses", "{}"),
+                   ("tag_from_flat", "tag lit", "{}"), ("median_iterations", "iters", "{:g}"),
                    ("median_wall_s", "wall s", "{:.2f}"))
 
 

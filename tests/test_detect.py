@@ -372,3 +372,62 @@ def test_tag_depth_error_sign_and_size(small_spec):
     # Measured 1.000 of ε·Z (33 degrees of tilt at this camera). 2 %: the shrink is about the
     # corners' mean, not the tag's perspective centre, which moves the pose a little besides.
     assert dz == pytest.approx(eps * Z, rel=0.02)
+
+
+def test_flat_field_frame_is_the_projectors_light_alone():
+    """Known answer: with the ambient A (a tag under a lamp's bright reflection) and the flat
+    frame A + 0.5·albedo (the projector's white, in linear light), flat_field_frame is the
+    albedo alone, scaled so its 99.5th percentile is 1: the reflection is gone. Tolerance:
+    both frames are 8-bit sRGB, whose step is at most 1/255 of full scale near white and
+    smaller below, so 0.02 of the albedo's scale."""
+    from gen.core.camera_pipeline import linear_to_srgb_u8, srgb_to_linear
+    from gen.core import detect as D
+
+    yy, xx = np.mgrid[0:120, 0:160]
+    albedo = np.where((xx // 20 + yy // 20) % 2 == 0, 0.8, 0.1)[..., None] * np.ones(3)
+    glare = 0.4 * np.exp(-((xx - 90) ** 2 + (yy - 50) ** 2) / (2 * 15.0**2))[..., None]
+    amb_lin = 0.1 * albedo + glare
+    amb = linear_to_srgb_u8(amb_lin.astype(np.float32))
+    flat = linear_to_srgb_u8((srgb_to_linear(amb) + 0.5 * albedo).astype(np.float32))
+    lit = srgb_to_linear(D.flat_field_frame(flat, amb))
+    want = albedo / np.quantile(albedo, 0.995)
+    assert np.abs(lit - want).max() < 0.02
+
+
+def test_find_tag_checked_takes_the_lit_frames_corners_where_the_ambients_disagree():
+    """The tag is found in the ambient frame and again in the projector's light alone
+    (gen.core.detect.find_tag_checked). Known answers on the synthetic tag of the tests above
+    (its ECC corners within 0.05 px of the truth):
+    - the ambient's corners agree with the lit frame's: the ambient's, exactly;
+    - the ambient's tag lies 2 px to the right of where the lit frame shows it (what a lamp's
+      reflection that drags its corners does; FLAT_CHECK_PX is 1 px): the lit frame's, within
+      0.1 px of the truth (the lit frame is a difference of two noisy frames);
+    - the ambient shows no tag: the lit frame's; no flat frame, or a check of 0: the
+      ambient's alone; a negative check is refused."""
+    from gen.core.camera_pipeline import linear_to_srgb_u8, srgb_to_linear
+    from gen.core import detect as D
+
+    rgb, truth = _glossy_tag(0.0, 0, 0)
+    tag_lin = srgb_to_linear(_glossy_tag(0.0, 0, 0, seed=1)[0])  # the projector's light: its own noise
+    room = linear_to_srgb_u8(0.3 * srgb_to_linear(rgb))  # the same tag in a dim room
+
+    def flat_of(amb):  # the projector white over the ambient ``amb``
+        return linear_to_srgb_u8(np.clip(srgb_to_linear(amb) + tag_lin, 0, 1).astype(np.float32))
+
+    amb_corners = D.find_tag(room, "tag36h11", 3)
+    assert np.abs(amb_corners - truth).max() < 0.05
+    c, src = D.find_tag_checked(room, flat_of(room), "tag36h11", 3)
+    assert src == "ambient" and np.array_equal(c, amb_corners)
+    dragged = np.roll(room, 2, axis=1)
+    assert np.abs(D.find_tag(dragged, "tag36h11", 3) - (truth + [2.0, 0.0])).max() < 0.05
+    c, src = D.find_tag_checked(dragged, flat_of(dragged), "tag36h11", 3)
+    assert src == "flat" and np.abs(c - truth).max() < 0.1
+    blank = np.full_like(rgb, 40)
+    c, src = D.find_tag_checked(blank, flat_of(blank), "tag36h11", 3)
+    assert src == "flat" and np.abs(c - truth).max() < 0.1
+    for flat, check in ((None, 1.0), (flat_of(dragged), 0.0)):
+        c, src = D.find_tag_checked(dragged, flat, "tag36h11", 3, check)
+        assert src == "ambient" and np.abs(c - (truth + [2.0, 0.0])).max() < 0.05
+    assert D.find_tag_checked(blank, None, "tag36h11", 3) == (None, "none")
+    with pytest.raises(ValueError, match="check_px"):
+        D.find_tag_checked(room, None, "tag36h11", 3, -1.0)

@@ -280,6 +280,29 @@ def test_predict_cli_tagplane_known_answer(small_spec, compositor, tmp_path):
     r = run_cli("predict", "--model", ck, "--image", tmp_path / "img.png", "--ambient", tmp_path / "amb.png",
                 "--tag-id", str(other), "--device", "cpu")
     assert r.returncode == 2 and f"no AprilTag {other}" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    # --flat (the projector white): on this matte tag the ambient's corners and the lit frame's
+    # agree within FLAT_CHECK_PX, so the ambient's are used, exactly as without it; a flat
+    # frame of another size and a negative check are one-line errors naming their flag
+    from gen.core.camera_pipeline import CameraPipeline, apply
+    from gen.core.detect import find_tag_checked
+    from gen.core.pattern import projector_emission
+
+    white = projector_emission(small_spec.projector, np.ones((small_spec.projector.height, small_spec.projector.width, 1),
+                                                             np.float32))
+    flat = apply(compositor.composite(white), CameraPipeline(), np.random.default_rng(1))
+    cv2.imwrite(str(tmp_path / "flat.png"), cv2.cvtColor(flat, cv2.COLOR_RGB2BGR))
+    assert find_tag_checked(amb, flat, "tag36h11", small_spec.tag.tag_id)[1] == "ambient"
+    base = ("predict", "--model", ck, "--image", tmp_path / "img.png", "--ambient", tmp_path / "amb.png",
+            "--tag-size", "0.1", "--device", "cpu", "--square-check", "0")
+    r = run_cli(*base, "--flat", tmp_path / "flat.png")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["tag_source"] == "ambient" and np.array_equal(out["tag_corners_px"], corners.tolist())
+    cv2.imwrite(str(tmp_path / "small.png"), cv2.cvtColor(flat[:-2], cv2.COLOR_RGB2BGR))
+    for extra, field in ((("--flat", tmp_path / "small.png"), "--flat"),
+                         (("--flat", tmp_path / "flat.png", "--flat-check", "-1"), "--flat-check")):
+        r = run_cli(*base, *extra)
+        assert r.returncode == 2 and field in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
 def test_camera_redraw_ranges_and_stream():

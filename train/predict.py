@@ -131,7 +131,7 @@ def _rig_json(path) -> dict:
 
 def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambient_path=None, rig_path=None,
                   tag_id=None, tag_family="tag36h11", square_check_m: float | None = None,
-                  square_reader: str | None = None) -> dict:
+                  square_reader: str | None = None, flat_path=None, flat_check_px: float | None = None) -> dict:
     """One image -> JSON-ready dict. Paper-formulation models: the correction. Tag-plane
     models (need ``ambient_path``, the same view with the projector black): the highlight's
     displacement in the tag plane (m), its visibility and the expected error; with
@@ -139,8 +139,15 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
     geometric Jacobian (gen.core.geometry.correction_from_displacement). ``square_check_m``:
     the fine view's square check (:meth:`Predictor.displacement`; m, 0 = off; None:
     gen.core.squarefit.SQUARE_CHECK_M), for a highlight the tag's size (red), with the fit
-    ``square_reader`` (gen.core.squarefit.SQUARE_READERS; None: SQUARE_READER)."""
+    ``square_reader`` (gen.core.squarefit.SQUARE_READERS; None: SQUARE_READER). ``flat_path``:
+    the same view with the projector white, against which the ambient's tag corners are
+    checked (gen.core.detect.find_tag_checked; ``flat_check_px`` px, None: FLAT_CHECK_PX, 0 = off)."""
+    from gen.core.geometry import FLAT_CHECK_PX
     from gen.core.squarefit import SQUARE_CHECK_M, SQUARE_READER, reader_problem
+
+    flat_check_px = FLAT_CHECK_PX if flat_check_px is None else flat_check_px
+    if not flat_check_px >= 0:
+        raise ProcamError("--flat-check", "must be >= 0 (px; 0 = off)", flat_check_px)
 
     square_check_m = SQUARE_CHECK_M if square_check_m is None else square_check_m
     square_reader = SQUARE_READER if square_reader is None else square_reader
@@ -165,15 +172,24 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
     if amb.shape != img.shape:
         raise ProcamError("--ambient", f"must have the image's size {img.shape[1]}x{img.shape[0]}",
                           f"{amb.shape[1]}x{amb.shape[0]}")
-    from gen.core.detect import find_tag_detection
+    from gen.core.detect import find_tag_checked, find_tag_detection, flat_field_frame
 
+    flat = None
+    if flat_path is not None:
+        flat = _read(flat_path, "--flat")
+        if flat.shape != img.shape:
+            raise ProcamError("--flat", f"must have the image's size {img.shape[1]}x{img.shape[0]}",
+                              f"{flat.shape[1]}x{flat.shape[0]}")
     det = find_tag_detection(amb, tag_family, tag_id)  # tag_id None: the first found, whose id tells its cells
+    if det is None and flat is not None:
+        det = find_tag_detection(flat_field_frame(flat, amb), tag_family, tag_id)
     if det is None:
         raise ProcamError("--ambient", "no AprilTag found in it" if tag_id is None else f"no AprilTag {tag_id} found in it",
                           str(ambient_path))
-    corners, tag_id = det.corners_px, det.tag_id
+    tag_id = det.tag_id
+    corners, source = find_tag_checked(amb, flat, tag_family, tag_id, flat_check_px)
     out = {"model": str(model_path), "image": str(image_path), "ambient": str(ambient_path), "dof": pred.dof,
-           "tag_family": tag_family, "tag_id": int(tag_id), "tag_corners_px": corners.tolist()}
+           "tag_family": tag_family, "tag_id": int(tag_id), "tag_corners_px": corners.tolist(), "tag_source": source}
     for view, coarse in (("fine", False), ("coarse", True)):
         d, p, sigma = pred.displacement(img, amb, corners, coarse=coarse, tag=(tag_family, tag_id),
                                         square_check=square_check_m / tag_size_m, square_reader=square_reader)

@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from gen.core import geometry as geo
+from gen.core.geometry import FLAT_CHECK_PX
 from gen.core.camera_pipeline import srgb_to_linear
 from gen.core.tagimage import (SPECULAR_CLAMP, aruco_dictionary, specular_free_ambient, tag_marker, tag_pattern,
                                tag_plane_crop_matrix)
@@ -604,3 +605,46 @@ def find_tag_detection(image_rgb_u8: np.ndarray, family: str, tag_id: int | None
         return det
     return Detection(det.tag_id, refine_corners_ecc(image_rgb_u8, det, family, max_shift_px=max_shift_px,
                                                     mask_glare=mask_glare, image_model=image_model))
+
+
+
+
+def flat_field_frame(flat_rgb_u8: np.ndarray, ambient_rgb_u8: np.ndarray) -> np.ndarray:
+    """(H, W, 3) sRGB uint8: the scene in the projector's light alone.
+
+    ``flat_rgb_u8`` is a frame with the projector showing white, ``ambient_rgb_u8`` one with
+    it black (both sRGB uint8, the same exposure); their difference in linear light holds what
+    the projector added and nothing the room lit or a glossy tag mirrored (the projector's own
+    mirror image lies far from the tag: docs/design.md, "The tag's gloss, not the table's").
+    It is scaled so its 99.5th percentile is full scale, for the detector's metering."""
+    d = np.clip(srgb_to_linear(flat_rgb_u8) - srgb_to_linear(ambient_rgb_u8), 0.0, None)
+    s = float(np.quantile(d, 0.995))
+    from gen.core.camera_pipeline import linear_to_srgb_u8
+
+    return linear_to_srgb_u8(d / s if s > 0 else d)
+
+
+def find_tag_checked(ambient_rgb_u8: np.ndarray, flat_rgb_u8: np.ndarray | None, family: str,
+                     tag_id: int | None, check_px: float = FLAT_CHECK_PX, **kw) -> tuple[np.ndarray | None, str]:
+    """``(corners (4, 2) px or None, source)``: the tag found in the ambient frame, checked
+    against the same tag found in the projector's light (:func:`flat_field_frame` of
+    ``flat_rgb_u8``, a frame with the projector white).
+
+    Each frame's corners come from :func:`find_tag` (``kw``: its options). The ambient's are
+    returned (source ``"ambient"``) unless the lit frame finds the tag and its corners lie
+    farther than ``check_px`` from the ambient's in x or y at some corner, or the ambient misses the
+    tag: then the lit frame's (``"flat"``). The ambient's are the sharper where nothing
+    drags them (the lit frame is a difference of two noisy frames); a lamp's reflection
+    across a glossy tag drags them by pixels and is absent from the lit frame. No flat frame,
+    or ``check_px`` 0: the ambient's alone. Neither finds it: ``(None, "none")``."""
+    if not check_px >= 0:
+        raise ValueError(f"check_px: must be >= 0 (px; 0 = off), got {check_px}")
+    amb = find_tag(ambient_rgb_u8, family, tag_id, **kw)
+    if flat_rgb_u8 is None or check_px == 0:
+        return amb, "ambient" if amb is not None else "none"
+    lit = find_tag(flat_field_frame(flat_rgb_u8, ambient_rgb_u8), family, tag_id, **kw)
+    if lit is None:
+        return amb, "ambient" if amb is not None else "none"
+    if amb is None or float(np.abs(amb - lit).max()) > check_px:
+        return lit, "flat"
+    return amb, "ambient"
