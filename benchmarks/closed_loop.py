@@ -183,7 +183,8 @@ def main():
                     help="camera frames averaged per look (eval.config.EvalConfig.captures)")
     ap.add_argument("--flat-check", type=float, default=EvalConfig.flat_check_px,
                     help="the tag's corners from the projector's light alone where the ambient frame's lie farther "
-                         "than this from them (px; 0 = off, the ambient's alone; eval.config.EvalConfig.flat_check_px)")
+                         "than this from them (px; 1 is the measured threshold; default 0 = off, the ambient's alone; "
+                         "eval.config.EvalConfig.flat_check_px)")
     ap.add_argument("--plane-sigma", type=float, default=EvalConfig.plane_sigma_m,
                     help="--tag-pose plane: the calibrated table plane's offset error, standard deviation (m)")
     ap.add_argument("--tag-refine", default=EvalConfig.tag_refine, choices=["image-model", "plain"],

@@ -4,7 +4,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from gen.core.geometry import FLAT_CHECK_PX
 from gen.core.squarefit import SQUARE_CHECK_M, SQUARE_READER
 
 POLICIES = ("model", "geometric", "oracle", "structured-light", "geometric-plain")
@@ -74,13 +73,14 @@ class EvalConfig:
     """``tag_pose = "plane"``: standard deviation of the calibrated table plane's offset along
     its normal (m), drawn once per trial from its own stream (the trial's draws do not
     change). 0 is a perfect plane."""
-    flat_check_px: float = FLAT_CHECK_PX
-    """The tag's corners are found in the ambient frame and again in the projector's light
-    alone (a frame with the projector white, ``FLAT_CAPTURES`` looks averaged, minus the
+    flat_check_px: float = 0.0
+    """> 0: the tag's corners are found in the ambient frame and again in the projector's
+    light alone (a frame with the projector white, ``FLAT_CAPTURES`` looks averaged, minus the
     ambient), where no lamp's reflection on a glossy tag drags them; where the two disagree by
     more than this (px, in x or y at some corner) or the ambient misses the tag, the lit
-    frame's are used (gen.core.detect.find_tag_checked; docs/design.md, "The tag in the
-    projector's light"). 0 = off: the ambient's alone, the previous release's."""
+    frame's are used (gen.core.detect.find_tag_checked; ``FLAT_CHECK_PX``, 1 px, is the
+    measured threshold). 0 (the default; its rule kept it off: docs/design.md, "The tag in
+    the projector's light"): the ambient's alone."""
     tag_refine: Literal["image-model", "plain"] = "image-model"
     """How the detector's tag corners are refined (gen.core.detect.refine_corners_ecc).
     image-model: ECC against a template blurred and lit like the image (the tag's blur σ, px,
