@@ -131,19 +131,25 @@ def trial_capture(cfg, spec, pipe, noise_seed: int, renderer: str, captures: int
 
 
 FLAT_CAPTURES = 8
-"""Looks averaged into the trial's projector-white frame (:func:`flat_capture`): taken once
-per trial, as the ambient is, and a difference of two frames carries both's noise."""
+"""Looks averaged into each of the trial's projector-white and projector-black frames for
+the tag's lit frame (:func:`lit_capture`): taken once per trial, as the ambient is; their
+difference carries both's noise."""
 
 
-def flat_capture(spec, fr, pipe, noise_seed: int) -> np.ndarray:
-    """(H, W, 3) sRGB uint8: the trial's frame with the projector showing white,
-    :data:`FLAT_CAPTURES` looks averaged, its sensor noise from a stream of its own
-    (``SeedSequence(noise_seed, spawn_key=(3,))``), so no other frame's noise changes."""
+def lit_capture(spec, fr, pipe, noise_seed: int) -> np.ndarray:
+    """(H, W, 3) sRGB uint8: the trial's tag in the projector's light alone
+    (gen.core.detect.flat_field_frame of a projector-white and a projector-black frame, each
+    :data:`FLAT_CAPTURES` looks averaged), their sensor noise from streams of their own
+    (``SeedSequence(noise_seed, spawn_key=(3,))`` and ``(4,)``), so no other frame's noise changes."""
+    from gen.core.detect import flat_field_frame
+
     from .rig import SimRig
 
-    white = np.ones((spec.projector.height, spec.projector.width, 3), np.float32)
-    rng = np.random.default_rng(np.random.SeedSequence(entropy=noise_seed, spawn_key=(3,)))
-    return SimRig(spec, fr, pipe, rng, FLAT_CAPTURES).project_capture(white)
+    shape = (spec.projector.height, spec.projector.width, 3)
+    looks = [SimRig(spec, fr, pipe, np.random.default_rng(np.random.SeedSequence(entropy=noise_seed, spawn_key=(k,))),
+                    FLAT_CAPTURES).project_capture(np.full(shape, level, np.float32))
+             for k, level in ((3, 1.0), (4, 0.0))]
+    return flat_field_frame(*looks)
 
 
 def calibrated_plane(spec, ecfg: EvalConfig, i: int) -> tuple[np.ndarray, float]:
@@ -178,8 +184,8 @@ def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool =
     view = (rig_view or RigView.from_spec)(spec, seq.dof)
     # the tag is found once per trial, with the projector black (the highlight can hide its
     # code), and checked against the projector's light alone (EvalConfig.flat_check_px)
-    flat = flat_capture(spec, fr, pipe, noise_seed) if ecfg.flat_check_px > 0 else None
-    tag_det, tag_source = find_tag_checked(amb, flat, view.tag.family, view.tag.tag_id, ecfg.flat_check_px,
+    lit = lit_capture(spec, fr, pipe, noise_seed) if ecfg.flat_check_px > 0 else None
+    tag_det, tag_source = find_tag_checked(amb, lit, view.tag.family, view.tag.tag_id, ecfg.flat_check_px,
                                            image_model=ecfg.tag_refine == "image-model")
     results = []
     for pose in tag_poses or (ecfg.tag_pose,):

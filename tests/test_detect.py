@@ -377,7 +377,8 @@ def test_tag_depth_error_sign_and_size(small_spec):
 def test_flat_field_frame_is_the_projectors_light_alone():
     """Known answer: with the ambient A (a tag under a lamp's bright reflection) and the flat
     frame A + 0.5·albedo (the projector's white, in linear light), flat_field_frame is the
-    albedo alone, scaled so its 99.5th percentile is 1: the reflection is gone. Tolerance:
+    albedo alone, scaled so its 99.5th percentile is 0.5 (headroom: the paper must not clip):
+    the reflection is gone. Tolerance:
     both frames are 8-bit sRGB, whose step is at most 1/255 of full scale near white and
     smaller below, so 0.02 of the albedo's scale."""
     from gen.core.camera_pipeline import linear_to_srgb_u8, srgb_to_linear
@@ -390,8 +391,9 @@ def test_flat_field_frame_is_the_projectors_light_alone():
     amb = linear_to_srgb_u8(amb_lin.astype(np.float32))
     flat = linear_to_srgb_u8((srgb_to_linear(amb) + 0.5 * albedo).astype(np.float32))
     lit = srgb_to_linear(D.flat_field_frame(flat, amb))
-    want = albedo / np.quantile(albedo, 0.995)
+    want = 0.5 * albedo / np.quantile(albedo, 0.995)
     assert np.abs(lit - want).max() < 0.02
+    assert lit.max() < 0.6  # no pixel clips: a clipped paper moved the corners 0.2 px (the earlier scaling)
 
 
 def test_find_tag_checked_takes_the_lit_frames_corners_where_the_ambients_disagree():
@@ -411,8 +413,9 @@ def test_find_tag_checked_takes_the_lit_frames_corners_where_the_ambients_disagr
     tag_lin = srgb_to_linear(_glossy_tag(0.0, 0, 0, seed=1)[0])  # the projector's light: its own noise
     room = linear_to_srgb_u8(0.3 * srgb_to_linear(rgb))  # the same tag in a dim room
 
-    def flat_of(amb):  # the projector white over the ambient ``amb``
-        return linear_to_srgb_u8(np.clip(srgb_to_linear(amb) + tag_lin, 0, 1).astype(np.float32))
+    def flat_of(amb):  # the tag in the projector's light alone, from a projector-white frame over ``amb``
+        return D.flat_field_frame(linear_to_srgb_u8(np.clip(srgb_to_linear(amb) + tag_lin, 0, 1).astype(np.float32)),
+                                  amb)
 
     amb_corners = D.find_tag(room, "tag36h11", 3)
     assert np.abs(amb_corners - truth).max() < 0.05

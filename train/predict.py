@@ -174,20 +174,21 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
                           f"{amb.shape[1]}x{amb.shape[0]}")
     from gen.core.detect import find_tag_checked, find_tag_detection, flat_field_frame
 
-    flat = None
+    lit = None  # the tag in the projector's light alone
     if flat_path is not None:
         flat = _read(flat_path, "--flat")
         if flat.shape != img.shape:
             raise ProcamError("--flat", f"must have the image's size {img.shape[1]}x{img.shape[0]}",
                               f"{flat.shape[1]}x{flat.shape[0]}")
+        lit = flat_field_frame(flat, amb)
     det = find_tag_detection(amb, tag_family, tag_id)  # tag_id None: the first found, whose id tells its cells
-    if det is None and flat is not None:
-        det = find_tag_detection(flat_field_frame(flat, amb), tag_family, tag_id)
+    if det is None and lit is not None:
+        det = find_tag_detection(lit, tag_family, tag_id)
     if det is None:
         raise ProcamError("--ambient", "no AprilTag found in it" if tag_id is None else f"no AprilTag {tag_id} found in it",
                           str(ambient_path))
     tag_id = det.tag_id
-    corners, source = find_tag_checked(amb, flat, tag_family, tag_id, flat_check_px)
+    corners, source = find_tag_checked(amb, lit, tag_family, tag_id, flat_check_px)
     out = {"model": str(model_path), "image": str(image_path), "ambient": str(ambient_path), "dof": pred.dof,
            "tag_family": tag_family, "tag_id": int(tag_id), "tag_corners_px": corners.tolist(), "tag_source": source}
     for view, coarse in (("fine", False), ("coarse", True)):

@@ -609,40 +609,43 @@ def find_tag_detection(image_rgb_u8: np.ndarray, family: str, tag_id: int | None
 
 
 
-def flat_field_frame(flat_rgb_u8: np.ndarray, ambient_rgb_u8: np.ndarray) -> np.ndarray:
+def flat_field_frame(flat_rgb_u8: np.ndarray, dark_rgb_u8: np.ndarray) -> np.ndarray:
     """(H, W, 3) sRGB uint8: the scene in the projector's light alone.
 
-    ``flat_rgb_u8`` is a frame with the projector showing white, ``ambient_rgb_u8`` one with
-    it black (both sRGB uint8, the same exposure); their difference in linear light holds what
-    the projector added and nothing the room lit or a glossy tag mirrored (the projector's own
-    mirror image lies far from the tag: docs/design.md, "The tag's gloss, not the table's").
-    It is scaled so its 99.5th percentile is full scale, for the detector's metering."""
-    d = np.clip(srgb_to_linear(flat_rgb_u8) - srgb_to_linear(ambient_rgb_u8), 0.0, None)
-    s = float(np.quantile(d, 0.995))
+    ``flat_rgb_u8`` is a frame with the projector showing white, ``dark_rgb_u8`` one with it
+    black (both sRGB uint8, the same exposure; the ambient, or better several looks of it
+    averaged, since the difference carries both's noise); their difference in linear light
+    holds what the projector added and nothing the room lit or a glossy tag mirrored (the
+    projector's own mirror image lies far from the tag: docs/design.md, "The tag's gloss, not
+    the table's"). It is scaled so its 99.5th percentile is half of full scale: the tag's
+    paper is among the brightest things the projector lights, and clipping it (the 99.5th
+    percentile at full scale) moved the corners 0.2 px inwards, +1 mm of δz·b/Z
+    (docs/design.md, "The tag in the projector's light")."""
     from gen.core.camera_pipeline import linear_to_srgb_u8
 
-    return linear_to_srgb_u8(d / s if s > 0 else d)
+    d = np.clip(srgb_to_linear(flat_rgb_u8) - srgb_to_linear(dark_rgb_u8), 0.0, None)
+    s = float(np.quantile(d, 0.995))
+    return linear_to_srgb_u8(0.5 * d / s if s > 0 else d)
 
 
-def find_tag_checked(ambient_rgb_u8: np.ndarray, flat_rgb_u8: np.ndarray | None, family: str,
+def find_tag_checked(ambient_rgb_u8: np.ndarray, lit_rgb_u8: np.ndarray | None, family: str,
                      tag_id: int | None, check_px: float = FLAT_CHECK_PX, **kw) -> tuple[np.ndarray | None, str]:
     """``(corners (4, 2) px or None, source)``: the tag found in the ambient frame, checked
-    against the same tag found in the projector's light (:func:`flat_field_frame` of
-    ``flat_rgb_u8``, a frame with the projector white).
+    against the same tag found in the projector's light alone (``lit_rgb_u8``, a
+    :func:`flat_field_frame`).
 
     Each frame's corners come from :func:`find_tag` (``kw``: its options). The ambient's are
     returned (source ``"ambient"``) unless the lit frame finds the tag and its corners lie
-    farther than ``check_px`` from the ambient's in x or y at some corner, or the ambient misses the
-    tag: then the lit frame's (``"flat"``). The ambient's are the sharper where nothing
-    drags them (the lit frame is a difference of two noisy frames); a lamp's reflection
-    across a glossy tag drags them by pixels and is absent from the lit frame. No flat frame,
+    farther than ``check_px`` from the ambient's in x or y at some corner, or the ambient
+    misses the tag: then the lit frame's (``"flat"``). A lamp's reflection across a glossy
+    tag drags the ambient's corners by pixels and is absent from the lit frame. No lit frame,
     or ``check_px`` 0: the ambient's alone. Neither finds it: ``(None, "none")``."""
     if not check_px >= 0:
         raise ValueError(f"check_px: must be >= 0 (px; 0 = off), got {check_px}")
     amb = find_tag(ambient_rgb_u8, family, tag_id, **kw)
-    if flat_rgb_u8 is None or check_px == 0:
+    if lit_rgb_u8 is None or check_px == 0:
         return amb, "ambient" if amb is not None else "none"
-    lit = find_tag(flat_field_frame(flat_rgb_u8, ambient_rgb_u8), family, tag_id, **kw)
+    lit = find_tag(lit_rgb_u8, family, tag_id, **kw)
     if lit is None:
         return amb, "ambient" if amb is not None else "none"
     if amb is None or float(np.abs(amb - lit).max()) > check_px:
