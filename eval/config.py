@@ -75,8 +75,8 @@ class EvalConfig:
     change). 0 is a perfect plane."""
     flat_check_px: float = 0.0
     """> 0: the tag's corners are found in the ambient frame and again in the projector's
-    light alone (a frame with the projector white, ``FLAT_CAPTURES`` looks averaged, minus the
-    ambient), where no lamp's reflection on a glossy tag drags them; where the two disagree by
+    light alone (a frame with the projector white minus one with it black, each
+    eval.closed_loop.FLAT_CAPTURES looks averaged), where no lamp's reflection on a glossy tag drags them; where the two disagree by
     more than this (px, in x or y at some corner) or the ambient misses the tag, the lit
     frame's are used (gen.core.detect.find_tag_checked; ``FLAT_CHECK_PX``, 1 px, is the
     measured threshold). 0 (the default; its rule kept it off: docs/design.md, "The tag in

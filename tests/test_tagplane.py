@@ -284,14 +284,14 @@ def test_predict_cli_tagplane_known_answer(small_spec, compositor, tmp_path):
     # agree within FLAT_CHECK_PX, so the ambient's are used, exactly as without it; a flat
     # frame of another size and a negative check are one-line errors naming their flag
     from gen.core.camera_pipeline import CameraPipeline, apply
-    from gen.core.detect import find_tag_checked
+    from gen.core.detect import find_tag_checked, flat_field_frame
     from gen.core.pattern import projector_emission
 
     white = projector_emission(small_spec.projector, np.ones((small_spec.projector.height, small_spec.projector.width, 1),
                                                              np.float32))
     flat = apply(compositor.composite(white), CameraPipeline(), np.random.default_rng(1))
     cv2.imwrite(str(tmp_path / "flat.png"), cv2.cvtColor(flat, cv2.COLOR_RGB2BGR))
-    assert find_tag_checked(amb, flat, "tag36h11", small_spec.tag.tag_id)[1] == "ambient"
+    assert find_tag_checked(amb, flat_field_frame(flat, amb), "tag36h11", small_spec.tag.tag_id)[1] == "ambient"
     base = ("predict", "--model", ck, "--image", tmp_path / "img.png", "--ambient", tmp_path / "amb.png",
             "--tag-size", "0.1", "--device", "cpu", "--square-check", "0")
     r = run_cli(*base, "--flat", tmp_path / "flat.png")

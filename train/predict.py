@@ -172,7 +172,7 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
     if amb.shape != img.shape:
         raise ProcamError("--ambient", f"must have the image's size {img.shape[1]}x{img.shape[0]}",
                           f"{amb.shape[1]}x{amb.shape[0]}")
-    from gen.core.detect import find_tag_checked, find_tag_detection, flat_field_frame
+    from gen.core.detect import checked_corners, find_tag_detection, flat_field_frame
 
     lit = None  # the tag in the projector's light alone
     if flat_path is not None:
@@ -182,13 +182,14 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
                               f"{flat.shape[1]}x{flat.shape[0]}")
         lit = flat_field_frame(flat, amb)
     det = find_tag_detection(amb, tag_family, tag_id)  # tag_id None: the first found, whose id tells its cells
-    if det is None and lit is not None:
-        det = find_tag_detection(lit, tag_family, tag_id)
-    if det is None:
+    lit_det = (find_tag_detection(lit, tag_family, tag_id if det is None else det.tag_id)
+               if lit is not None and flat_check_px > 0 else None)
+    if det is None and lit_det is None:
         raise ProcamError("--ambient", "no AprilTag found in it" if tag_id is None else f"no AprilTag {tag_id} found in it",
                           str(ambient_path))
-    tag_id = det.tag_id
-    corners, source = find_tag_checked(amb, lit, tag_family, tag_id, flat_check_px)
+    tag_id = (det or lit_det).tag_id
+    corners, source = checked_corners(None if det is None else det.corners_px,
+                                      None if lit_det is None else lit_det.corners_px, flat_check_px)
     out = {"model": str(model_path), "image": str(image_path), "ambient": str(ambient_path), "dof": pred.dof,
            "tag_family": tag_family, "tag_id": int(tag_id), "tag_corners_px": corners.tolist(), "tag_source": source}
     for view, coarse in (("fine", False), ("coarse", True)):

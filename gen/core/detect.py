@@ -607,8 +607,6 @@ def find_tag_detection(image_rgb_u8: np.ndarray, family: str, tag_id: int | None
                                                     mask_glare=mask_glare, image_model=image_model))
 
 
-
-
 def flat_field_frame(flat_rgb_u8: np.ndarray, dark_rgb_u8: np.ndarray) -> np.ndarray:
     """(H, W, 3) sRGB uint8: the scene in the projector's light alone.
 
@@ -628,26 +626,29 @@ def flat_field_frame(flat_rgb_u8: np.ndarray, dark_rgb_u8: np.ndarray) -> np.nda
     return linear_to_srgb_u8(0.5 * d / s if s > 0 else d)
 
 
+def checked_corners(ambient_px: np.ndarray | None, lit_px: np.ndarray | None,
+                    check_px: float = FLAT_CHECK_PX) -> tuple[np.ndarray | None, str]:
+    """``(corners (4, 2) px or None, source)`` from the tag's corners found in the ambient frame
+    and in the projector's light alone (either None where that frame misses it): the
+    ambient's (``"ambient"``) unless the lit frame's lie farther than ``check_px`` from them in
+    x or y at some corner, or the ambient missed the tag: then the lit frame's (``"flat"``).
+    ``check_px`` 0: the ambient's alone. Neither: ``(None, "none")``."""
+    if not check_px >= 0:
+        raise ValueError(f"check_px: must be >= 0 (px; 0 = off), got {check_px}")
+    if lit_px is not None and check_px > 0 and (ambient_px is None or float(np.abs(ambient_px - lit_px).max()) > check_px):
+        return lit_px, "flat"
+    return ambient_px, "ambient" if ambient_px is not None else "none"
+
+
 def find_tag_checked(ambient_rgb_u8: np.ndarray, lit_rgb_u8: np.ndarray | None, family: str,
                      tag_id: int | None, check_px: float = FLAT_CHECK_PX, **kw) -> tuple[np.ndarray | None, str]:
     """``(corners (4, 2) px or None, source)``: the tag found in the ambient frame, checked
     against the same tag found in the projector's light alone (``lit_rgb_u8``, a
-    :func:`flat_field_frame`).
+    :func:`flat_field_frame`), by :func:`checked_corners`.
 
-    Each frame's corners come from :func:`find_tag` (``kw``: its options). The ambient's are
-    returned (source ``"ambient"``) unless the lit frame finds the tag and its corners lie
-    farther than ``check_px`` from the ambient's in x or y at some corner, or the ambient
-    misses the tag: then the lit frame's (``"flat"``). A lamp's reflection across a glossy
-    tag drags the ambient's corners by pixels and is absent from the lit frame. No lit frame,
-    or ``check_px`` 0: the ambient's alone. Neither finds it: ``(None, "none")``."""
-    if not check_px >= 0:
-        raise ValueError(f"check_px: must be >= 0 (px; 0 = off), got {check_px}")
+    Each frame's corners come from :func:`find_tag` (``kw``: its options); the lit frame is
+    searched only when there is one and ``check_px`` > 0. A lamp's reflection across a glossy
+    tag drags the ambient's corners by pixels and is absent from the lit frame."""
     amb = find_tag(ambient_rgb_u8, family, tag_id, **kw)
-    if lit_rgb_u8 is None or check_px == 0:
-        return amb, "ambient" if amb is not None else "none"
-    lit = find_tag(lit_rgb_u8, family, tag_id, **kw)
-    if lit is None:
-        return amb, "ambient" if amb is not None else "none"
-    if amb is None or float(np.abs(amb - lit).max()) > check_px:
-        return lit, "flat"
-    return amb, "ambient"
+    lit = find_tag(lit_rgb_u8, family, tag_id, **kw) if lit_rgb_u8 is not None and check_px > 0 else None
+    return checked_corners(amb, lit, check_px)

@@ -19,9 +19,11 @@ import numpy as np
 
 #: The most the tag's corners found in the ambient frame may lie from those found in the
 #: projector-lit frame (px, in x or y at any corner) before the latter are used
-#: (gen.core.detect.find_tag_checked; kept here so configs read it without OpenCV). Where nothing drags them, the two agree to 0.06-0.64 px on the pseudo-real proxy's glossy
-#: tags (seed 8, 12 trials; the lit frame is the noisier), while a lamp's reflection across
-#: the tag drags the ambient's by 2-3 px (docs/design.md, "The tag in the projector's light").
+#: (gen.core.detect.checked_corners; kept here so configs read it without OpenCV). Where
+#: nothing drags them, the two agreed to 0.06-0.64 px on the pseudo-real proxy's glossy tags
+#: (seed 8, 12 trials, measured with the lit frame's earlier scaling, which clipped the
+#: paper), while a lamp's reflection across the tag drags the ambient's by 2-3 px
+#: (docs/design.md, "The tag in the projector's light").
 FLAT_CHECK_PX = 1.0
 
 #: Blender's camera/light frame (x right, y up, looks down -z) from OpenCV's (x right,
