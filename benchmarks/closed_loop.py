@@ -23,7 +23,7 @@ so the highlight starts half or wholly off the tag. Its records go to
 Usage: .venv/bin/python benchmarks/closed_loop.py --model RUN/best.pt [--paper-model P.pt]
        [--domains default paper ...] [--trials N] [--tag-pose detector truth plane] [--out DIR]
        [--offset-range M] [--plane-sigma S] [--stop-sigma S] [--tag-refine image-model|plain]
-       [--captures N]
+       [--captures N] [--flat-check PX] [--tag-frame ambient|lit] [--contradict-sigmas K]
 """
 from __future__ import annotations
 
@@ -98,9 +98,10 @@ def _record(r) -> dict:
 
 
 def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int, offset_range_m=None,
-                 plane_sigma_m: float = EvalConfig.plane_sigma_m, tag_refine: str = EvalConfig.tag_refine,
-                 bases_samples: int | None = None, stop_sigma_m: float = EvalConfig.stop_sigma_m,
-                 captures: int = EvalConfig.captures, flat_check_px: float = EvalConfig.flat_check_px):
+                 bases_samples: int | None = None, **loop):
+    """One domain's trials (resumable: --out/<domain>.jsonl) and its summary per tag pose.
+    ``loop``: EvalConfig fields (plane_sigma_m, tag_refine, stop_sigma_m, captures, flat_check_px,
+    tag_frame, contradict_sigmas); returns ``({pose: summary}, wall s)``."""
     from tqdm import tqdm
 
     from eval.closed_loop import TrialResult, run_trial, summarize
@@ -108,19 +109,22 @@ def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int
 
     cfg = load_config(config)
     stem = name.replace(' ', '_')
-    ecfg = EvalConfig(trials=trials, seed=seed, policies=(), plane_sigma_m=plane_sigma_m, tag_refine=tag_refine,
-                      stop_sigma_m=stop_sigma_m, captures=captures, flat_check_px=flat_check_px)
+    ecfg = EvalConfig(trials=trials, seed=seed, policies=(), **loop)
+    bad = ecfg.check()
+    if bad:
+        raise SystemExit("; ".join(f"{f}: {why}, got {v!r}" for f, why, v in bad))
     head = {"seed": seed, "tag_poses": list(tag_poses), "policies": list(policies), "config": str(config),
             "eps_m": ecfg.eps_m, "confirm": ecfg.confirm, "stop_sigma_m": ecfg.stop_sigma_m, "alpha": ecfg.alpha,
             "step_rule": ecfg.step_rule, "tag_refine": ecfg.tag_refine, "captures": ecfg.captures,
-            "flat_check_px": ecfg.flat_check_px, "square_check_m": getattr(policies.get("model"), "square_check_m", 0.0),
+            "flat_check_px": ecfg.flat_check_px, "tag_frame": ecfg.tag_frame,
+            "contradict_sigmas": ecfg.contradict_sigmas, "square_check_m": getattr(policies.get("model"), "square_check_m", 0.0),
             "square_reader": getattr(policies.get("model"), "square_reader", None) or SQUARE_READER}
     if offset_range_m is not None:
         cfg = dataclasses.replace(cfg, sequence=dataclasses.replace(cfg.sequence, offset_range_m=offset_range_m))
         stem += f"_offset{offset_range_m:g}"
         head["offset_range_m"] = offset_range_m
     if "plane" in tag_poses:
-        head["plane_sigma_m"] = plane_sigma_m
+        head["plane_sigma_m"] = ecfg.plane_sigma_m
     if bases_samples is not None:  # converged bases: the render's own noise is fixed per scene (no camera has it)
         cfg = override(cfg, bases_samples=bases_samples)
         stem += f"_bases{bases_samples}"
@@ -185,6 +189,13 @@ def main():
                     help="the tag's corners from the projector's light alone where the ambient frame's lie farther "
                          "than this from them (px; 1 is the measured threshold; default 0 = off, the ambient's alone; "
                          "eval.config.EvalConfig.flat_check_px)")
+    ap.add_argument("--tag-frame", default=EvalConfig.tag_frame, choices=["ambient", "lit"],
+                    help="the tag's corners from the ambient frame, or from the projector's light alone wherever "
+                         "it finds the tag (eval.config.EvalConfig.tag_frame)")
+    ap.add_argument("--contradict-sigmas", type=float, default=EvalConfig.contradict_sigmas,
+                    help="a model reading that exceeds what its previous reading left after the loop's step by "
+                         "more than this many times their sigmas ends the trial lost (0 = off; "
+                         "eval.config.EvalConfig.contradict_sigmas)")
     ap.add_argument("--plane-sigma", type=float, default=EvalConfig.plane_sigma_m,
                     help="--tag-pose plane: the calibrated table plane's offset error, standard deviation (m)")
     ap.add_argument("--tag-refine", default=EvalConfig.tag_refine, choices=["image-model", "plain"],
@@ -212,6 +223,10 @@ def main():
         ap.error(f"--captures: must be >= 1, got {args.captures}")
     if not args.flat_check >= 0:
         ap.error(f"--flat-check: must be >= 0 (px), got {args.flat_check}")
+    if not args.contradict_sigmas >= 0:
+        ap.error(f"--contradict-sigmas: must be >= 0, got {args.contradict_sigmas}")
+    if args.tag_frame == "lit" and args.flat_check > 0:
+        ap.error(f"--flat-check: must be 0 with --tag-frame lit, got {args.flat_check}")
     if not args.plane_sigma >= 0:
         ap.error(f"--plane-sigma: must be >= 0 (m), got {args.plane_sigma}")
     from gen.config import load_config
@@ -240,8 +255,10 @@ def main():
             policies["model (offset)"] = ModelPolicy(Predictor(args.paper_model), "model (offset)")
         policies.update(make_policies(args.policies, dof))
         tables, wall = domain_table(name, config, args.trials or n, policies, tuple(args.tag_pose), out, args.seed,
-                                    args.offset_range, args.plane_sigma, args.tag_refine, args.bases_samples,
-                                    args.stop_sigma, args.captures, args.flat_check)
+                                    args.offset_range, args.bases_samples, plane_sigma_m=args.plane_sigma,
+                                    tag_refine=args.tag_refine, stop_sigma_m=args.stop_sigma, captures=args.captures,
+                                    flat_check_px=args.flat_check, tag_frame=args.tag_frame,
+                                    contradict_sigmas=args.contradict_sigmas)
         if args.offset_range is not None:
             name = f"{name}, offsets ±{args.offset_range:g} m"
         if args.bases_samples is not None:

@@ -43,8 +43,8 @@ class Context:
     ambient: np.ndarray | None = None
     """The trial's frame with the projector showing black (sRGB uint8)."""
     tag_corners_px: np.ndarray | None = None
-    """The tag's detected corners (4, 2) px: in ``ambient``, or in the projector's light where
-    those disagree (EvalConfig.flat_check_px)."""
+    """The tag's detected corners (4, 2) px: in ``ambient``, or in the projector's light
+    (EvalConfig.tag_frame, flat_check_px)."""
     T_cam_from_tag: np.ndarray | None = None
     """The tag pose the pattern was placed with (4x4, m): from the detector (or truth with
     ``tag_pose = "truth"``, which isolates the policy's own error)."""
@@ -72,13 +72,15 @@ class TrialResult:
     one-shot method returned)."""
     lost: bool = False
     """The policy reported that it could not measure (no tag, no highlight, failed decode)."""
+    contradicted: bool = False
+    """Lost because a reading contradicted the loop's own steps (EvalConfig.contradict_sigmas)."""
     tag_missed: bool = False
     """The tag was not found in the trial's ambient frame (so every policy is lost)."""
     tag_pose: str = "detector"
     """Where the tag pose came from: detector (OpenCV on the ambient frame) or truth."""
     tag_source: str = "ambient"
-    """Which frame the tag's corners came from: ambient, flat (the projector's light alone,
-    where the ambient's disagreed: EvalConfig.flat_check_px), none (missed) or truth."""
+    """Which frame the tag's corners came from: ambient, flat (the projector's light alone:
+    EvalConfig.tag_frame, or where the ambient's disagreed: flat_check_px), none (missed) or truth."""
     wall_s: float = 0.0
     images: int = 0
     factors: dict = field(default_factory=dict)
@@ -183,10 +185,12 @@ def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool =
     T_true = spec.projector.T
     view = (rig_view or RigView.from_spec)(spec, seq.dof)
     # the tag is found once per trial, with the projector black (the highlight can hide its
-    # code), and checked against the projector's light alone (EvalConfig.flat_check_px)
-    lit = lit_capture(spec, fr, pipe, noise_seed) if ecfg.flat_check_px > 0 else None
+    # code), and checked against the projector's light alone (EvalConfig.flat_check_px), or
+    # taken from it (EvalConfig.tag_frame)
+    lit_first = ecfg.tag_frame == "lit"
+    lit = lit_capture(spec, fr, pipe, noise_seed) if ecfg.flat_check_px > 0 or lit_first else None
     tag_det, tag_source = find_tag_checked(amb, lit, view.tag.family, view.tag.tag_id, ecfg.flat_check_px,
-                                           image_model=ecfg.tag_refine == "image-model")
+                                           lit_first, image_model=ecfg.tag_refine == "image-model")
     results = []
     for pose in tag_poses or (ecfg.tag_pose,):
         if pose == "truth":  # the policy's own error: tag pose and corners from truth
@@ -245,6 +249,7 @@ def _run_policy(res, policy, ecfg, fr, pipe, spec, view, amb, tag_px, T_cam_from
         return
     below = 0  # consecutive frames under eps
     reversals, prev = 0, None  # the step rule's state (EvalConfig.step_rule)
+    left = None  # (what the last reading leaves after its step (m), its sigma): EvalConfig.contradict_sigmas
     for it in range(ecfg.max_iters + 1):
         record(T_b)
         img = capture(fr.frame(T_b, T_cam_from_tag), pipe, frame_rng, ecfg.captures)
@@ -260,6 +265,9 @@ def _run_policy(res, policy, ecfg, fr, pipe, spec, view, amb, tag_px, T_cam_from
         sigma = getattr(policy, "last_sigma_m", None)
         if sigma is not None:
             res.sigmas_m.append(float(sigma))
+        if contradicts(left, pn, sigma, ecfg.contradict_sigmas):
+            res.lost = res.contradicted = True
+            break
         unsure = sigma is not None and ecfg.stop_sigma_m > 0 and sigma >= ecfg.stop_sigma_m
         if pn < ecfg.eps_m and unsure:
             res.unsure_frames += 1
@@ -273,9 +281,21 @@ def _run_policy(res, policy, ecfg, fr, pipe, spec, view, amb, tag_px, T_cam_from
         if ecfg.step_rule == "kesten" and prev is not None and float(np.dot(c[:3], prev[:3])) < 0:
             reversals += 1
         prev = c
-        T_b = geo.apply_correction(T_b, step_size(ecfg, reversals) * c)
+        a = step_size(ecfg, reversals)
+        T_b = geo.apply_correction(T_b, a * c)
+        left = None if sigma is None else (float(np.linalg.norm((1 - a) * c[:3])), float(sigma))
         res.iterations += 1
     res.wall_s = time.perf_counter() - t0
+
+
+def contradicts(left: tuple[float, float] | None, pred_norm_m: float, sigma_m: float | None, k: float) -> bool:
+    """Whether a reading of translation norm ``pred_norm_m`` (m, expected error ``sigma_m``)
+    contradicts the loop's last step: it exceeds ``left[0]``, what the previous reading left
+    after the step taken on it (m), by more than ``k`` (σ_prev + σ) (EvalConfig.contradict_sigmas).
+    False where ``k`` is 0, there is no previous reading, or either has no σ."""
+    if k <= 0 or left is None or sigma_m is None:
+        return False
+    return pred_norm_m - left[0] > k * (left[1] + float(sigma_m))
 
 
 def step_size(ecfg: EvalConfig, reversals: int) -> float:
@@ -322,7 +342,8 @@ def summarize(results: list[TrialResult], ecfg: EvalConfig) -> list[dict]:
     said it could not measure (or the tag was not found). ``tag_misses``: trials whose tag
     the detector did not find (in the ambient frame, nor in the projector's light).
     ``tag_from_flat``: trials whose corners came from the projector's light
-    (EvalConfig.flat_check_px). ``sigma_held``: trials in which the
+    (EvalConfig.tag_frame, flat_check_px). ``contradicted``: of the lost, those a reading that
+    contradicted the loop's steps ended (EvalConfig.contradict_sigmas). ``sigma_held``: trials in which the
     sigma gate (EvalConfig.stop_sigma_m) refused at least one frame under eps."""
     rows = []
     for name in dict.fromkeys(r.policy for r in results):
@@ -339,6 +360,7 @@ def summarize(results: list[TrialResult], ecfg: EvalConfig) -> list[dict]:
             "success_rate": float(np.mean(ok)),
             "false_stops": int(sum(r.false_stop(ecfg.success_m) for r in rs)),
             "lost": int(sum(r.lost for r in rs)),
+            "contradicted": int(sum(r.contradicted for r in rs)),
             "tag_misses": int(sum(r.tag_missed for r in rs)),
             "tag_from_flat": int(sum(r.tag_source == "flat" for r in rs)),
             "median_iterations": float(np.median(conv)) if conv else float("nan"),
@@ -357,6 +379,7 @@ SUMMARY_COLUMNS = (("policy", "policy", "{}"), ("trials", "trials", "{}"), ("med
                    ("max_final_error_mm", "max mm", "{:.3f}"), ("median_final_rot_error_mrad", "rot mrad", "{:.3f}"),
                    ("success_rate", "success", "{:.0%}"), ("false_stops", "false stops", "{}"),
                    ("sigma_held", "σ held", "{}"), ("lost", "lost", "{}"),
+                   ("contradicted", "contradicted", "{}"),
                    ("tag_misses", "tag misses", "{}"),
                    ("tag_from_flat", "tag lit", "{}"), ("median_iterations", "iters", "{:g}"),
                    ("median_wall_s", "wall s", "{:.2f}"))

@@ -19,7 +19,8 @@ EVAL_FLAGS = {"trials": ("--trials",), "policies": ("--policy",), "renderer": ("
               "step_rule": ("--step-rule",), "max_iters": ("--max-iters",),
               "success_m": ("--success",), "tag_pose": ("--tag-pose",),
               "plane_sigma_m": ("--plane-sigma",), "tag_refine": ("--tag-refine",),
-              "flat_check_px": ("--flat-check",), "seed": ("--seed",)}
+              "flat_check_px": ("--flat-check",), "tag_frame": ("--tag-frame",),
+              "contradict_sigmas": ("--contradict-sigmas",), "seed": ("--seed",)}
 """EvalConfig field -> its flags (``--step`` is the old name of ``--alpha``)."""
 
 GAP_FLAGS = {"max_sim": ("--max-sim",), "worst": ("--worst",), "imagenet_weights": ("--imagenet-weights",),

@@ -81,6 +81,17 @@ class EvalConfig:
     frame's are used (gen.core.detect.find_tag_checked; ``FLAT_CHECK_PX``, 1 px, is the
     measured threshold). 0 (the default; its rule kept it off: docs/design.md, "The tag in
     the projector's light"): the ambient's alone."""
+    tag_frame: Literal["ambient", "lit"] = "ambient"
+    """Which frame the tag's corners come from. ambient: the ambient frame's (checked against
+    the lit frame where ``flat_check_px`` > 0). lit: the projector's light alone (the frame of
+    ``flat_check_px``) wherever the tag is found in it, the ambient's where it is not
+    (gen.core.detect.checked_corners' ``lit_first``); ``flat_check_px`` must then be 0."""
+    contradict_sigmas: float = 0.0
+    """> 0: for a policy that reports its expected error σ (the tag-plane model), a reading whose
+    translation |c| exceeds |c_prev - step| (what the previous reading leaves after the step the
+    loop took on it) by more than this many times σ_prev + σ ends the trial lost
+    (TrialResult.contradicted): the policy's readings contradict the loop's own steps, so it
+    cannot measure, and a large step on such a reading is what makes a trial diverge. 0 = off."""
     tag_refine: Literal["image-model", "plain"] = "image-model"
     """How the detector's tag corners are refined (gen.core.detect.refine_corners_ecc).
     image-model: ECC against a template blurred and lit like the image (the tag's blur σ, px,
@@ -103,6 +114,11 @@ class EvalConfig:
             out.append(("confirm", "must be >= 1", self.confirm))
         if not self.flat_check_px >= 0:
             out.append(("flat_check_px", "must be >= 0 (px; 0 = off)", self.flat_check_px))
+        if self.tag_frame == "lit" and self.flat_check_px > 0:
+            out.append(("flat_check_px", "must be 0 with tag_frame = lit (the lit frame's corners are used "
+                                         "wherever found)", self.flat_check_px))
+        if not self.contradict_sigmas >= 0:
+            out.append(("contradict_sigmas", "must be >= 0 (0 = off)", self.contradict_sigmas))
         if not self.square_check_m >= 0:
             out.append(("square_check_m", "must be >= 0 (m; 0 = off)", self.square_check_m))
         if not self.stop_sigma_m >= 0:
@@ -151,6 +167,11 @@ class GapConfig:
             out.append(("--folds", "must be >= 2", self.folds))
         if self.tag_margin < 0:
             out.append(("--tag-margin", "must be >= 0", self.tag_margin))
+        if self.tag_frame == "lit" and self.flat_check_px > 0:
+            out.append(("flat_check_px", "must be 0 with tag_frame = lit (the lit frame's corners are used "
+                                         "wherever found)", self.flat_check_px))
+        if not self.contradict_sigmas >= 0:
+            out.append(("contradict_sigmas", "must be >= 0 (0 = off)", self.contradict_sigmas))
         if not self.square_check_m >= 0:
             out.append(("--square-check", "must be >= 0 (m; 0 = off)", self.square_check_m))
         return out

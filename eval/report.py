@@ -125,6 +125,7 @@ def write_report(results, summary: list[dict], out, meta: dict) -> Path:
             ("median_final_error_mm", "median mm", ""), ("p95_final_error_mm", "p95 mm", ""),
             ("max_final_error_mm", "max mm", ""), ("median_final_rot_error_mrad", "rot mrad", ""),
             ("success_rate", "success", ""), ("false_stops", "false stops", ""), ("lost", "lost", ""),
+            ("contradicted", "contradicted", ""),
             ("tag_misses", "tag misses", ""), ("tag_from_flat", "tag lit", ""), ("median_iterations", "iters", ""), ("diverged", "diverged", ""),
             ("median_wall_s", "wall s", "")]
     head = "".join(f"<th>{html.escape(t)}</th>" for _, t, _ in cols)
@@ -157,8 +158,9 @@ figure{{margin:8px 0}} img{{max-width:100%;height:auto}}</style>
 {_fmt(1e3 * ev['success_m']) if 'success_m' in ev else '–'} mm and not lost; <b>false stops</b>: the policy stopped
 itself (|prediction| &lt; ε) while still at or above that; <b>lost</b>: the policy said it could not measure (no
 highlight, failed decode) or the tag was not found; <b>tag misses</b>: trials whose tag the detector did not find;
-<b>tag lit</b>: trials whose tag corners came from the projector's light alone, where the ambient frame's disagreed
-(a lamp's reflection on a glossy tag).</p>
+<b>contradicted</b>: of the lost, trials a reading ended because it contradicted the loop's own last step
+(EvalConfig.contradict_sigmas); <b>tag lit</b>: trials whose tag corners came from the projector's light alone
+(EvalConfig.tag_frame, or where the ambient frame's disagreed: a lamp's reflection on a glossy tag).</p>
 <h2>Summary</h2><table id="summary"><tr>{head}</tr>{body}{paper}</table>
 <h2>Plots</h2>{imgs}
 <h2>Robustness by domain factor (median final error, trials)</h2>{bd_html}

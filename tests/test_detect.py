@@ -434,3 +434,27 @@ def test_find_tag_checked_takes_the_lit_frames_corners_where_the_ambients_disagr
     assert D.find_tag_checked(blank, None, "tag36h11", 3) == (None, "none")
     with pytest.raises(ValueError, match="check_px"):
         D.find_tag_checked(room, None, "tag36h11", 3, -1.0)
+
+
+def test_lit_first_takes_the_lit_frames_corners_wherever_it_finds_the_tag():
+    """``lit_first`` (EvalConfig.tag_frame = "lit"): the lit frame's corners even where the
+    ambient's agree with them (so not the ambient's bit for bit, yet within 0.1 px of the
+    truth, as above), with any check threshold; where the lit frame misses the tag (or there is
+    none), the ambient's; neither finds it: none."""
+    from gen.core.camera_pipeline import linear_to_srgb_u8, srgb_to_linear
+    from gen.core import detect as D
+
+    rgb, truth = _glossy_tag(0.0, 0, 0)
+    tag_lin = srgb_to_linear(_glossy_tag(0.0, 0, 0, seed=1)[0])
+    room = linear_to_srgb_u8(0.3 * srgb_to_linear(rgb))
+    lit = D.flat_field_frame(linear_to_srgb_u8(np.clip(srgb_to_linear(room) + tag_lin, 0, 1).astype(np.float32)), room)
+    amb_corners, lit_corners = D.find_tag(room, "tag36h11", 3), D.find_tag(lit, "tag36h11", 3)
+    assert not np.array_equal(amb_corners, lit_corners) and np.abs(lit_corners - truth).max() < 0.1
+    for check in (0.0, 1.0, 100.0):
+        c, src = D.find_tag_checked(room, lit, "tag36h11", 3, check, lit_first=True)
+        assert src == "flat" and np.array_equal(c, lit_corners)
+    blank = np.full_like(rgb, 40)
+    for no_tag in (blank, None):
+        c, src = D.find_tag_checked(room, no_tag, "tag36h11", 3, 0.0, lit_first=True)
+        assert src == "ambient" and np.array_equal(c, amb_corners)
+    assert D.checked_corners(None, None, 0.0, lit_first=True) == (None, "none")

@@ -309,6 +309,36 @@ def test_the_sigma_gate_holds_a_stop_the_policy_is_unsure_of():
     assert plain.converged and plain.iterations == 1 and plain.unsure_frames == 0 and plain.sigmas_m == []
 
 
+def test_a_reading_that_contradicts_the_loops_step_ends_the_trial_lost():
+    """EvalConfig.contradict_sigmas = 3, α = 0.5, every sigma 1 mm: readings of 10 mm, then
+    5.5 mm (the 5 mm the first left after its 5 mm step, plus 0.5 mm < 3 (1 + 1) = 6 mm), then
+    20 mm where the second left 2.75 mm: 17.25 mm over, more than 6 mm, so the trial ends lost
+    and contradicted at the third frame, after 2 updates. The bound is strict: 2.75 + 6 mm
+    less 0.05 mm passes, plus 0.05 mm does not. Off (0) it runs on; without a sigma (a
+    policy that reports none, as geometric) the guard never applies."""
+    from eval.closed_loop import contradicts, summarize
+
+    cfg = cfg_at(128, 4)
+    ecfg = EvalConfig(trials=1, policies=(), tag_pose="truth", alpha=0.5, contradict_sigmas=3.0, max_iters=4)
+    preds = [(10e-3, 0.0), (5.5e-3, 0.0), (20e-3, 0.0), (0.0, 0.0), (0.0, 0.0)]
+    (r,) = run_trial(cfg, ecfg, 0, {"unsure": _Unsure(preds, [1e-3] * 5)})
+    assert r.lost and r.contradicted and not r.converged and r.iterations == 2
+    assert r.pred_norms_m == pytest.approx([10e-3, 5.5e-3, 20e-3])  # the third was read, not stepped on
+    row = summarize([r], ecfg)[0]
+    assert row["lost"] == row["contradicted"] == 1 and not r.false_stop(ecfg.success_m)
+    (off,) = run_trial(cfg, dataclasses.replace(ecfg, contradict_sigmas=0.0), 0,
+                       {"unsure": _Unsure(preds, [1e-3] * 5)})
+    assert not off.lost and not off.contradicted and off.iterations == 4
+    (plain,) = run_trial(cfg, ecfg, 0, {"scripted": _Scripted(preds)})
+    assert not plain.lost and plain.iterations == 4
+    assert not contradicts((2.75e-3, 1e-3), 8.70e-3, 1e-3, 3.0)
+    assert contradicts((2.75e-3, 1e-3), 8.80e-3, 1e-3, 3.0)
+    assert not contradicts(None, 1.0, 1e-3, 3.0) and not contradicts((0.0, 1e-3), 1.0, None, 3.0)
+    assert EvalConfig(contradict_sigmas=-1.0).check()[0][0] == "contradict_sigmas"
+    assert EvalConfig(tag_frame="lit", flat_check_px=1.0).check()[0][0] == "flat_check_px"
+    assert EvalConfig(tag_frame="lit").check() == []
+
+
 class _Recording(_Scripted):
     """A scripted policy that also records the believed projector centre of each frame (m)."""
 

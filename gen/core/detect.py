@@ -627,28 +627,33 @@ def flat_field_frame(flat_rgb_u8: np.ndarray, dark_rgb_u8: np.ndarray) -> np.nda
 
 
 def checked_corners(ambient_px: np.ndarray | None, lit_px: np.ndarray | None,
-                    check_px: float = FLAT_CHECK_PX) -> tuple[np.ndarray | None, str]:
+                    check_px: float = FLAT_CHECK_PX, lit_first: bool = False) -> tuple[np.ndarray | None, str]:
     """``(corners (4, 2) px or None, source)`` from the tag's corners found in the ambient frame
     and in the projector's light alone (either None where that frame misses it): the
     ambient's (``"ambient"``) unless the lit frame's lie farther than ``check_px`` from them in
     x or y at some corner, or the ambient missed the tag: then the lit frame's (``"flat"``).
-    ``check_px`` 0: the ambient's alone. Neither: ``(None, "none")``."""
+    ``check_px`` 0: the ambient's alone. ``lit_first``: the lit frame's wherever it found the
+    tag, the ambient's elsewhere (``check_px`` unused). Neither: ``(None, "none")``."""
     if not check_px >= 0:
         raise ValueError(f"check_px: must be >= 0 (px; 0 = off), got {check_px}")
-    if lit_px is not None and check_px > 0 and (ambient_px is None or float(np.abs(ambient_px - lit_px).max()) > check_px):
+    if lit_px is not None and (lit_first or check_px > 0 and (
+            ambient_px is None or float(np.abs(ambient_px - lit_px).max()) > check_px)):
         return lit_px, "flat"
     return ambient_px, "ambient" if ambient_px is not None else "none"
 
 
 def find_tag_checked(ambient_rgb_u8: np.ndarray, lit_rgb_u8: np.ndarray | None, family: str,
-                     tag_id: int | None, check_px: float = FLAT_CHECK_PX, **kw) -> tuple[np.ndarray | None, str]:
+                     tag_id: int | None, check_px: float = FLAT_CHECK_PX, lit_first: bool = False,
+                     **kw) -> tuple[np.ndarray | None, str]:
     """``(corners (4, 2) px or None, source)``: the tag found in the ambient frame, checked
     against the same tag found in the projector's light alone (``lit_rgb_u8``, a
-    :func:`flat_field_frame`), by :func:`checked_corners`.
+    :func:`flat_field_frame`), by :func:`checked_corners` (``lit_first``: the lit frame's
+    corners wherever it finds the tag).
 
     Each frame's corners come from :func:`find_tag` (``kw``: its options); the lit frame is
-    searched only when there is one and ``check_px`` > 0. A lamp's reflection across a glossy
-    tag drags the ambient's corners by pixels and is absent from the lit frame."""
+    searched only when there is one and ``check_px`` > 0 or ``lit_first``. A lamp's reflection
+    across a glossy tag drags the ambient's corners by pixels and is absent from the lit frame."""
     amb = find_tag(ambient_rgb_u8, family, tag_id, **kw)
-    lit = find_tag(lit_rgb_u8, family, tag_id, **kw) if lit_rgb_u8 is not None and check_px > 0 else None
-    return checked_corners(amb, lit, check_px)
+    lit = (find_tag(lit_rgb_u8, family, tag_id, **kw)
+           if lit_rgb_u8 is not None and (check_px > 0 or lit_first) else None)
+    return checked_corners(amb, lit, check_px, lit_first)
