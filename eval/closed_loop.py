@@ -19,6 +19,7 @@ import numpy as np
 
 from gen.core import geometry as geo
 from gen.core.camera_pipeline import capture
+from gen.core.geometry import FLAT_CAPTURES
 from gen.core.detect import find_tag_checked, tag_pose_from_corners, tag_pose_on_plane
 from gen.core.errors import ProcamError
 
@@ -130,12 +131,6 @@ def trial_capture(cfg, spec, pipe, noise_seed: int, renderer: str, captures: int
     black = np.zeros((spec.projector.height, spec.projector.width, 3), np.float32)
     amb = SimRig(spec, fr, pipe, np.random.default_rng(noise_seed), captures).project_capture(black)
     return fr, pipe, amb
-
-
-FLAT_CAPTURES = 8
-"""Looks averaged into each of the trial's projector-white and projector-black frames for
-the tag's lit frame (:func:`lit_capture`): taken once per trial, as the ambient is; their
-difference carries both's noise."""
 
 
 def lit_capture(spec, fr, pipe, noise_seed: int) -> np.ndarray:

@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from gen.core.geometry import TAG_FRAME
 from gen.core.squarefit import SQUARE_CHECK_M, SQUARE_READER
 
 POLICIES = ("model", "geometric", "oracle", "structured-light", "geometric-plain")
@@ -76,16 +77,17 @@ class EvalConfig:
     flat_check_px: float = 0.0
     """> 0: the tag's corners are found in the ambient frame and again in the projector's
     light alone (a frame with the projector white minus one with it black, each
-    eval.closed_loop.FLAT_CAPTURES looks averaged), where no lamp's reflection on a glossy tag drags them; where the two disagree by
+    gen.core.geometry.FLAT_CAPTURES looks averaged), where no lamp's reflection on a glossy tag drags them; where the two disagree by
     more than this (px, in x or y at some corner) or the ambient misses the tag, the lit
     frame's are used (gen.core.detect.find_tag_checked; ``FLAT_CHECK_PX``, 1 px, is the
     measured threshold). 0 (the default; its rule kept it off: docs/design.md, "The tag in
     the projector's light"): the ambient's alone."""
-    tag_frame: Literal["ambient", "lit"] = "ambient"
+    tag_frame: Literal["ambient", "lit"] = TAG_FRAME
     """Which frame the tag's corners come from. ambient: the ambient frame's (checked against
     the lit frame where ``flat_check_px`` > 0). lit: the projector's light alone (the frame of
     ``flat_check_px``) wherever the tag is found in it, the ambient's where it is not
-    (gen.core.detect.checked_corners' ``lit_first``); ``flat_check_px`` must then be 0."""
+    (gen.core.detect.checked_corners' ``lit_first``); ``flat_check_px`` must then be 0. The
+    default is gen.core.geometry.TAG_FRAME (docs/design.md, "The tag in the projector's light")."""
     contradict_sigmas: float = 0.0
     """> 0: for a policy that reports its expected error σ (the tag-plane model), a reading whose
     translation |c| exceeds |c_prev - step| (what the previous reading leaves after the step the
@@ -167,11 +169,6 @@ class GapConfig:
             out.append(("--folds", "must be >= 2", self.folds))
         if self.tag_margin < 0:
             out.append(("--tag-margin", "must be >= 0", self.tag_margin))
-        if self.tag_frame == "lit" and self.flat_check_px > 0:
-            out.append(("flat_check_px", "must be 0 with tag_frame = lit (the lit frame's corners are used "
-                                         "wherever found)", self.flat_check_px))
-        if not self.contradict_sigmas >= 0:
-            out.append(("contradict_sigmas", "must be >= 0 (0 = off)", self.contradict_sigmas))
         if not self.square_check_m >= 0:
             out.append(("--square-check", "must be >= 0 (m; 0 = off)", self.square_check_m))
         return out

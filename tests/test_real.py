@@ -82,6 +82,8 @@ def test_import_accepts_the_pseudo_real_set(world):
         q, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), cap.K_cam, np.asarray(meta["undistorted_from"]))
         moved.append(np.linalg.norm(q.reshape(-1, 2) - t, axis=1))
         assert np.allclose(r["label"], -np.asarray(r["offset"]))
+        # the projector-white image came along; the corners are the ambient's or the lit frame's
+        assert (world["real"] / r["flat"]).is_file() and r["tag_corners_source"] in ("detector", "detector-lit")
     errs, moved = np.concatenate(errs), np.concatenate(moved)
     print(f"tag corners after import: median {np.median(errs):.3f} px, max {errs.max():.3f} px; "
           f"the lens had moved them {moved.min():.2f}-{moved.max():.2f} px")
@@ -144,6 +146,13 @@ def _mutate(src: Path, dst: Path, kind: str) -> str:
     if kind == "missing_image":
         (dst / first).unlink()
         return first
+    if kind == "flat_without_ambient":
+        rows[0]["ambient"] = ""
+        with (dst / "frames.csv").open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]), lineterminator="\n")
+            w.writeheader()
+            w.writerows(rows)
+        return "flat"
     if kind == "missing_column":
         text = (dst / "frames.csv").read_text().replace("dy_m", "dy")
         (dst / "frames.csv").write_text(text)
@@ -152,7 +161,7 @@ def _mutate(src: Path, dst: Path, kind: str) -> str:
 
 
 @pytest.mark.parametrize("kind", ["missing_K", "missing_tag_size", "bad_extrinsic", "size_mismatch", "unreadable",
-                                  "missing_image", "missing_column"])
+                                  "missing_image", "missing_column", "flat_without_ambient"])
 def test_import_rejects_malformed_captures(world, tmp_path, kind):
     """One line on stderr naming the file and the field, exit 2, and nothing written."""
     bad = tmp_path / "bad"
@@ -164,7 +173,7 @@ def test_import_rejects_malformed_captures(world, tmp_path, kind):
     assert len(lines) == 1 and must in lines[0], r.stderr
     if kind in ("missing_K", "missing_tag_size", "bad_extrinsic"):
         assert "capture.json" in lines[0]
-    if kind == "missing_column":
+    if kind in ("missing_column", "flat_without_ambient"):
         assert "frames.csv" in lines[0]
     assert not out.exists() and not list(tmp_path.glob(".out*")), list(tmp_path.iterdir())
 
@@ -327,7 +336,7 @@ def test_killed_twin_resumes_to_the_same_twin(world, tmp_path):
     a = json.loads((out / "manifest.json").read_text())["checksums"]
     b = json.loads((world["twin"] / "manifest.json").read_text())["checksums"]
     imgs = {k for k in b if k.endswith(".png")}
-    assert len(imgs) == 24 and all(a[k] == b[k] for k in imgs)
+    assert len(imgs) == 28 and all(a[k] == b[k] for k in imgs)  # 4 x 5 frames, 4 ambients, 4 flats
     assert not (tmp_path / ".twin.partial").exists()
 
 

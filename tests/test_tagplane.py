@@ -294,10 +294,18 @@ def test_predict_cli_tagplane_known_answer(small_spec, compositor, tmp_path):
     assert find_tag_checked(amb, flat_field_frame(flat, amb), "tag36h11", small_spec.tag.tag_id)[1] == "ambient"
     base = ("predict", "--model", ck, "--image", tmp_path / "img.png", "--ambient", tmp_path / "amb.png",
             "--tag-size", "0.1", "--device", "cpu", "--square-check", "0")
-    r = run_cli(*base, "--flat", tmp_path / "flat.png")
+    r = run_cli(*base, "--flat", tmp_path / "flat.png", "--tag-frame", "ambient")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["tag_source"] == "ambient" and np.array_equal(out["tag_corners_px"], corners.tolist())
+    # --tag-frame lit: the lit frame's corners, where it finds the tag
+    from gen.core.detect import find_tag
+
+    r = run_cli(*base, "--flat", tmp_path / "flat.png", "--tag-frame", "lit")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    lit_corners = find_tag(flat_field_frame(flat, amb), "tag36h11", small_spec.tag.tag_id)
+    assert out["tag_source"] == "flat" and np.array_equal(out["tag_corners_px"], lit_corners.tolist())
     cv2.imwrite(str(tmp_path / "small.png"), cv2.cvtColor(flat[:-2], cv2.COLOR_RGB2BGR))
     for extra, field in ((("--flat", tmp_path / "small.png"), "--flat"),
                          (("--flat", tmp_path / "flat.png", "--flat-check", "-1"), "--flat-check")):

@@ -12,7 +12,7 @@ import json
 from gen.core.errors import ProcamError
 from gen.core.serde import add_field_flag, flag_values
 from gen.core.squarefit import SQUARE_CHECK_M, SQUARE_READER, SQUARE_READERS
-from gen.core.geometry import FLAT_CHECK_PX
+from gen.core.geometry import FLAT_CHECK_PX, TAG_FRAME
 from train.config import TrainConfig
 
 TRAIN_FLAGS = ("data", "out", "backbone", "weights", "input", "tp_head", "tp_added_light", "tp_specular_clamp", "tp_prior", "tp_beta", "tp_size", "tp_span",
@@ -68,7 +68,8 @@ def run_predict(args) -> int:
     print(json.dumps(predict_image(args.model, args.image, tag_size_m=args.tag_size, device=args.device,
                                    ambient_path=args.ambient, rig_path=args.rig, tag_id=args.tag_id,
                                    square_check_m=args.square_check, square_reader=args.square_reader,
-                                   flat_path=args.flat, flat_check_px=args.flat_check), indent=1))
+                                   flat_path=args.flat, flat_check_px=args.flat_check,
+                                   tag_frame=args.tag_frame), indent=1))
     return 0
 
 
@@ -90,6 +91,10 @@ def register(sub) -> None:
     p.add_argument("--flat-check", type=float, default=FLAT_CHECK_PX,
                    help="with --flat: where the ambient's tag corners lie farther than this from the lit frame's "
                         f"(px, in x or y), the lit frame's are used (default {FLAT_CHECK_PX:g}; 0 = off)")
+    p.add_argument("--tag-frame", default=TAG_FRAME, choices=["ambient", "lit"],
+                   help="with --flat: lit takes the tag's corners from the projector's light alone wherever it "
+                        "finds the tag; ambient, the ambient's, checked by --flat-check "
+                        f"(gen.core.geometry.TAG_FRAME; default {TAG_FRAME})")
     p.add_argument("--square-check", type=float, default=SQUARE_CHECK_M,
                    help="tagplane models: where the network's fine displacement and the square fit's lie farther "
                         "apart than this (m), the fit's is given, with that distance as the expected error "

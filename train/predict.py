@@ -131,7 +131,8 @@ def _rig_json(path) -> dict:
 
 def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambient_path=None, rig_path=None,
                   tag_id=None, tag_family="tag36h11", square_check_m: float | None = None,
-                  square_reader: str | None = None, flat_path=None, flat_check_px: float | None = None) -> dict:
+                  square_reader: str | None = None, flat_path=None, flat_check_px: float | None = None,
+                  tag_frame: str | None = None) -> dict:
     """One image -> JSON-ready dict. Paper-formulation models: the correction. Tag-plane
     models (need ``ambient_path``, the same view with the projector black): the highlight's
     displacement in the tag plane (m), its visibility and the expected error; with
@@ -141,13 +142,19 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
     gen.core.squarefit.SQUARE_CHECK_M), for a highlight the tag's size (red), with the fit
     ``square_reader`` (gen.core.squarefit.SQUARE_READERS; None: SQUARE_READER). ``flat_path``:
     the same view with the projector white, against which the ambient's tag corners are
-    checked (gen.core.detect.find_tag_checked; ``flat_check_px`` px, None: FLAT_CHECK_PX, 0 = off)."""
-    from gen.core.geometry import FLAT_CHECK_PX
+    checked (gen.core.detect.find_tag_checked; ``flat_check_px`` px, None: FLAT_CHECK_PX, 0 = off),
+    or with ``tag_frame`` "lit" (None: gen.core.geometry.TAG_FRAME) taken from the lit frame
+    wherever it finds the tag."""
+    from gen.core.geometry import FLAT_CHECK_PX, TAG_FRAME
     from gen.core.squarefit import SQUARE_CHECK_M, SQUARE_READER, reader_problem
 
     flat_check_px = FLAT_CHECK_PX if flat_check_px is None else flat_check_px
     if not flat_check_px >= 0:
         raise ProcamError("--flat-check", "must be >= 0 (px; 0 = off)", flat_check_px)
+    tag_frame = TAG_FRAME if tag_frame is None else tag_frame
+    if tag_frame not in ("ambient", "lit"):
+        raise ProcamError("--tag-frame", "must be ambient or lit", tag_frame)
+    lit_first = tag_frame == "lit"
 
     square_check_m = SQUARE_CHECK_M if square_check_m is None else square_check_m
     square_reader = SQUARE_READER if square_reader is None else square_reader
@@ -183,13 +190,13 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
         lit = flat_field_frame(flat, amb)
     det = find_tag_detection(amb, tag_family, tag_id)  # tag_id None: the first found, whose id tells its cells
     lit_det = (find_tag_detection(lit, tag_family, tag_id if det is None else det.tag_id)
-               if lit is not None and flat_check_px > 0 else None)
+               if lit is not None and (flat_check_px > 0 or lit_first) else None)
     if det is None and lit_det is None:
         raise ProcamError("--ambient", "no AprilTag found in it" if tag_id is None else f"no AprilTag {tag_id} found in it",
                           str(ambient_path))
     tag_id = (det or lit_det).tag_id
     corners, source = checked_corners(None if det is None else det.corners_px,
-                                      None if lit_det is None else lit_det.corners_px, flat_check_px)
+                                      None if lit_det is None else lit_det.corners_px, flat_check_px, lit_first)
     out = {"model": str(model_path), "image": str(image_path), "ambient": str(ambient_path), "dof": pred.dof,
            "tag_family": tag_family, "tag_id": int(tag_id), "tag_corners_px": corners.tolist(), "tag_source": source}
     for view, coarse in (("fine", False), ("coarse", True)):

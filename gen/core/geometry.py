@@ -26,6 +26,19 @@ import numpy as np
 #: (docs/design.md, "The tag in the projector's light").
 FLAT_CHECK_PX = 1.0
 
+#: Looks averaged into each frame that shows the tag in the projector's light: the closed
+#: loop's projector-white and projector-black frames (eval.closed_loop.lit_capture) and the
+#: pseudo-real proxy's ``flat`` image (gen.sim2real.pseudo_real), each taken once per trial
+#: or sequence, as the ambient is; a difference of two frames carries both's noise.
+FLAT_CAPTURES = 8
+
+#: Where a rig with a frame of the tag in the projector's light alone takes the tag's corners
+#: from: "ambient" (the ambient frame's, checked against the lit frame's by FLAT_CHECK_PX) or
+#: "lit" (the lit frame's wherever it finds the tag). The default of eval.config.EvalConfig.
+#: tag_frame, ``procam predict --tag-frame`` and ``procam import-real`` (a capture's flat
+#: column); set by rule 6 (docs/design.md, "The tag in the projector's light").
+TAG_FRAME = "ambient"
+
 #: Blender's camera/light frame (x right, y up, looks down -z) from OpenCV's (x right,
 #: y down, z forward). The one place where the two conventions meet.
 T_BLENDER_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])

@@ -9,9 +9,12 @@ projector, strong sensor noise, heavy JPEG), plus lens distortion, which the ren
 itself never has. Everything it writes says PROXY; it is never real data.
 
 It records the way a rig does (the paper's protocol): per sequence, one image with the
-projector black (the ``ambient`` column), the tag pose from OpenCV's detector on that
-image (corners undistorted with the rig's K and distortion), then one image per injected
-offset with the highlight placed using the believed extrinsic and that tag pose. The
+projector black (the ``ambient`` column) and one with it white (the ``flat`` column,
+gen.core.geometry.FLAT_CAPTURES looks averaged), the tag pose from OpenCV's detector on
+those (the ambient's corners, checked against the tag in the projector's light alone, or
+that frame's: gen.sim2real.capture.lit_tag_corners; undistorted with the rig's K and
+distortion), then one image per injected offset with the highlight placed using the
+believed extrinsic and that tag pose. The
 ground truth a real rig lacks goes to ``truth.jsonl`` (pinhole pixel coordinates), for
 tests only.
 
@@ -37,14 +40,23 @@ def proxy_rng(seed: int, i: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(2, i)))
 
 
-def rig_tag_pose(amb_u8: np.ndarray, spec, K: np.ndarray, dist: np.ndarray):
-    """What the rig's software does: detect the tag in its (distorted) image, undistort the
-    corners, solve the pose. Returns (T_cam_from_tag, corners_px pinhole) or (None, None)."""
+def rig_tag_pose(amb_u8: np.ndarray, spec, K: np.ndarray, dist: np.ndarray, flat_u8: np.ndarray | None = None):
+    """What the rig's software does: detect the tag in its (distorted) ambient image (with
+    ``flat_u8``, the projector-white image, as ``procam import-real`` does:
+    gen.sim2real.capture.lit_tag_corners), undistort the corners, solve the pose. Returns
+    (T_cam_from_tag, corners_px pinhole) or (None, None)."""
     import cv2
 
     from gen.core.detect import find_tag, tag_pose_from_corners
+    from gen.sim2real.capture import lit_tag_corners
 
-    c = find_tag(amb_u8, spec.tag.family, spec.tag.tag_id)  # as eval's rig finds it
+    if flat_u8 is None:
+        c = find_tag(amb_u8, spec.tag.family, spec.tag.tag_id)  # as eval's rig finds it
+    else:
+        try:
+            c = lit_tag_corners(amb_u8, flat_u8, spec.tag.family, spec.tag.tag_id, "pseudo-real")[0]
+        except ProcamError:
+            c = None
     if c is None:
         return None, None
     c_pin = cv2.undistortPoints(c.reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
@@ -53,7 +65,8 @@ def rig_tag_pose(amb_u8: np.ndarray, spec, K: np.ndarray, dist: np.ndarray):
 
 def _sequence(cfg, settings: PseudoRealSettings, i: int) -> tuple[list[dict], list[dict], dict]:
     """Render sequence ``i``: (frame rows, truth rows, {image name: sRGB uint8})."""
-    from gen.core.camera_pipeline import apply
+    from gen.core.camera_pipeline import apply, capture
+    from gen.core.geometry import FLAT_CAPTURES
     from gen.config import check_visibility, scene_from_config
     from gen.core.pattern import highlight_corners_px, projector_emission, tag_corners_px
     from gen.randomize import sample_config
@@ -65,6 +78,7 @@ def _sequence(cfg, settings: PseudoRealSettings, i: int) -> tuple[list[dict], li
     dist = np.asarray(settings.dist, float)
     rig = scene_from_config(cfg)  # one rig: camera and projector fixed, as in the paper's captures
     black = projector_emission(rig.projector, np.zeros((rig.projector.height, rig.projector.width, 3), np.float32))
+    white = projector_emission(rig.projector, np.ones((rig.projector.height, rig.projector.width, 3), np.float32))
     # what an operator does when the rig cannot see the tag or its detector cannot find it
     # (a glossy tag under a lamp's reflection): place the tag again, i.e. draw the scene again
     # from the same stream, so the capture stays a function of (seed, i)
@@ -78,17 +92,19 @@ def _sequence(cfg, settings: PseudoRealSettings, i: int) -> tuple[list[dict], li
             continue
         o0 = draw_offset(rng, seq.dof, seq.offset_range_m, seq.rot_range_rad)
         noise_rng = np.random.default_rng(rng.integers(0, 2**63 - 1))
+        flat_rng = np.random.default_rng(rng.integers(0, 2**63 - 1))  # its own: the other frames' noise is as before
         fr = FrameRenderer(spec, cfg.render, "transport")
         K = spec.camera.K
         amb = apply(distort(fr.frame_emission(black), K, dist), pipe, noise_rng)
-        T_cam_from_tag, _ = rig_tag_pose(amb, spec, K, dist)
+        flat = capture(distort(fr.frame_emission(white), K, dist), pipe, flat_rng, FLAT_CAPTURES)
+        T_cam_from_tag, _ = rig_tag_pose(amb, spec, K, dist, flat)
         if T_cam_from_tag is not None:
             break
     else:
         raise ProcamError("pseudo-real", f"sequence {i}: in 20 draws, no scene where the fixed rig sees the tag "
                                          "and its detector finds it")
     name = f"s{i:03d}"
-    images = {f"images/{name}_ambient.png": amb}
+    images = {f"images/{name}_ambient.png": amb, f"images/{name}_flat.png": flat}
     rows, truth = [], []
     for k, off in enumerate(seq.offsets(o0)):
         T_b = geo.apply_offset(spec.projector.T, off)
@@ -97,7 +113,7 @@ def _sequence(cfg, settings: PseudoRealSettings, i: int) -> tuple[list[dict], li
         images[rel] = img
         n = len(geo.DOF_AXES[seq.dof])
         rows.append({"image": rel, "sequence": name, "step": k, "offset": [float(v) for v in np.asarray(off)[:n]],
-                     "ambient": f"images/{name}_ambient.png"})
+                     "ambient": f"images/{name}_ambient.png", "flat": f"images/{name}_flat.png"})
         truth.append({"image": rel, "sequence": name, "step": k, "proxy": True,
                       "highlight_corners_px": highlight_corners_px(spec, T_b, T_cam_from_tag).tolist(),
                       "tag_corners_px": tag_corners_px(spec).tolist(),
@@ -165,9 +181,9 @@ def make_pseudo_real(cfg, out, settings: PseudoRealSettings, progress: bool = Tr
     axes = geo.DOF_AXES[cfg.sequence.dof]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["image", "sequence", "step", *[OFFSET_COLUMNS[a] for a in axes], "ambient"])
+    w.writerow(["image", "sequence", "step", *[OFFSET_COLUMNS[a] for a in axes], "ambient", "flat"])
     for r in rows:
-        w.writerow([r["image"], r["sequence"], r["step"], *[repr(v) for v in r["offset"]], r["ambient"]])
+        w.writerow([r["image"], r["sequence"], r["step"], *[repr(v) for v in r["offset"]], r["ambient"], r["flat"]])
     write_text(out / "truth.jsonl", "".join(json.dumps({k: v for k, v in t.items() if k != "spec"}) + "\n" for t in truth))
     write_text(out / "PROXY.md", f"# {PROXY_NOTE}\n\nA stand-in for a real capture, made by `procam pseudo-real` "
                                  "from a held-out synthetic domain (configs/pseudo_real.toml). Do not report "

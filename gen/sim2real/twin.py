@@ -180,10 +180,11 @@ def make_twin(real, out, settings, progress: bool = True, seed: int = 0) -> dict
                                 "T_cam_from_tag": T_cam_from_tag.tolist(), "table_color": list(table_color),
                                 "ambient_gain": a.tolist(), "projector_gain": b.tolist()})
             out_rows.append(row)
-        if rs[0].get("ambient"):
-            black = np.zeros((spec.projector.height, spec.projector.width, 3), np.float32)
-            write_png(work / rs[0]["ambient"],
-                      twin_frame(amb, projector_light(comp, projector_emission(spec.projector, black)), a, b))
+        for key, level in (("ambient", 0.0), ("flat", 1.0)):  # the projector black, and white
+            if rs[0].get(key):
+                full = np.full((spec.projector.height, spec.projector.width, 3), level, np.float32)
+                write_png(work / rs[0][key],
+                          twin_frame(amb, projector_light(comp, projector_emission(spec.projector, full)), a, b))
         write_text(work / "scenes" / f"{si:03d}.json", spec.to_json() + "\n")
         write_text(done, "".join(json.dumps(x) + "\n" for x in out_rows))  # last: marks the sequence done
     all_rows = []
