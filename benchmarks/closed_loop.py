@@ -187,14 +187,14 @@ def main():
                     help="camera frames averaged per look (eval.config.EvalConfig.captures)")
     ap.add_argument("--flat-check", type=float, default=EvalConfig.flat_check_px,
                     help="the tag's corners from the projector's light alone where the ambient frame's lie farther "
-                         "than this from them (px; 1 is the measured threshold; default 0 = off, the ambient's alone; "
+                         "than this from them (px; default 0.3, kept by rule 7; 0 = off, the ambient's alone; "
                          "eval.config.EvalConfig.flat_check_px)")
     ap.add_argument("--tag-frame", default=EvalConfig.tag_frame, choices=["ambient", "lit"],
                     help="the tag's corners from the ambient frame, or from the projector's light alone wherever "
                          "it finds the tag (eval.config.EvalConfig.tag_frame)")
     ap.add_argument("--contradict-sigmas", type=float, default=EvalConfig.contradict_sigmas,
                     help="a model reading that exceeds what its previous reading left after the loop's step by "
-                         "more than this many times their sigmas ends the trial lost (0 = off; "
+                         "more than this many times their sigmas ends the trial lost (default 3; 0 = off; "
                          "eval.config.EvalConfig.contradict_sigmas)")
     ap.add_argument("--plane-sigma", type=float, default=EvalConfig.plane_sigma_m,
                     help="--tag-pose plane: the calibrated table plane's offset error, standard deviation (m)")
@@ -225,8 +225,6 @@ def main():
         ap.error(f"--flat-check: must be >= 0 (px), got {args.flat_check}")
     if not args.contradict_sigmas >= 0:
         ap.error(f"--contradict-sigmas: must be >= 0, got {args.contradict_sigmas}")
-    if args.tag_frame == "lit" and args.flat_check > 0:
-        ap.error(f"--flat-check: must be 0 with --tag-frame lit, got {args.flat_check}")
     if not args.plane_sigma >= 0:
         ap.error(f"--plane-sigma: must be >= 0 (m), got {args.plane_sigma}")
     from gen.config import load_config

@@ -4,7 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from gen.core.geometry import TAG_FRAME
+from gen.core.geometry import FLAT_CHECK_PX, TAG_FRAME
 from gen.core.squarefit import SQUARE_CHECK_M, SQUARE_READER
 
 POLICIES = ("model", "geometric", "oracle", "structured-light", "geometric-plain")
@@ -74,26 +74,28 @@ class EvalConfig:
     """``tag_pose = "plane"``: standard deviation of the calibrated table plane's offset along
     its normal (m), drawn once per trial from its own stream (the trial's draws do not
     change). 0 is a perfect plane."""
-    flat_check_px: float = 0.0
+    flat_check_px: float = FLAT_CHECK_PX
     """> 0: the tag's corners are found in the ambient frame and again in the projector's
     light alone (a frame with the projector white minus one with it black, each
-    gen.core.geometry.FLAT_CAPTURES looks averaged), where no lamp's reflection on a glossy tag drags them; where the two disagree by
-    more than this (px, in x or y at some corner) or the ambient misses the tag, the lit
-    frame's are used (gen.core.detect.find_tag_checked; ``FLAT_CHECK_PX``, 1 px, is the
-    measured threshold). 0 (the default; its rule kept it off: docs/design.md, "The tag in
-    the projector's light"): the ambient's alone."""
+    gen.core.geometry.FLAT_CAPTURES looks averaged), where no lamp's reflection on a glossy
+    tag drags them; where the two disagree by more than this (px, in x or y at some corner)
+    or the ambient misses the tag, the lit frame's are used (gen.core.detect.find_tag_checked;
+    the default, ``FLAT_CHECK_PX`` = 0.3 px, was kept by rule 7: docs/design.md, "The tag in
+    the projector's light"). 0: the ambient's alone, and no lit frame is captured."""
     tag_frame: Literal["ambient", "lit"] = TAG_FRAME
     """Which frame the tag's corners come from. ambient: the ambient frame's (checked against
     the lit frame where ``flat_check_px`` > 0). lit: the projector's light alone (the frame of
     ``flat_check_px``) wherever the tag is found in it, the ambient's where it is not
-    (gen.core.detect.checked_corners' ``lit_first``); ``flat_check_px`` must then be 0. The
+    (gen.core.detect.checked_corners' ``lit_first``; rule 6 kept it off); ``flat_check_px``
+    is then unused). The
     default is gen.core.geometry.TAG_FRAME (docs/design.md, "The tag in the projector's light")."""
-    contradict_sigmas: float = 0.0
+    contradict_sigmas: float = 3.0
     """> 0: for a policy that reports its expected error σ (the tag-plane model), a reading whose
     translation |c| exceeds |c_prev - step| (what the previous reading leaves after the step the
     loop took on it) by more than this many times σ_prev + σ ends the trial lost
     (TrialResult.contradicted): the policy's readings contradict the loop's own steps, so it
-    cannot measure, and a large step on such a reading is what makes a trial diverge. 0 = off."""
+    cannot measure, and a large step on such a reading is what makes a trial diverge. 0 = off;
+    the default 3 was kept by rule 7 (docs/design.md, "The tag in the projector's light")."""
     tag_refine: Literal["image-model", "plain"] = "image-model"
     """How the detector's tag corners are refined (gen.core.detect.refine_corners_ecc).
     image-model: ECC against a template blurred and lit like the image (the tag's blur σ, px,
@@ -116,9 +118,6 @@ class EvalConfig:
             out.append(("confirm", "must be >= 1", self.confirm))
         if not self.flat_check_px >= 0:
             out.append(("flat_check_px", "must be >= 0 (px; 0 = off)", self.flat_check_px))
-        if self.tag_frame == "lit" and self.flat_check_px > 0:
-            out.append(("flat_check_px", "must be 0 with tag_frame = lit (the lit frame's corners are used "
-                                         "wherever found)", self.flat_check_px))
         if not self.contradict_sigmas >= 0:
             out.append(("contradict_sigmas", "must be >= 0 (0 = off)", self.contradict_sigmas))
         if not self.square_check_m >= 0:

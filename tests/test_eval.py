@@ -335,8 +335,7 @@ def test_a_reading_that_contradicts_the_loops_step_ends_the_trial_lost():
     assert contradicts((2.75e-3, 1e-3), 8.80e-3, 1e-3, 3.0)
     assert not contradicts(None, 1.0, 1e-3, 3.0) and not contradicts((0.0, 1e-3), 1.0, None, 3.0)
     assert EvalConfig(contradict_sigmas=-1.0).check()[0][0] == "contradict_sigmas"
-    assert EvalConfig(tag_frame="lit", flat_check_px=1.0).check()[0][0] == "flat_check_px"
-    assert EvalConfig(tag_frame="lit").check() == []
+    assert EvalConfig(contradict_sigmas=3.0).contradict_sigmas == EvalConfig().contradict_sigmas  # the default
 
 
 class _Recording(_Scripted):
@@ -404,8 +403,11 @@ def test_kesten_leaves_a_noise_free_loop_alone():
 
 def test_a_tag_nobody_can_see_is_a_tag_miss(tmp_path):
     """A room with no light at all (world strength 0, no lamps): the ambient frame is black
-    but for noise, the detector finds no tag, and every policy's trial is lost and counted a
-    tag miss; nothing falls back to the true tag pose."""
+    but for noise. Without the lit frame (flat_check_px 0) the detector finds no tag, and every
+    policy's trial is lost and counted a tag miss; nothing falls back to the true tag pose.
+    With it (the default), the projector's own light shows the tag: its corners come from
+    that frame (tag_source flat), within 0.5 px of the truth (its ECC corners are ~0.1 px off
+    on clean renders: tests/test_detect.py; the room's darkness leaves the lit frame's noise)."""
     dark = tmp_path / "dark.toml"
     dark.write_text(f'extends = "{DEFAULT_CONFIG}"\nlights = []\n[world]\nstrength = 0.0\n[randomize]\nenabled = false\n')
     from gen.config import load_config
@@ -413,11 +415,22 @@ def test_a_tag_nobody_can_see_is_a_tag_miss(tmp_path):
 
     cfg = override(load_config(dark), width=160, height=160, samples=4)
     assert cfg.lights == () and cfg.world.strength == 0.0
-    ecfg = EvalConfig(trials=1, policies=("geometric", "oracle"))
+    ecfg = EvalConfig(trials=1, policies=("geometric", "oracle"), flat_check_px=0.0)
     res = run_trial(cfg, ecfg, 0, make_policies(ecfg.policies, "xy"))
-    assert all(r.lost and r.tag_missed and not r.converged for r in res)
+    assert all(r.lost and r.tag_missed and not r.converged and r.tag_source == "none" for r in res)
     rows = summarize(res, ecfg)
     assert all(s["tag_misses"] == 1 and s["lost"] == 1 and s["success_rate"] == 0.0 for s in rows)
+    # the default: the tag in the projector's light alone
+    import eval.closed_loop as cl
+    from gen.core.detect import find_tag
+    from gen.core.pattern import tag_corners_px
+
+    spec, pipe, _, _, noise_seed = cl.draw_trial(cfg, 0, 0)
+    fr, pipe, _ = cl.trial_capture(cfg, spec, pipe, noise_seed, "transport")
+    lit = find_tag(cl.lit_capture(spec, fr, pipe, noise_seed), spec.tag.family, spec.tag.tag_id)
+    assert lit is not None and np.abs(lit - tag_corners_px(spec)).max() < 0.5
+    (r,) = run_trial(cfg, EvalConfig(trials=1, policies=("oracle",)), 0, make_policies(("oracle",), "xy"))
+    assert r.tag_source == "flat" and not r.tag_missed and r.converged
 
 
 def test_geometric_steps_towards_a_highlight_cut_by_an_object():

@@ -83,7 +83,8 @@ def test_import_accepts_the_pseudo_real_set(world):
         moved.append(np.linalg.norm(q.reshape(-1, 2) - t, axis=1))
         assert np.allclose(r["label"], -np.asarray(r["offset"]))
         # the projector-white image came along; the corners are the ambient's or the lit frame's
-        assert (world["real"] / r["flat"]).is_file() and r["tag_corners_source"] in ("detector", "detector-lit")
+        assert (world["real"] / r["flat"]).is_file() and (world["real"] / r["dark"]).is_file()
+        assert r["tag_corners_source"] in ("detector", "detector-lit")
     errs, moved = np.concatenate(errs), np.concatenate(moved)
     print(f"tag corners after import: median {np.median(errs):.3f} px, max {errs.max():.3f} px; "
           f"the lens had moved them {moved.min():.2f}-{moved.max():.2f} px")
@@ -336,7 +337,7 @@ def test_killed_twin_resumes_to_the_same_twin(world, tmp_path):
     a = json.loads((out / "manifest.json").read_text())["checksums"]
     b = json.loads((world["twin"] / "manifest.json").read_text())["checksums"]
     imgs = {k for k in b if k.endswith(".png")}
-    assert len(imgs) == 28 and all(a[k] == b[k] for k in imgs)  # 4 x 5 frames, 4 ambients, 4 flats
+    assert len(imgs) == 32 and all(a[k] == b[k] for k in imgs)  # 4 x 5 frames, 4 ambients, flats, darks
     assert not (tmp_path / ".twin.partial").exists()
 
 

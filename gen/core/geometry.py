@@ -20,11 +20,10 @@ import numpy as np
 #: The most the tag's corners found in the ambient frame may lie from those found in the
 #: projector-lit frame (px, in x or y at any corner) before the latter are used
 #: (gen.core.detect.checked_corners; kept here so configs read it without OpenCV). Where
-#: nothing drags them, the two agreed to 0.06-0.64 px on the pseudo-real proxy's glossy tags
-#: (seed 8, 12 trials, measured with the lit frame's earlier scaling, which clipped the
-#: paper), while a lamp's reflection across the tag drags the ambient's by 2-3 px
-#: (docs/design.md, "The tag in the projector's light").
-FLAT_CHECK_PX = 1.0
+#: nothing drags them, the two agreed within 0.03-0.24 px on dev seed 300 (proxy, default),
+#: while a lamp's reflection across a glossy tag drags the ambient's by 0.5-3 px; kept by
+#: rule 7 on seed 400 (docs/design.md, "The tag in the projector's light").
+FLAT_CHECK_PX = 0.3
 
 #: Looks averaged into each frame that shows the tag in the projector's light: the closed
 #: loop's projector-white and projector-black frames (eval.closed_loop.lit_capture) and the
@@ -36,7 +35,8 @@ FLAT_CAPTURES = 8
 #: from: "ambient" (the ambient frame's, checked against the lit frame's by FLAT_CHECK_PX) or
 #: "lit" (the lit frame's wherever it finds the tag). The default of eval.config.EvalConfig.
 #: tag_frame, ``procam predict --tag-frame`` and ``procam import-real`` (a capture's flat
-#: column); set by rule 6 (docs/design.md, "The tag in the projector's light").
+#: column). Rule 6 kept "ambient": the lit frame's corners everywhere made default worse
+#: (docs/design.md, "The tag in the projector's light").
 TAG_FRAME = "ambient"
 
 #: Blender's camera/light frame (x right, y up, looks down -z) from OpenCV's (x right,

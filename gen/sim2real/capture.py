@@ -6,7 +6,8 @@ A *capture* (what a rig writes, ``SRC``; documented in ``docs/capture_format.md`
                       T_proj_from_cam, tag family/id/size, highlight size/colour, dof
     frames.csv        one row per image: image, sequence, step, the injected offset
                       (dx_m, dy_m[, dz_m, rx_rad, ry_rad, rz_rad]) and optionally ambient
-                      (projector black) and flat (projector white)
+                      (projector black), flat (projector white) and dark (projector
+                      black again, for the lit frame: flat - dark)
     images/...        the camera images (PNG or JPEG, 8-bit RGB)
 
 The injected offset follows the paper's data collection: the believed extrinsic the rig
@@ -172,7 +173,7 @@ def read_capture_json(path: Path) -> Capture:
 
 
 def read_frames_csv(path: Path, dof: str) -> list[dict]:
-    """Rows of frames.csv: image, sequence, step, the offset over ``dof``'s axes, ambient, flat."""
+    """Rows of frames.csv: image, sequence, step, the offset over ``dof``'s axes, ambient, flat, dark."""
     if not path.is_file():
         raise ProcamError(str(path), "missing (one row per image: image,sequence,step,dx_m,dy_m,...)")
     cols = [OFFSET_COLUMNS[a] for a in geo.DOF_AXES[dof]]
@@ -194,14 +195,18 @@ def read_frames_csv(path: Path, dof: str) -> list[dict]:
                 raise ProcamError(f"{path}: line {n}", "offsets must be finite", off)
             if not r["image"] or not r["sequence"]:
                 raise ProcamError(f"{path}: line {n}", "image and sequence must not be empty")
-            for k in ("image", "ambient", "flat"):
+            for k in ("image", "ambient", "flat", "dark"):
                 if r.get(k):
                     safe_join(path.parent, r[k], f"{path}: line {n}: {k}")
             if r.get("flat") and not r.get("ambient"):
                 raise ProcamError(f"{path}: line {n}: flat", "needs the row's ambient too (the tag in the projector's "
                                                              "light is their difference)", r["flat"])
+            if r.get("dark") and not r.get("flat"):
+                raise ProcamError(f"{path}: line {n}: dark", "is the flat image's black frame: give the row's flat too",
+                                  r["dark"])
             rows.append({"image": r["image"], "sequence": r["sequence"], "step": step, "offset": off,
-                         "ambient": (r.get("ambient") or None), "flat": (r.get("flat") or None)})
+                         "ambient": (r.get("ambient") or None), "flat": (r.get("flat") or None),
+                         "dark": (r.get("dark") or None)})
     if not rows:
         raise ProcamError(str(path), "has no frames")
     seen = set()
@@ -250,16 +255,18 @@ def distort(img: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
                      borderMode=cv2.BORDER_REPLICATE)
 
 
-def lit_tag_corners(ambient: np.ndarray, flat: np.ndarray, family: str, tag_id: int, rel: str) -> tuple[np.ndarray, str]:
+def lit_tag_corners(ambient: np.ndarray, flat: np.ndarray, family: str, tag_id: int, rel: str,
+                    dark: np.ndarray | None = None) -> tuple[np.ndarray, str]:
     """``(corners (4, 2) px, source)`` of a sequence with an ambient (projector black) and a
     flat (projector white) image: the ambient's checked against the tag in the projector's
-    light alone (gen.core.detect.find_tag_checked, as the closed loop and ``procam predict
+    light alone, ``flat`` less ``dark`` (a projector-black frame as averaged as the flat; None:
+    the ambient) (gen.core.detect.find_tag_checked, as the closed loop and ``procam predict
     --flat`` do: gen.core.geometry.TAG_FRAME and FLAT_CHECK_PX); source ``ambient`` or ``flat``."""
     from gen.core.detect import find_tag_checked, flat_field_frame
     from gen.core.geometry import FLAT_CHECK_PX, TAG_FRAME
 
     lit_first = TAG_FRAME == "lit"
-    c, source = find_tag_checked(ambient, flat_field_frame(flat, ambient), family, tag_id,
+    c, source = find_tag_checked(ambient, flat_field_frame(flat, ambient if dark is None else dark), family, tag_id,
                                  0.0 if lit_first else FLAT_CHECK_PX, lit_first)
     if c is None:
         raise ProcamError(rel, f"no {family} tag with id {tag_id} found in its ambient or flat image")
@@ -284,12 +291,12 @@ def sequence_tag_corners(images: list[np.ndarray], cap: Capture, rel: str) -> np
 
 
 def frame_row(cap: Capture, frame: str, sequence: str, step: int, offset, tag_corners_px, ambient=None,
-              flat=None, tag_source: str = "detector") -> dict:
+              flat=None, tag_source: str = "detector", dark=None) -> dict:
     """One normalized frame row, with the keys of a dataset label row (gen.core.dataset_format)."""
     T_b = geo.apply_offset(cap.T_proj_from_cam, np.asarray(offset, float))
     return {
         "scene_id": sequence, "sequence": sequence, "step": step, "split": "real", "frame": frame, "ambient": ambient,
-        "flat": flat,
+        "flat": flat, "dark": dark,
         "dof": cap.dof, "axes": list(geo.DOF_AXES[cap.dof]),
         "offset": [float(v) for v in offset], "label": [float(-v) for v in offset],
         "offset_units": "m (x, y, z), rad (rx, ry, rz); camera frame",
@@ -349,7 +356,7 @@ def import_real(src, out, progress: bool = True) -> dict:
     rows = read_frames_csv(src / "frames.csv", cap.dof)
     # pass 1: every image (and ambient, flat) readable and of the declared size
     for r in tqdm(rows, desc="check", unit="img", disable=not progress):
-        for k in ("image", "ambient", "flat"):
+        for k in ("image", "ambient", "flat", "dark"):
             if r[k]:
                 _read_checked(src / r[k], r[k], cap.camera_size)
     tmp = _fresh_out(out)
@@ -363,26 +370,28 @@ def import_real(src, out, progress: bool = True) -> dict:
             amb_name = rs[0]["ambient"]
             amb = (undistort(_read_checked(src / amb_name, amb_name, cap.camera_size), cap.K_cam, cap.dist_cam)
                    if amb_name else None)
-            flat_name = rs[0]["flat"] if amb is not None else None
-            flat = (undistort(_read_checked(src / flat_name, flat_name, cap.camera_size), cap.K_cam, cap.dist_cam)
-                    if flat_name else None)
+            flat, dark = ((undistort(_read_checked(src / rs[0][k], rs[0][k], cap.camera_size), cap.K_cam, cap.dist_cam)
+                           if amb is not None and rs[0][k] else None) for k in ("flat", "dark"))
             where = f"sequence {seq!r} ({rs[0]['image']})"
             if flat is not None:  # the tag in the projector's light alone as well
-                corners, source = lit_tag_corners(amb, flat, cap.tag_family, cap.tag_id, where)
+                corners, source = lit_tag_corners(amb, flat, cap.tag_family, cap.tag_id, where, dark)
                 source = {"ambient": "detector", "flat": "detector-lit"}[source]
             else:
                 corners, source = sequence_tag_corners([amb] if amb is not None else imgs, cap, where), "detector"
-            amb_rel = flat_rel = None
+            amb_rel = flat_rel = dark_rel = None
             if amb is not None:
                 amb_rel = f"ambient/s{si:03d}.png"
                 write_png(tmp / amb_rel, amb)
             if flat is not None:
                 flat_rel = f"flat/s{si:03d}.png"
                 write_png(tmp / flat_rel, flat)
+            if dark is not None:
+                dark_rel = f"dark/s{si:03d}.png"
+                write_png(tmp / dark_rel, dark)
             for r, img in zip(rs, imgs):
                 rel = f"images/s{si:03d}_{r['step']:02d}.png"
                 write_png(tmp / rel, img)
-                row = frame_row(cap, rel, seq, r["step"], r["offset"], corners, amb_rel, flat_rel, source)
+                row = frame_row(cap, rel, seq, r["step"], r["offset"], corners, amb_rel, flat_rel, source, dark_rel)
                 row["source_image"] = r["image"]
                 norm_rows.append(row)
         norm = Capture(cap.camera_size, cap.K_cam, np.zeros(0), cap.proj_size, cap.K_proj, cap.T_proj_from_cam,
@@ -404,7 +413,7 @@ def load_real(root, field: str = "--real") -> tuple[Capture, list[dict]]:
     """A normalized capture (``procam import-real`` or ``twin`` output): (Capture, frame rows).
 
     Refused unless its files match the manifest's checksums and every row's frame,
-    ambient and flat stay inside ``root`` (docs/design.md#loading-shared-files-safely)."""
+    ambient, flat and dark stay inside ``root`` (docs/design.md#loading-shared-files-safely)."""
     root = Path(root)
     m = root / "manifest.json"
     if not m.is_file():
@@ -417,4 +426,4 @@ def load_real(root, field: str = "--real") -> tuple[Capture, list[dict]]:
         raise ProcamError(field, f"not a {REAL_FORMAT} folder (run procam import-real first)", str(root))
     verify_checksums(root, man.get("checksums"), field, required=("capture.json", "frames.jsonl"))
     cap = read_capture_json(root / "capture.json")
-    return cap, read_jsonl(root / "frames.jsonl", root, ("frame", "ambient", "flat"))
+    return cap, read_jsonl(root / "frames.jsonl", root, ("frame", "ambient", "flat", "dark"))

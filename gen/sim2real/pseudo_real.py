@@ -9,8 +9,10 @@ projector, strong sensor noise, heavy JPEG), plus lens distortion, which the ren
 itself never has. Everything it writes says PROXY; it is never real data.
 
 It records the way a rig does (the paper's protocol): per sequence, one image with the
-projector black (the ``ambient`` column) and one with it white (the ``flat`` column,
-gen.core.geometry.FLAT_CAPTURES looks averaged), the tag pose from OpenCV's detector on
+projector black (the ``ambient`` column) and, for the tag in the projector's light, one with
+it white and one black again (the ``flat`` and ``dark`` columns, gen.core.geometry.FLAT_CAPTURES
+looks averaged each, as the closed loop's lit frame: eval.closed_loop.lit_capture; the flat at
+the brightest of FLAT_LEVELS that does not saturate), the tag pose from OpenCV's detector on
 those (the ambient's corners, checked against the tag in the projector's light alone, or
 that frame's: gen.sim2real.capture.lit_tag_corners; undistorted with the rig's K and
 distortion), then one image per injected offset with the highlight placed using the
@@ -36,13 +38,24 @@ from gen.core.errors import ProcamError
 from gen.sim2real.capture import OFFSET_COLUMNS, PROXY_NOTE, SRC_FORMAT, Capture, distort
 from gen.sim2real.settings import PseudoRealSettings
 
+FLAT_LEVELS = (1.0, 0.5, 0.25, 0.125)
+"""Projector levels tried for a sequence's ``flat`` image, brightest first (the first whose
+frame clips at most FLAT_MAX_CLIPPED of its pixels is kept; the last one otherwise). A
+flat image whose paper saturates moves the lit frame's corners towards the ink (docs/design.md,
+"The tag in the projector's light"); the proxy's camera is not metered, and a white flat
+saturated 37 % of one sequence's pixels."""
+FLAT_MAX_CLIPPED = 1e-3
+"""The largest fraction of a flat image's pixels at 255 in some channel that is kept."""
+
+
 def proxy_rng(seed: int, i: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(2, i)))
 
 
-def rig_tag_pose(amb_u8: np.ndarray, spec, K: np.ndarray, dist: np.ndarray, flat_u8: np.ndarray | None = None):
+def rig_tag_pose(amb_u8: np.ndarray, spec, K: np.ndarray, dist: np.ndarray, flat_u8: np.ndarray | None = None,
+                 dark_u8: np.ndarray | None = None):
     """What the rig's software does: detect the tag in its (distorted) ambient image (with
-    ``flat_u8``, the projector-white image, as ``procam import-real`` does:
+    ``flat_u8`` and ``dark_u8``, the projector-white and -black images, as ``procam import-real`` does:
     gen.sim2real.capture.lit_tag_corners), undistort the corners, solve the pose. Returns
     (T_cam_from_tag, corners_px pinhole) or (None, None)."""
     import cv2
@@ -54,7 +67,7 @@ def rig_tag_pose(amb_u8: np.ndarray, spec, K: np.ndarray, dist: np.ndarray, flat
         c = find_tag(amb_u8, spec.tag.family, spec.tag.tag_id)  # as eval's rig finds it
     else:
         try:
-            c = lit_tag_corners(amb_u8, flat_u8, spec.tag.family, spec.tag.tag_id, "pseudo-real")[0]
+            c = lit_tag_corners(amb_u8, flat_u8, spec.tag.family, spec.tag.tag_id, "pseudo-real", dark_u8)[0]
         except ProcamError:
             c = None
     if c is None:
@@ -78,7 +91,7 @@ def _sequence(cfg, settings: PseudoRealSettings, i: int) -> tuple[list[dict], li
     dist = np.asarray(settings.dist, float)
     rig = scene_from_config(cfg)  # one rig: camera and projector fixed, as in the paper's captures
     black = projector_emission(rig.projector, np.zeros((rig.projector.height, rig.projector.width, 3), np.float32))
-    white = projector_emission(rig.projector, np.ones((rig.projector.height, rig.projector.width, 3), np.float32))
+    white = np.ones((rig.projector.height, rig.projector.width, 3), np.float32)
     # what an operator does when the rig cannot see the tag or its detector cannot find it
     # (a glossy tag under a lamp's reflection): place the tag again, i.e. draw the scene again
     # from the same stream, so the capture stays a function of (seed, i)
@@ -96,15 +109,22 @@ def _sequence(cfg, settings: PseudoRealSettings, i: int) -> tuple[list[dict], li
         fr = FrameRenderer(spec, cfg.render, "transport")
         K = spec.camera.K
         amb = apply(distort(fr.frame_emission(black), K, dist), pipe, noise_rng)
-        flat = capture(distort(fr.frame_emission(white), K, dist), pipe, flat_rng, FLAT_CAPTURES)
-        T_cam_from_tag, _ = rig_tag_pose(amb, spec, K, dist, flat)
+        def look(e):
+            return capture(distort(fr.frame_emission(e), K, dist), pipe, flat_rng, FLAT_CAPTURES)
+
+        for level in FLAT_LEVELS:  # as an operator would: the brightest flat that does not saturate
+            flat = look(projector_emission(rig.projector, level * white))
+            if float((flat >= 255).any(axis=2).mean()) <= FLAT_MAX_CLIPPED:
+                break
+        dark = look(black)
+        T_cam_from_tag, _ = rig_tag_pose(amb, spec, K, dist, flat, dark)
         if T_cam_from_tag is not None:
             break
     else:
         raise ProcamError("pseudo-real", f"sequence {i}: in 20 draws, no scene where the fixed rig sees the tag "
                                          "and its detector finds it")
     name = f"s{i:03d}"
-    images = {f"images/{name}_ambient.png": amb, f"images/{name}_flat.png": flat}
+    images = {f"images/{name}_ambient.png": amb, f"images/{name}_flat.png": flat, f"images/{name}_dark.png": dark}
     rows, truth = [], []
     for k, off in enumerate(seq.offsets(o0)):
         T_b = geo.apply_offset(spec.projector.T, off)
@@ -113,7 +133,8 @@ def _sequence(cfg, settings: PseudoRealSettings, i: int) -> tuple[list[dict], li
         images[rel] = img
         n = len(geo.DOF_AXES[seq.dof])
         rows.append({"image": rel, "sequence": name, "step": k, "offset": [float(v) for v in np.asarray(off)[:n]],
-                     "ambient": f"images/{name}_ambient.png", "flat": f"images/{name}_flat.png"})
+                     "ambient": f"images/{name}_ambient.png", "flat": f"images/{name}_flat.png",
+                     "dark": f"images/{name}_dark.png"})
         truth.append({"image": rel, "sequence": name, "step": k, "proxy": True,
                       "highlight_corners_px": highlight_corners_px(spec, T_b, T_cam_from_tag).tolist(),
                       "tag_corners_px": tag_corners_px(spec).tolist(),
@@ -181,9 +202,9 @@ def make_pseudo_real(cfg, out, settings: PseudoRealSettings, progress: bool = Tr
     axes = geo.DOF_AXES[cfg.sequence.dof]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["image", "sequence", "step", *[OFFSET_COLUMNS[a] for a in axes], "ambient", "flat"])
+    w.writerow(["image", "sequence", "step", *[OFFSET_COLUMNS[a] for a in axes], "ambient", "flat", "dark"])
     for r in rows:
-        w.writerow([r["image"], r["sequence"], r["step"], *[repr(v) for v in r["offset"]], r["ambient"], r["flat"]])
+        w.writerow([r["image"], r["sequence"], r["step"], *[repr(v) for v in r["offset"]], r["ambient"], r["flat"], r["dark"]])
     write_text(out / "truth.jsonl", "".join(json.dumps({k: v for k, v in t.items() if k != "spec"}) + "\n" for t in truth))
     write_text(out / "PROXY.md", f"# {PROXY_NOTE}\n\nA stand-in for a real capture, made by `procam pseudo-real` "
                                  "from a held-out synthetic domain (configs/pseudo_real.toml). Do not report "

@@ -180,7 +180,7 @@ def make_twin(real, out, settings, progress: bool = True, seed: int = 0) -> dict
                                 "T_cam_from_tag": T_cam_from_tag.tolist(), "table_color": list(table_color),
                                 "ambient_gain": a.tolist(), "projector_gain": b.tolist()})
             out_rows.append(row)
-        for key, level in (("ambient", 0.0), ("flat", 1.0)):  # the projector black, and white
+        for key, level in (("ambient", 0.0), ("flat", 1.0), ("dark", 0.0)):  # the projector black, white, black
             if rs[0].get(key):
                 full = np.full((spec.projector.height, spec.projector.width, 3), level, np.float32)
                 write_png(work / rs[0][key],
