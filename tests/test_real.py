@@ -34,7 +34,7 @@ def world(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("real")
     src, real, twin, ds, run = tmp / "src", tmp / "real", tmp / "twin", tmp / "ds", tmp / "run"
     pr_cfg = _small(ROOT / "configs" / "pseudo_real.toml", tmp)
-    r = run_cli("pseudo-real", "--config", pr_cfg, "--out", src, "--sequences", "4", "--seed", "5")
+    r = run_cli("pseudo-real", "--config", pr_cfg, "--out", src, "--sequences", "4", "--seed", "5", "--flat")
     assert r.returncode == 0, r.stderr
     r = run_cli("import-real", src, "--out", real)
     assert r.returncode == 0, r.stderr

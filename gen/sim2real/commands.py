@@ -23,7 +23,8 @@ def run_pseudo_real(args) -> int:
     dist = tuple(args.dist) if args.dist else DEFAULT_DIST
     if len(dist) not in (4, 5):
         raise ProcamError("--dist", "expects 4 or 5 OpenCV coefficients (k1 k2 p1 p2 [k3])", list(dist))
-    st = PseudoRealSettings(sequences=args.sequences, seed=cfg.seed if args.seed is None else args.seed, dist=dist)
+    st = PseudoRealSettings(sequences=args.sequences, seed=cfg.seed if args.seed is None else args.seed, dist=dist,
+                            flat=args.flat)
     out = make_pseudo_real(cfg, args.out, st)
     print(f"wrote a PROXY capture (not real data): {out}")
     return 0
@@ -67,6 +68,7 @@ def register(sub) -> None:
     add_field_flag(p, PseudoRealSettings, "sequences", default=PseudoRealSettings.sequences)
     add_field_flag(p, PseudoRealSettings, "seed", default_from="the config's seed")
     add_field_flag(p, PseudoRealSettings, "dist", metavar="K", default_from="a barrel webcam, k1 k2 p1 p2 [k3]")
+    add_field_flag(p, PseudoRealSettings, "flat")
     add_size_overrides(p)
     p.set_defaults(func=run_pseudo_real)
 

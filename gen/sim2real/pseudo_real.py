@@ -9,8 +9,8 @@ projector, strong sensor noise, heavy JPEG), plus lens distortion, which the ren
 itself never has. Everything it writes says PROXY; it is never real data.
 
 It records the way a rig does (the paper's protocol): per sequence, one image with the
-projector black (the ``ambient`` column) and, for the tag in the projector's light, one with
-it white and one black again (the ``flat`` and ``dark`` columns, gen.core.geometry.FLAT_CAPTURES
+projector black (the ``ambient`` column) and, with ``PseudoRealSettings.flat`` (``--flat``),
+for the tag in the projector's light, one with it white and one black again (the ``flat`` and ``dark`` columns, gen.core.geometry.FLAT_CAPTURES
 looks averaged each, as the closed loop's lit frame: eval.closed_loop.lit_capture; the flat at
 the brightest of FLAT_LEVELS that does not saturate), the tag pose from OpenCV's detector on
 those (the ambient's corners, checked against the tag in the projector's light alone, or
@@ -105,18 +105,21 @@ def _sequence(cfg, settings: PseudoRealSettings, i: int) -> tuple[list[dict], li
             continue
         o0 = draw_offset(rng, seq.dof, seq.offset_range_m, seq.rot_range_rad)
         noise_rng = np.random.default_rng(rng.integers(0, 2**63 - 1))
-        flat_rng = np.random.default_rng(rng.integers(0, 2**63 - 1))  # its own: the other frames' noise is as before
+        # the flat's own stream: the other frames' noise is as without it
+        flat_rng = np.random.default_rng(rng.integers(0, 2**63 - 1)) if settings.flat else None
         fr = FrameRenderer(spec, cfg.render, "transport")
         K = spec.camera.K
         amb = apply(distort(fr.frame_emission(black), K, dist), pipe, noise_rng)
-        def look(e):
-            return capture(distort(fr.frame_emission(e), K, dist), pipe, flat_rng, FLAT_CAPTURES)
+        flat = dark = None
+        if settings.flat:
+            def look(e):
+                return capture(distort(fr.frame_emission(e), K, dist), pipe, flat_rng, FLAT_CAPTURES)
 
-        for level in FLAT_LEVELS:  # as an operator would: the brightest flat that does not saturate
-            flat = look(projector_emission(rig.projector, level * white))
-            if float((flat >= 255).any(axis=2).mean()) <= FLAT_MAX_CLIPPED:
-                break
-        dark = look(black)
+            for level in FLAT_LEVELS:  # as an operator would: the brightest flat that does not saturate
+                flat = look(projector_emission(rig.projector, level * white))
+                if float((flat >= 255).any(axis=2).mean()) <= FLAT_MAX_CLIPPED:
+                    break
+            dark = look(black)
         T_cam_from_tag, _ = rig_tag_pose(amb, spec, K, dist, flat, dark)
         if T_cam_from_tag is not None:
             break
@@ -124,7 +127,11 @@ def _sequence(cfg, settings: PseudoRealSettings, i: int) -> tuple[list[dict], li
         raise ProcamError("pseudo-real", f"sequence {i}: in 20 draws, no scene where the fixed rig sees the tag "
                                          "and its detector finds it")
     name = f"s{i:03d}"
-    images = {f"images/{name}_ambient.png": amb, f"images/{name}_flat.png": flat, f"images/{name}_dark.png": dark}
+    images = {f"images/{name}_ambient.png": amb}
+    lit = {}
+    if settings.flat:
+        lit = {"flat": f"images/{name}_flat.png", "dark": f"images/{name}_dark.png"}
+        images.update({lit["flat"]: flat, lit["dark"]: dark})
     rows, truth = [], []
     for k, off in enumerate(seq.offsets(o0)):
         T_b = geo.apply_offset(spec.projector.T, off)
@@ -133,8 +140,7 @@ def _sequence(cfg, settings: PseudoRealSettings, i: int) -> tuple[list[dict], li
         images[rel] = img
         n = len(geo.DOF_AXES[seq.dof])
         rows.append({"image": rel, "sequence": name, "step": k, "offset": [float(v) for v in np.asarray(off)[:n]],
-                     "ambient": f"images/{name}_ambient.png", "flat": f"images/{name}_flat.png",
-                     "dark": f"images/{name}_dark.png"})
+                     "ambient": f"images/{name}_ambient.png", **lit})
         truth.append({"image": rel, "sequence": name, "step": k, "proxy": True,
                       "highlight_corners_px": highlight_corners_px(spec, T_b, T_cam_from_tag).tolist(),
                       "tag_corners_px": tag_corners_px(spec).tolist(),
@@ -170,7 +176,8 @@ def make_pseudo_real(cfg, out, settings: PseudoRealSettings, progress: bool = Tr
     if out.exists() and any(out.iterdir()) and not (out / ".sequences" / "settings.json").exists():
         raise ProcamError("--out", "exists and is not an unfinished pseudo-real capture; choose a new folder", str(out))
     sp = out / ".sequences"
-    key = {"seed": settings.seed, "dist": list(settings.dist), "config": cfg_to_dict(cfg)}
+    key = {"seed": settings.seed, "dist": list(settings.dist), "config": cfg_to_dict(cfg),
+           **({"flat": True} if settings.flat else {})}
     if (sp / "settings.json").exists():
         if json.loads((sp / "settings.json").read_text()) != json.loads(json.dumps(key)):
             raise ProcamError("--out", "holds an unfinished pseudo-real capture made with other settings; "
@@ -202,9 +209,11 @@ def make_pseudo_real(cfg, out, settings: PseudoRealSettings, progress: bool = Tr
     axes = geo.DOF_AXES[cfg.sequence.dof]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["image", "sequence", "step", *[OFFSET_COLUMNS[a] for a in axes], "ambient", "flat", "dark"])
+    extra = ["flat", "dark"] if settings.flat else []
+    w.writerow(["image", "sequence", "step", *[OFFSET_COLUMNS[a] for a in axes], "ambient", *extra])
     for r in rows:
-        w.writerow([r["image"], r["sequence"], r["step"], *[repr(v) for v in r["offset"]], r["ambient"], r["flat"], r["dark"]])
+        w.writerow([r["image"], r["sequence"], r["step"], *[repr(v) for v in r["offset"]], r["ambient"],
+                    *[r[k] for k in extra]])
     write_text(out / "truth.jsonl", "".join(json.dumps({k: v for k, v in t.items() if k != "spec"}) + "\n" for t in truth))
     write_text(out / "PROXY.md", f"# {PROXY_NOTE}\n\nA stand-in for a real capture, made by `procam pseudo-real` "
                                  "from a held-out synthetic domain (configs/pseudo_real.toml). Do not report "

@@ -15,6 +15,12 @@ class PseudoRealSettings:
     """Root seed of the proxy's scenes (stream (2, i))."""
     dist: tuple[float, ...] = DEFAULT_DIST
     """Camera lens distortion, OpenCV coefficients k1, k2, p1, p2, k3."""
+    flat: bool = False
+    """Also record each sequence's ``flat`` and ``dark`` images (the projector white and black,
+    8 looks averaged each) and place the highlight with the tag's corners checked against
+    them, as a rig with the closed loop's check would. Off by default: on seed 900 it did not
+    mend the open loop (docs/design.md, "The tag in the projector's light"), and off, the
+    capture is the one the README's gap figure was measured on."""
 
     def check(self):
         out = [] if self.sequences >= 1 else [("--sequences", "must be >= 1", self.sequences)]
