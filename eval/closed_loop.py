@@ -76,7 +76,8 @@ class TrialResult:
     contradicted: bool = False
     """Lost because a reading contradicted the loop's own steps (EvalConfig.contradict_sigmas)."""
     tag_missed: bool = False
-    """The tag was not found in the trial's ambient frame (so every policy is lost)."""
+    """The tag was not found in the trial's ambient frame, nor in its lit frame where one was
+    taken (so every policy is lost)."""
     tag_pose: str = "detector"
     """Where the tag pose came from: detector (OpenCV on the ambient frame) or truth."""
     tag_source: str = "ambient"
