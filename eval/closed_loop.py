@@ -19,7 +19,6 @@ import numpy as np
 
 from gen.core import geometry as geo
 from gen.core.camera_pipeline import capture
-from gen.core.geometry import FLAT_CAPTURES
 from gen.core.detect import find_tag_checked, tag_pose_from_corners, tag_pose_on_plane
 from gen.core.errors import ProcamError
 
@@ -137,7 +136,7 @@ def trial_capture(cfg, spec, pipe, noise_seed: int, renderer: str, captures: int
 def lit_capture(spec, fr, pipe, noise_seed: int) -> np.ndarray:
     """(H, W, 3) sRGB uint8: the trial's tag in the projector's light alone
     (gen.core.detect.flat_field_frame of a projector-white and a projector-black frame, each
-    :data:`FLAT_CAPTURES` looks averaged), their sensor noise from streams of their own
+    :data:`gen.core.geometry.FLAT_CAPTURES` looks averaged), their sensor noise from streams of their own
     (``SeedSequence(noise_seed, spawn_key=(3,))`` and ``(4,)``), so no other frame's noise changes."""
     from gen.core.detect import flat_field_frame
 
@@ -145,7 +144,7 @@ def lit_capture(spec, fr, pipe, noise_seed: int) -> np.ndarray:
 
     shape = (spec.projector.height, spec.projector.width, 3)
     looks = [SimRig(spec, fr, pipe, np.random.default_rng(np.random.SeedSequence(entropy=noise_seed, spawn_key=(k,))),
-                    FLAT_CAPTURES).project_capture(np.full(shape, level, np.float32))
+                    geo.FLAT_CAPTURES).project_capture(np.full(shape, level, np.float32))
              for k, level in ((3, 1.0), (4, 0.0))]
     return flat_field_frame(*looks)
 
@@ -184,11 +183,13 @@ def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool =
     # code), and checked against the projector's light alone (EvalConfig.flat_check_px), or
     # taken from it (EvalConfig.tag_frame)
     lit_first = ecfg.tag_frame == "lit"
-    lit = lit_capture(spec, fr, pipe, noise_seed) if ecfg.flat_check_px > 0 or lit_first else None
+    poses = tag_poses or (ecfg.tag_pose,)
+    detected = any(p != "truth" for p in poses)  # truth alone uses no detected corners: no lit frame
+    lit = lit_capture(spec, fr, pipe, noise_seed) if detected and (ecfg.flat_check_px > 0 or lit_first) else None
     tag_det, tag_source = find_tag_checked(amb, lit, view.tag.family, view.tag.tag_id, ecfg.flat_check_px,
                                            lit_first, image_model=ecfg.tag_refine == "image-model")
     results = []
-    for pose in tag_poses or (ecfg.tag_pose,):
+    for pose in poses:
         if pose == "truth":  # the policy's own error: tag pose and corners from truth
             from gen.core.pattern import tag_corners_px
 

@@ -354,7 +354,7 @@ def import_real(src, out, progress: bool = True) -> dict:
         raise ProcamError("SRC", "not a folder", str(src))
     cap = read_capture_json(src / "capture.json")
     rows = read_frames_csv(src / "frames.csv", cap.dof)
-    # pass 1: every image (and ambient, flat) readable and of the declared size
+    # pass 1: every image (and ambient, flat, dark) readable and of the declared size
     for r in tqdm(rows, desc="check", unit="img", disable=not progress):
         for k in ("image", "ambient", "flat", "dark"):
             if r[k]:
