@@ -54,10 +54,12 @@ class EvalConfig:
     """At most this many updates per trial."""
     seed: int = 0
     """Root seed of the trials (disjoint from the dataset's scene streams)."""
-    captures: int = 1
-    """Camera frames averaged per look (the ambient frame and each iteration's frame), as a
-    rig averages a static scene's stream to beat sensor noise
-    (gen.core.camera_pipeline.capture). 1: one frame, the paper's protocol."""
+    captures: int = 8
+    """Camera frames averaged per look (the ambient frame, each iteration's frame and each
+    structured-light pattern), as a rig averages a static scene's stream to beat sensor noise
+    (gen.core.camera_pipeline.capture). 8 (about a quarter second of a 30 fps camera) by
+    default since rule 8 kept it (docs/design.md, "Averaged captures"); 1: one frame, the
+    paper's protocol and the default before."""
     renderer: Literal["transport", "cycles"] = "transport"
     """transport: one Cycles render per trial, composites per iteration; cycles: full renders."""
     policies: tuple[str, ...] = ("model", "geometric", "oracle")

@@ -33,6 +33,11 @@ class DemoConfig:
     """Closed-loop trials, every policy on the same ones."""
     policies: tuple[str, ...] = ("model", "geometric", "structured-light", "oracle")
     """Policies in the report."""
+    captures: int = 1
+    """Camera frames averaged per look in the demo's closed loop (EvalConfig.captures). One,
+    not the loop's default of 8: eight would add about 1.5 of the demo's 10 minutes (2 cores,
+    700^2: about 27 ms a frame, 6 trials x 4 policies x 20-60 looks), which its training
+    needs. Every policy gets the same looks, so the comparison holds."""
     head: Literal["centroid", "pooled"] = "centroid"
     """The network's head. centroid: TrainConfig's tp_head = centroid with tp_added_light,
     tp_prior and tp_beta = 0.05, which learns the highlight's position from its footprint per
@@ -64,7 +69,7 @@ class DemoConfig:
         out = []
         if self.sequences < 2:
             out.append(("sequences", "must be >= 2 (one or more of them validate)", self.sequences))
-        for n in ("epochs", "frames_per_epoch", "val_frames", "trials"):
+        for n in ("epochs", "frames_per_epoch", "val_frames", "trials", "captures"):
             if getattr(self, n) < 1:
                 out.append((n, "must be >= 1", getattr(self, n)))
         if not self.lr > 0:
@@ -166,7 +171,8 @@ def run_demo(args) -> int:
                        lr=demo.lr, tp_light_level_max=demo.light_level_max, time_budget_min=budget, **head)
     train(tcfg, resume=(run / "last.pt").exists())
     print(f"[3/3] closed loop, {demo.trials} trials x {len(demo.policies)} policies -> {out / 'report'}", flush=True)
-    ecfg = from_dict(EvalConfig, {"trials": demo.trials, "seed": cfg.seed, "policies": list(demo.policies)})
+    ecfg = from_dict(EvalConfig, {"trials": demo.trials, "seed": cfg.seed, "policies": list(demo.policies),
+                                  "captures": demo.captures})
     results, summary = evaluate(cfg, ecfg, run / "best.pt")
     path = write_report(results, summary, out / "report",
                         {"config": to_dict(cfg), "eval": to_dict(ecfg), "model": str(run / "best.pt"),
@@ -185,7 +191,7 @@ def register(sub) -> None:
     p = sub.add_parser("demo", help="end to end on the default config: generate, train briefly, evaluate, report")
     p.add_argument("--config", default="configs/default.toml", help="scene config (default: configs/default.toml)")
     p.add_argument("--out", default="out/demo", help="folder for dataset/, run/ and report/ (default: out/demo)")
-    for name in ("sequences", "epochs", "frames_per_epoch", "trials", "head", "lr", "minutes", "bases"):
+    for name in ("sequences", "epochs", "frames_per_epoch", "trials", "captures", "head", "lr", "minutes", "bases"):
         add_field_flag(p, DemoConfig, name)
     add_size_overrides(p)
     p.set_defaults(func=run_demo)

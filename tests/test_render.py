@@ -159,6 +159,31 @@ def test_averaged_captures_cut_the_noise_by_the_square_root_of_their_count():
         capture(img, cam, np.random.default_rng(3), frames=0)
 
 
+def test_an_averaged_capture_is_the_mean_of_its_frames_bit_for_bit():
+    """capture(frames=N) computes the optics and the noise's std once for the N frames; its
+    result must still be, bit for bit, the rounded mean of N calls of apply() drawing from
+    the same stream, with every stage on (metering, white balance, vignetting, blur, shot
+    and read noise, JPEG), and on a frame whose values clip at both ends."""
+    from gen.core.camera_pipeline import capture
+
+    rng = np.random.default_rng(11)
+    img = (rng.random((48, 40, 3)) * 1.6 - 0.1).astype(np.float32)
+    cam = CameraPipeline(exposure_ev=0.3, white_balance=(1.1, 1.0, 0.9), vignetting=0.3, blur_px=0.9,
+                         shot_noise=0.008, read_noise=0.01, jpeg_quality=65, meter_gain=0.8)
+    for n in (1, 3, 8):
+        ref_rng = np.random.default_rng(5)
+        acc = np.zeros(img.shape, np.float32)
+        for _ in range(n):
+            acc += apply(img, cam, ref_rng)
+        ref = np.clip(np.rint(acc * np.float32(1.0 / n)), 0, 255).astype(np.uint8)
+        got_rng = np.random.default_rng(5)
+        assert np.array_equal(capture(img, cam, got_rng, frames=n), ref), n
+        # the same draws, consumed to the same point
+        assert got_rng.random() == ref_rng.random()
+    quiet = CameraPipeline(blur_px=0.5, jpeg_quality=90)  # no noise: no generator needed
+    assert np.array_equal(capture(img, quiet, None, frames=4), apply(img, quiet, None))
+
+
 HEADROOM_BAND = (-0.03, 0.03)
 
 

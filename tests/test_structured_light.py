@@ -10,6 +10,7 @@ from eval.rig import RigView, SimRig
 from gen.core import geometry as geo
 from gen.core.camera_pipeline import CameraPipeline
 from gen.render import FrameRenderer
+from eval.config import EvalConfig
 from gen.core.spec import RenderSettings
 
 from conftest import DEFAULT_CONFIG, SAMPLES, run_cli
@@ -149,7 +150,8 @@ def tiny_model(tmp_path_factory):
 
 def test_eval_table_has_every_policy_on_the_same_trials(tmp_path, tiny_model):
     """procam eval with structured-light beside model, geometric and oracle: one row each
-    over the same 2 trials; structured-light captured 42 images per trial and took time."""
+    over the same 2 trials; structured-light captured 42 patterns per trial (each look
+    EvalConfig.captures frames) and took time."""
     out = tmp_path / "rep"
     r = run_cli("eval", "--config", DEFAULT_CONFIG, "--trials", "2", "--out", out, "--model", tiny_model,
                 "--policy", "model", "geometric", "structured-light", "oracle",
@@ -167,7 +169,8 @@ def test_eval_table_has_every_policy_on_the_same_trials(tmp_path, tiny_model):
     # size the finest Gray-code stripes are under half a camera pixel. Sub-0.5 mm accuracy is
     # tested at 320 px on a clean scene (test_clean_scene_recovers_the_true_extrinsic) and
     # measured at full size by benchmarks/structured_light.py.
-    assert s["median_images"] == 42 and s["median_wall_s"] > 0
+    # 42 patterns, each look the mean of EvalConfig's default number of camera frames
+    assert s["median_images"] == 42 * EvalConfig.captures and s["median_wall_s"] > 0
     assert s["lost"] == 0 and s["max_final_error_mm"] < 2.0, s
     trials = {}
     for line in (out / "trials.csv").read_text().splitlines()[1:]:

@@ -122,15 +122,10 @@ def _vignette_r2(h: int, w: int, x0: int, y0: int, fw: int, fh: int) -> np.ndarr
     return ((xx - (fw - 1) / 2) ** 2 + (yy - (fh - 1) / 2) ** 2) / (((fw - 1) / 2) ** 2 + ((fh - 1) / 2) ** 2)
 
 
-def apply(linear_rgb: np.ndarray, cam: CameraPipeline, rng: np.random.Generator | None,
-          origin: tuple[int, int] = (0, 0), frame_size: tuple[int, int] | None = None) -> np.ndarray:
-    """Linear (H, W, 3) float -> sRGB (H, W, 3) uint8 through ``cam``.
-
-    ``rng`` draws the sensor noise; it may be None only when the pipeline has no noise.
-    The input may be a region of a larger frame: ``origin`` (x0, y0) is its top-left pixel
-    and ``frame_size`` (W, H) the frame's size (vignetting is centred on the frame; JPEG
-    blocks line up with the frame's when x0, y0 are multiples of 8).
-    """
+def _optics(linear_rgb: np.ndarray, cam: CameraPipeline, origin: tuple[int, int],
+            frame_size: tuple[int, int] | None) -> np.ndarray:
+    """The noise-free part of :func:`apply`: gain, vignetting and optical blur, linear
+    (H, W, 3) float32 (a new array)."""
     x = np.asarray(linear_rgb, np.float32)[..., :3]
     gain = cam.meter_gain * (2.0 ** cam.exposure_ev) * np.asarray(cam.white_balance, np.float32)
     x = x * gain  # a new array: the steps below work in place (the same values, fewer passes)
@@ -141,20 +136,53 @@ def apply(linear_rgb: np.ndarray, cam: CameraPipeline, rng: np.random.Generator 
         x *= (1.0 - cam.vignetting * r2)[..., None]
     if cam.blur_px > 0:
         x = cv2.GaussianBlur(x, (0, 0), cam.blur_px, borderType=cv2.BORDER_REFLECT)
-    if cam.is_noisy:
-        if rng is None:
-            raise ValueError("camera pipeline: sensor noise needs an explicit np.random.Generator")
-        std = np.clip(x, 0, None)  # sqrt(shot * max(x, 0) + read**2)
-        std *= cam.shot_noise
-        std += cam.read_noise ** 2
-        np.sqrt(std, out=std)
-        std *= rng.standard_normal(x.shape, dtype=np.float32)
-        x += std
+    return x
+
+
+def _noise_std(x: np.ndarray, cam: CameraPipeline) -> np.ndarray:
+    """Per-pixel sensor noise std sqrt(shot * max(x, 0) + read**2) of the optics' output ``x``
+    (linear, full scale 1), float32 like ``x``."""
+    std = np.clip(x, 0, None)
+    std *= cam.shot_noise
+    std += cam.read_noise ** 2
+    np.sqrt(std, out=std)
+    return std
+
+
+def _sense(x: np.ndarray, std: np.ndarray | None, cam: CameraPipeline, rng: np.random.Generator | None) -> np.ndarray:
+    """One frame from the optics' output ``x`` (left unchanged): noise of std ``std`` (None:
+    none) drawn from ``rng``, then 8-bit sRGB and the JPEG round trip; (H, W, 3) uint8."""
+    if std is not None:
+        n = rng.standard_normal(x.shape, dtype=np.float32)
+        n *= std
+        n += x
+        x = n
     out = linear_to_srgb_u8(x)
     if cam.jpeg_quality:
         ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(cam.jpeg_quality)])
         out = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
     return out
+
+
+def _noise_of(x: np.ndarray, cam: CameraPipeline, rng: np.random.Generator | None) -> np.ndarray | None:
+    if not cam.is_noisy:
+        return None
+    if rng is None:
+        raise ValueError("camera pipeline: sensor noise needs an explicit np.random.Generator")
+    return _noise_std(x, cam)
+
+
+def apply(linear_rgb: np.ndarray, cam: CameraPipeline, rng: np.random.Generator | None,
+          origin: tuple[int, int] = (0, 0), frame_size: tuple[int, int] | None = None) -> np.ndarray:
+    """Linear (H, W, 3) float -> sRGB (H, W, 3) uint8 through ``cam``.
+
+    ``rng`` draws the sensor noise; it may be None only when the pipeline has no noise.
+    The input may be a region of a larger frame: ``origin`` (x0, y0) is its top-left pixel
+    and ``frame_size`` (W, H) the frame's size (vignetting is centred on the frame; JPEG
+    blocks line up with the frame's when x0, y0 are multiples of 8).
+    """
+    x = _optics(linear_rgb, cam, origin, frame_size)
+    return _sense(x, _noise_of(x, cam, rng), cam, rng)
 
 
 def capture(linear_rgb: np.ndarray, cam: CameraPipeline, rng: np.random.Generator | None,
@@ -165,15 +193,20 @@ def capture(linear_rgb: np.ndarray, cam: CameraPipeline, rng: np.random.Generato
     sRGB values are averaged and rounded, as a rig averages the frames a camera streams to
     beat sensor noise (noise std / sqrt(frames) where it dominates; fixed effects, the
     vignette, blur and the JPEG's blocking of the clean image, do not average out).
-    ``frames`` 1 is :func:`apply` itself, the same draws.
+    ``frames`` 1 is :func:`apply` itself, the same draws. The optics and the noise's std,
+    the same for every frame of a static scene, are computed once: the result is that of
+    ``frames`` calls of :func:`apply` bit for bit, in about half their time at 700^2
+    (benchmarks/camera_capture.py).
     """
     if frames < 1:
         raise ValueError(f"capture: frames must be >= 1, got {frames}")
+    x = _optics(linear_rgb, cam, (0, 0), None)
+    std = _noise_of(x, cam, rng)
     if frames == 1:
-        return apply(linear_rgb, cam, rng)
-    acc = apply(linear_rgb, cam, rng).astype(np.float32)
+        return _sense(x, std, cam, rng)
+    acc = _sense(x, std, cam, rng).astype(np.float32)
     for _ in range(frames - 1):
-        acc += apply(linear_rgb, cam, rng)
+        acc += _sense(x, std, cam, rng)
     acc *= np.float32(1.0 / frames)
     return np.clip(np.rint(acc), 0, 255).astype(np.uint8)
 
