@@ -195,8 +195,8 @@ def capture(linear_rgb: np.ndarray, cam: CameraPipeline, rng: np.random.Generato
     vignette, blur and the JPEG's blocking of the clean image, do not average out).
     ``frames`` 1 is :func:`apply` itself, the same draws. The optics and the noise's std,
     the same for every frame of a static scene, are computed once: the result is that of
-    ``frames`` calls of :func:`apply` bit for bit, in about half their time at 700^2
-    (benchmarks/camera_capture.py).
+    ``frames`` calls of :func:`apply` bit for bit, in less time (each frame's noise draw, 8-bit
+    conversion and JPEG remain; benchmarks/camera_capture.py).
     """
     if frames < 1:
         raise ValueError(f"capture: frames must be >= 1, got {frames}")
