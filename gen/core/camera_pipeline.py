@@ -139,9 +139,14 @@ def _optics(linear_rgb: np.ndarray, cam: CameraPipeline, origin: tuple[int, int]
     return x
 
 
-def _noise_std(x: np.ndarray, cam: CameraPipeline) -> np.ndarray:
+def _noise_std(x: np.ndarray, cam: CameraPipeline, rng: np.random.Generator | None) -> np.ndarray | None:
     """Per-pixel sensor noise std sqrt(shot * max(x, 0) + read**2) of the optics' output ``x``
-    (linear, full scale 1), float32 like ``x``."""
+    (linear, full scale 1), float32 like ``x``; None when ``cam`` has no noise. Noise needs an
+    explicit ``rng`` to draw it."""
+    if not cam.is_noisy:
+        return None
+    if rng is None:
+        raise ValueError("camera pipeline: sensor noise needs an explicit np.random.Generator")
     std = np.clip(x, 0, None)
     std *= cam.shot_noise
     std += cam.read_noise ** 2
@@ -164,14 +169,6 @@ def _sense(x: np.ndarray, std: np.ndarray | None, cam: CameraPipeline, rng: np.r
     return out
 
 
-def _noise_of(x: np.ndarray, cam: CameraPipeline, rng: np.random.Generator | None) -> np.ndarray | None:
-    if not cam.is_noisy:
-        return None
-    if rng is None:
-        raise ValueError("camera pipeline: sensor noise needs an explicit np.random.Generator")
-    return _noise_std(x, cam)
-
-
 def apply(linear_rgb: np.ndarray, cam: CameraPipeline, rng: np.random.Generator | None,
           origin: tuple[int, int] = (0, 0), frame_size: tuple[int, int] | None = None) -> np.ndarray:
     """Linear (H, W, 3) float -> sRGB (H, W, 3) uint8 through ``cam``.
@@ -182,7 +179,7 @@ def apply(linear_rgb: np.ndarray, cam: CameraPipeline, rng: np.random.Generator 
     blocks line up with the frame's when x0, y0 are multiples of 8).
     """
     x = _optics(linear_rgb, cam, origin, frame_size)
-    return _sense(x, _noise_of(x, cam, rng), cam, rng)
+    return _sense(x, _noise_std(x, cam, rng), cam, rng)
 
 
 def capture(linear_rgb: np.ndarray, cam: CameraPipeline, rng: np.random.Generator | None,
@@ -201,7 +198,7 @@ def capture(linear_rgb: np.ndarray, cam: CameraPipeline, rng: np.random.Generato
     if frames < 1:
         raise ValueError(f"capture: frames must be >= 1, got {frames}")
     x = _optics(linear_rgb, cam, (0, 0), None)
-    std = _noise_of(x, cam, rng)
+    std = _noise_std(x, cam, rng)
     if frames == 1:
         return _sense(x, std, cam, rng)
     acc = _sense(x, std, cam, rng).astype(np.float32)
