@@ -28,16 +28,22 @@ class DemoConfig:
     frames_per_epoch: int = 512
     """On-the-fly training items per epoch."""
     val_frames: int = 32
-    """Validation items that choose best.pt (from the training split's held-out scenes)."""
+    """Validation items per epoch (from the training split's held-out scenes). They are
+    reported, and they choose the run's best.pt, but the demo evaluates last.pt, the end of its
+    cosine: on 32 items of 2 scenes the epochs' errors differ by less than their noise, and
+    last.pt beat best.pt on all three runs where they differed (rule 10, docs/design.md, "The
+    demo's last checkpoint")."""
     trials: int = 6
     """Closed-loop trials, every policy on the same ones."""
     policies: tuple[str, ...] = ("model", "geometric", "structured-light", "oracle")
-    """Policies in the report."""
+    """Policies in the report, every one on the same trials; ``model`` must be one of them."""
     captures: int = 1
     """Camera frames averaged per look in the demo's closed loop (EvalConfig.captures). One,
     not the loop's default of 8: eight would add about 1.5 of the demo's 10 minutes (2 cores,
     700^2: about 27 ms a frame, 6 trials x 4 policies x 20-60 looks), which its training
-    needs. Every policy gets the same looks, so the comparison holds."""
+    needs; with eight frames and structured light left out (rule 9) the demo's model did not
+    gain (docs/design.md, "The demo's eight frames, tried and not kept"). Every policy gets
+    the same looks, so the comparison holds."""
     head: Literal["centroid", "pooled"] = "centroid"
     """The network's head. centroid: TrainConfig's tp_head = centroid with tp_added_light,
     tp_prior and tp_beta = 0.05, which learns the highlight's position from its footprint per
@@ -78,6 +84,13 @@ class DemoConfig:
             out.append(("light_level_max", "must lie in [0, 100] (0 = the dataset's range)", self.light_level_max))
         if not self.minutes >= 0:
             out.append(("minutes", "must be >= 0 (min; 0 = no budget)", self.minutes))
+        from eval.config import POLICIES
+
+        for p in self.policies:
+            if p not in POLICIES:
+                out.append(("policies", f"unknown policy; known: {', '.join(POLICIES)}", p))
+        if "model" not in self.policies:
+            out.append(("policies", "must include model (the demo trains one to compare)", " ".join(self.policies)))
         return out
 
 
@@ -89,6 +102,9 @@ LOOP_PER_SEQUENCE = 3.0
 #: start and imports before the demo's clock starts (about 6 s here), training's set-up, the
 #: report, and a margin (the first budgeted demo, with 30, took 10:06 by `time`).
 OTHER_S = 45.0
+#: The checkpoint the demo's closed loop evaluates: the run's last (the end of its cosine,
+#: learning rate about 0), not best.pt (rule 10, docs/design.md, "The demo's last checkpoint").
+DEMO_CHECKPOINT = "last.pt"
 #: Where a demo keeps generation's seconds per sequence, so that a demo resumed over a
 #: finished dataset (whose generation renders nothing) still estimates its loop.
 CLOCK_FILE = "demo_clock.json"
@@ -173,9 +189,10 @@ def run_demo(args) -> int:
     print(f"[3/3] closed loop, {demo.trials} trials x {len(demo.policies)} policies -> {out / 'report'}", flush=True)
     ecfg = from_dict(EvalConfig, {"trials": demo.trials, "seed": cfg.seed, "policies": list(demo.policies),
                                   "captures": demo.captures})
-    results, summary = evaluate(cfg, ecfg, run / "best.pt")
+    model = run / DEMO_CHECKPOINT
+    results, summary = evaluate(cfg, ecfg, model)
     path = write_report(results, summary, out / "report",
-                        {"config": to_dict(cfg), "eval": to_dict(ecfg), "model": str(run / "best.pt"),
+                        {"config": to_dict(cfg), "eval": to_dict(ecfg), "model": str(model),
                          "train": to_dict(tcfg), "demo": to_dict(demo), "versions": versions()})
     print(format_summary(summary))
     took = (time.perf_counter() - t0) / 60
@@ -191,7 +208,8 @@ def register(sub) -> None:
     p = sub.add_parser("demo", help="end to end on the default config: generate, train briefly, evaluate, report")
     p.add_argument("--config", default="configs/default.toml", help="scene config (default: configs/default.toml)")
     p.add_argument("--out", default="out/demo", help="folder for dataset/, run/ and report/ (default: out/demo)")
-    for name in ("sequences", "epochs", "frames_per_epoch", "trials", "captures", "head", "lr", "minutes", "bases"):
+    for name in ("sequences", "epochs", "frames_per_epoch", "trials", "policies", "captures", "head", "lr", "minutes",
+                 "bases"):
         add_field_flag(p, DemoConfig, name)
     add_size_overrides(p)
     p.set_defaults(func=run_demo)

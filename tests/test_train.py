@@ -399,3 +399,20 @@ def test_brighter_rooms_relight_items_up_to_the_level_asked(tiny_ds):
         levels[name] = np.median(lit)
     g = {k: v / (1 - v) for k, v in levels.items()}  # back to P/A
     assert g["bright"] < 0.8 * g["plain"], g
+
+
+def test_the_demos_checkpoint_holds_the_runs_last_step(tiny_ds, tmp_path):
+    """`procam demo` evaluates procam.demo.DEMO_CHECKPOINT, which must be the weights after the
+    run's last step (the end of its cosine), whichever epoch best.pt kept: 2 epochs of 16
+    items in batches of 8 are 4 steps, the second epoch's last at a learning rate of 0."""
+    from procam.demo import DEMO_CHECKPOINT
+    from train.config import TrainConfig
+    from train.loop import train
+    from train.model import load_checkpoint
+
+    cfg = TrainConfig(data=str(tiny_ds), out=str(tmp_path / "run"), backbone="resnet18", weights="none", tp_size=48,
+                      frames_per_epoch=16, batch_size=8, workers=0, threads=1, val_frames=4, device="cpu", epochs=2)
+    train(cfg, progress=False)
+    ck = load_checkpoint(tmp_path / "run" / DEMO_CHECKPOINT)
+    assert ck["step"] == 4 and ck["epoch"] == 1
+    assert ck["scheduler"]["_last_lr"][0] == pytest.approx(0.0, abs=1e-12)
