@@ -84,11 +84,9 @@ class DemoConfig:
             out.append(("light_level_max", "must lie in [0, 100] (0 = the dataset's range)", self.light_level_max))
         if not self.minutes >= 0:
             out.append(("minutes", "must be >= 0 (min; 0 = no budget)", self.minutes))
-        from eval.config import POLICIES
+        from eval.config import EvalConfig
 
-        for p in self.policies:
-            if p not in POLICIES:
-                out.append(("policies", f"unknown policy; known: {', '.join(POLICIES)}", p))
+        out += [e for e in EvalConfig(policies=self.policies).check() if e[0] == "policies"]  # its names
         if "model" not in self.policies:
             out.append(("policies", "must include model (the demo trains one to compare)", " ".join(self.policies)))
         return out

@@ -133,6 +133,12 @@ def test_tagplane_kill_and_resume_with_persistent_workers(tiny_ds, tmp_path):
     assert r.returncode == 2 and "tp_prior" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
+def _tiny_tagplane(tiny_ds, out) -> dict:
+    """TrainConfig fields of a tiny tag-plane run on CPU: 16 items an epoch in batches of 8 (2 steps)."""
+    return dict(data=str(tiny_ds), out=str(out), backbone="resnet18", weights="none", tp_size=48,
+                frames_per_epoch=16, batch_size=8, workers=0, threads=1, val_frames=4, device="cpu")
+
+
 def test_a_run_from_before_the_prior_resumes(tiny_ds, tmp_path):
     """A tag-plane run whose meta has no tp_prior (every run before it existed) is a run
     without the prior: it resumes with --no-tp-prior and is refused with the prior."""
@@ -141,8 +147,7 @@ def test_a_run_from_before_the_prior_resumes(tiny_ds, tmp_path):
     from train.loop import train
     from train.model import load_checkpoint
 
-    base = dict(data=str(tiny_ds), out=str(tmp_path / "run"), backbone="resnet18", weights="none", tp_size=48,
-                frames_per_epoch=16, batch_size=8, workers=0, threads=1, val_frames=4, device="cpu")
+    base = _tiny_tagplane(tiny_ds, tmp_path / "run")
     train(TrainConfig(**base, epochs=1, tp_prior=False), progress=False)
     ck = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
     del ck["meta"]["tp_prior"]
@@ -410,9 +415,7 @@ def test_the_demos_checkpoint_holds_the_runs_last_step(tiny_ds, tmp_path):
     from train.loop import train
     from train.model import load_checkpoint
 
-    cfg = TrainConfig(data=str(tiny_ds), out=str(tmp_path / "run"), backbone="resnet18", weights="none", tp_size=48,
-                      frames_per_epoch=16, batch_size=8, workers=0, threads=1, val_frames=4, device="cpu", epochs=2)
-    train(cfg, progress=False)
+    train(TrainConfig(**_tiny_tagplane(tiny_ds, tmp_path / "run"), epochs=2), progress=False)
     ck = load_checkpoint(tmp_path / "run" / DEMO_CHECKPOINT)
     assert ck["step"] == 4 and ck["epoch"] == 1
     assert ck["scheduler"]["_last_lr"][0] == pytest.approx(0.0, abs=1e-12)
