@@ -22,7 +22,7 @@ so the highlight starts half or wholly off the tag. Its records go to
 
 Usage: .venv/bin/python benchmarks/closed_loop.py --model RUN/best.pt [--paper-model P.pt]
        [--domains default paper ...] [--trials N] [--tag-pose detector truth plane] [--out DIR]
-       [--offset-range M] [--plane-sigma S] [--stop-sigma S] [--tag-refine image-model|plain]
+       [--offset-range M] [--plane-sigma S] [--stop-sigma S] [--tag-refine image-model|plain] [--tag-noise model|none]
        [--captures N] [--flat-check PX] [--tag-frame ambient|lit] [--contradict-sigmas K]
 """
 from __future__ import annotations
@@ -115,7 +115,8 @@ def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int
         raise SystemExit("; ".join(f"{f}: {why}, got {v!r}" for f, why, v in bad))
     head = {"seed": seed, "tag_poses": list(tag_poses), "policies": list(policies), "config": str(config),
             "eps_m": ecfg.eps_m, "confirm": ecfg.confirm, "stop_sigma_m": ecfg.stop_sigma_m, "alpha": ecfg.alpha,
-            "step_rule": ecfg.step_rule, "tag_refine": ecfg.tag_refine, "captures": ecfg.captures,
+            "step_rule": ecfg.step_rule, "tag_refine": ecfg.tag_refine, "tag_noise": ecfg.tag_noise,
+            "captures": ecfg.captures,
             "flat_check_px": ecfg.flat_check_px, "tag_frame": ecfg.tag_frame,
             "contradict_sigmas": ecfg.contradict_sigmas, "square_check_m": getattr(policies.get("model"), "square_check_m", 0.0),
             "square_reader": getattr(policies.get("model"), "square_reader", None) or SQUARE_READER}
@@ -200,6 +201,9 @@ def main():
                     help="--tag-pose plane: the calibrated table plane's offset error, standard deviation (m)")
     ap.add_argument("--tag-refine", default=EvalConfig.tag_refine, choices=["image-model", "plain"],
                     help="the detector's corner refinement (EvalConfig.tag_refine)")
+    ap.add_argument("--tag-noise", default=EvalConfig.tag_noise, choices=["model", "none"],
+                    help="the detector's linearisation of the tag's frames: model (the rig's calibrated sensor "
+                         "noise, its bias removed) or none (EvalConfig.tag_noise)")
     ap.add_argument("--policies", nargs="*", default=["geometric", "structured-light", "oracle"],
                     help="baselines beside --model (none: the model alone); without --model, the baselines alone "
                          "(geometric-plain: geometric without the specular clamp)")
@@ -254,7 +258,7 @@ def main():
         policies.update(make_policies(args.policies, dof))
         tables, wall = domain_table(name, config, args.trials or n, policies, tuple(args.tag_pose), out, args.seed,
                                     args.offset_range, args.bases_samples, plane_sigma_m=args.plane_sigma,
-                                    tag_refine=args.tag_refine, stop_sigma_m=args.stop_sigma, captures=args.captures,
+                                    tag_refine=args.tag_refine, tag_noise=args.tag_noise, stop_sigma_m=args.stop_sigma, captures=args.captures,
                                     flat_check_px=args.flat_check, tag_frame=args.tag_frame,
                                     contradict_sigmas=args.contradict_sigmas)
         if args.offset_range is not None:

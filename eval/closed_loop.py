@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -133,11 +133,24 @@ def trial_capture(cfg, spec, pipe, noise_seed: int, renderer: str, captures: int
     return fr, pipe, amb
 
 
-def lit_capture(spec, fr, pipe, noise_seed: int) -> np.ndarray:
+def rig_noise(pipe, ecfg: EvalConfig):
+    """The noise of the trial's ambient frame as the rig knows it (gen.core.detect.SensorNoise:
+    its camera's shot and read noise at the locked exposure, calibrated once, and the
+    ``ecfg.captures`` frames it averages) when ``ecfg.tag_noise`` is "model", else None."""
+    from gen.core.detect import SensorNoise
+
+    if ecfg.tag_noise != "model":
+        return None
+    return SensorNoise(float(pipe.shot_noise), float(pipe.read_noise), int(ecfg.captures))
+
+
+def lit_capture(spec, fr, pipe, noise_seed: int, noise=None) -> np.ndarray:
     """(H, W, 3) sRGB uint8: the trial's tag in the projector's light alone
     (gen.core.detect.flat_field_frame of a projector-white and a projector-black frame, each
     :data:`gen.core.geometry.FLAT_CAPTURES` looks averaged), their sensor noise from streams of their own
-    (``SeedSequence(noise_seed, spawn_key=(3,))`` and ``(4,)``), so no other frame's noise changes."""
+    (``SeedSequence(noise_seed, spawn_key=(3,))`` and ``(4,)``), so no other frame's noise changes.
+    ``noise``: the rig's calibrated sensor noise (:func:`rig_noise`; its frame count is set to
+    FLAT_CAPTURES here), passed to flat_field_frame."""
     from gen.core.detect import flat_field_frame
 
     from .rig import SimRig
@@ -146,7 +159,8 @@ def lit_capture(spec, fr, pipe, noise_seed: int) -> np.ndarray:
     looks = [SimRig(spec, fr, pipe, np.random.default_rng(np.random.SeedSequence(entropy=noise_seed, spawn_key=(k,))),
                     geo.FLAT_CAPTURES).project_capture(np.full(shape, level, np.float32))
              for k, level in ((3, 1.0), (4, 0.0))]
-    return flat_field_frame(*looks)
+    return flat_field_frame(*looks, 
+                            noise=None if noise is None else replace(noise, frames=geo.FLAT_CAPTURES))
 
 
 def calibrated_plane(spec, ecfg: EvalConfig, i: int) -> tuple[np.ndarray, float]:
@@ -185,9 +199,11 @@ def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool =
     lit_first = ecfg.tag_frame == "lit"
     poses = tag_poses or (ecfg.tag_pose,)
     detected = any(p != "truth" for p in poses)  # truth alone uses no detected corners: no lit frame
-    lit = lit_capture(spec, fr, pipe, noise_seed) if detected and (ecfg.flat_check_px > 0 or lit_first) else None
+    noise = rig_noise(pipe, ecfg)
+    lit = (lit_capture(spec, fr, pipe, noise_seed, noise) if detected and (ecfg.flat_check_px > 0 or lit_first)
+           else None)
     tag_det, tag_source = find_tag_checked(amb, lit, view.tag.family, view.tag.tag_id, ecfg.flat_check_px,
-                                           lit_first, image_model=ecfg.tag_refine == "image-model")
+                                           lit_first, noise=noise, image_model=ecfg.tag_refine == "image-model")
     results = []
     for pose in poses:
         if pose == "truth":  # the policy's own error: tag pose and corners from truth

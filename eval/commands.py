@@ -19,6 +19,7 @@ EVAL_FLAGS = {"trials": ("--trials",), "policies": ("--policy",), "renderer": ("
               "step_rule": ("--step-rule",), "max_iters": ("--max-iters",),
               "success_m": ("--success",), "tag_pose": ("--tag-pose",),
               "plane_sigma_m": ("--plane-sigma",), "tag_refine": ("--tag-refine",),
+              "tag_noise": ("--tag-noise",),
               "flat_check_px": ("--flat-check",), "tag_frame": ("--tag-frame",),
               "contradict_sigmas": ("--contradict-sigmas",), "seed": ("--seed",)}
 """EvalConfig field -> its flags (``--step`` is the old name of ``--alpha``)."""

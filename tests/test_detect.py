@@ -213,14 +213,16 @@ def test_non_finite_numbers_are_refused(tmp_path):
 
 
 def _glossy_tag(glare_amp: float, gx: float, gy: float, seed: int = 0, blur: float = 0.8, falloff: float = 0.0,
-                sigma: float = 5.0, tint: tuple[float, float, float] = (1.0, 1.0, 1.0), level: float = 1.0):
+                sigma: float = 5.0, tint: tuple[float, float, float] = (1.0, 1.0, 1.0), level: float = 1.0,
+                camera=None, frames: int = 1):
     """A synthetic linear-light tag (0.55 white, 0.04 ink, on a 0.15 table) in a 240 px
     frame under a known homography, 8x supersampled (so its edges are box-filtered like a
     pixel), blurred by sigma ``blur`` px, lit with a gain of 1 + ``falloff`` * x / (the tag's
     side) (x from the tag's centre: a lamp off to one side) and by ``level`` (all the diffuse
     light), with a Gaussian reflection (sigma ``sigma`` px; ``glare_amp`` in linear units,
-    times ``tint`` per channel: the lamp's colour) at (gx, gy) and sensor noise 0.004; returns
-    (sRGB uint8 (240, 240, 3), true corners (4, 2) px)."""
+    times ``tint`` per channel: the lamp's colour) at (gx, gy) and sensor noise 0.004, or
+    ``camera`` (a CameraPipeline: its noise, ``frames`` of it averaged by camera_pipeline.capture);
+    returns (sRGB uint8 (240, 240, 3), true corners (4, 2) px)."""
     import cv2
 
     from gen.core.camera_pipeline import linear_to_srgb_u8
@@ -240,6 +242,10 @@ def _glossy_tag(glare_amp: float, gx: float, gy: float, seed: int = 0, blur: flo
     lin = level * lin * (1.0 + falloff * (xx - corners[:, 0].mean()) / side)
     bump = glare_amp * np.exp(-((xx - gx) ** 2 + (yy - gy) ** 2) / (2 * sigma ** 2))
     lin = lin[..., None] + bump[..., None] * np.asarray(tint)
+    if camera is not None:
+        from gen.core.camera_pipeline import capture
+
+        return capture(lin.astype(np.float32), camera, np.random.default_rng(seed), frames), corners
     lin = lin + np.random.default_rng(seed).normal(0, 0.004, lin.shape)
     rgb = linear_to_srgb_u8(np.clip(lin, 0, 1).astype(np.float32))
     return rgb, corners
@@ -350,6 +356,56 @@ def test_ecc_image_model_removes_the_blur_and_light_falloff_bias(blur, falloff):
         assert np.abs(plain - truth).max() > 0.25  # the dark side pulls the plain fit
     else:
         assert side(plain) / side(truth) - 1 < -1.5e-4  # blur shrinks the plain fit
+
+
+#: The pseudo-real proxy's sensor noise (configs/pseudo_real.toml: shot 0.006-0.01, read 0.008-0.012).
+PROXY_NOISE = dict(shot_noise=0.008, read_noise=0.010)
+
+
+@pytest.mark.parametrize("frames", [1, 8])
+def test_unbiased_linear_reads_a_noisy_dark_level_as_its_light(frames):
+    """Known answer: a uniform patch of true linear level x through the camera pipeline (the
+    proxy's noise, clipped at black, 8-bit sRGB, ``frames`` averaged) reads x on average through
+    gen.core.detect.unbiased_linear, at every level from black to 0.3. Measured within 1.2e-4;
+    the bound 3e-4 is the patch mean's own scatter (std about 4e-5 over 120 000 values) plus
+    the table's normal approximation of an 8-frame mean. The plain linearisation reads the
+    dark levels 2-4e-3 too bright (the clip), which the bound 1.5e-3 separates."""
+    from gen.core import detect as D
+    from gen.core.camera_pipeline import CameraPipeline, capture, srgb_to_linear
+
+    cam = CameraPipeline(**PROXY_NOISE)
+    noise = D.SensorNoise(cam.shot_noise, cam.read_noise, frames)
+    for i, x in enumerate((0.0, 0.002, 0.01, 0.05, 0.3)):
+        img = capture(np.full((200, 200, 3), x, np.float32), cam, np.random.default_rng(i), frames)
+        assert abs(float(D.unbiased_linear(img, noise).mean()) - x) < 3e-4, (x, frames)
+        if x <= 0.002:
+            assert float(srgb_to_linear(img).mean()) - x > 1.5e-3, (x, frames)
+    assert np.array_equal(D.unbiased_linear(img, None), srgb_to_linear(img))
+
+
+def test_the_noise_model_removes_a_dark_tags_size_bias():
+    """A tag whose paper is at 0.055 of full scale (the proxy's dark ambient frames: a camera
+    metered for the projector's highlight) under the proxy's noise, 8 frames averaged: the
+    clip at black lifts the ink's mean more than the edge's, so the plain fit sees the black
+    square 8.4-9.3e-4 of its side larger (noise seeds 0-2): 0.8 mm of depth at 0.9 m, which
+    δz·b/Z carries into the closed loop's final error. With the camera's noise
+    model (SensorNoise, frames 8) the same fit was measured at +0.7 to +1.4e-4; the bound is
+    3e-4, and the plain fit's bias stays above 6e-4."""
+    from gen.core import detect as D
+    from gen.core.camera_pipeline import CameraPipeline
+
+    def side(c):
+        return float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+
+    cam = CameraPipeline(**PROXY_NOISE)
+    noise = D.SensorNoise(cam.shot_noise, cam.read_noise, 8)
+    for seed in (0, 1):
+        rgb, truth = _glossy_tag(0.0, 0, 0, seed, blur=1.0, level=0.1, camera=cam, frames=8)
+        (det,) = [d for d in D.detect_tags(rgb, "tag36h11") if d.tag_id == 3]
+        plain = D.refine_corners_ecc(rgb, det)
+        fitted = D.refine_corners_ecc(rgb, det, noise=noise)
+        assert side(plain) / side(truth) - 1 > 6e-4, seed
+        assert abs(side(fitted) / side(truth) - 1) < 3e-4, seed
 
 
 def test_tag_depth_error_sign_and_size(small_spec):

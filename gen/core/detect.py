@@ -6,6 +6,8 @@ corner order (top-left, top-right, bottom-right, bottom-left of the marker).
 from __future__ import annotations
 
 import dataclasses
+import functools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -14,7 +16,7 @@ import numpy as np
 
 from gen.core import geometry as geo
 from gen.core.geometry import FLAT_CHECK_PX
-from gen.core.camera_pipeline import srgb_to_linear
+from gen.core.camera_pipeline import linear_to_srgb_u8, srgb_to_linear
 from gen.core.tagimage import (SPECULAR_CLAMP, aruco_dictionary, specular_free_ambient, tag_marker, tag_pattern,
                                tag_plane_crop_matrix)
 
@@ -39,9 +41,87 @@ def cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
+#: Rec. 709 luminance weights of linear R, G, B.
+LUMA_709 = np.array([0.2126, 0.7152, 0.0722], np.float32)
+
+
 def linear_luma(image_rgb_u8: np.ndarray) -> np.ndarray:
     """Linear-light Rec. 709 luminance (H, W) float32 of an sRGB uint8 image."""
-    return srgb_to_linear(image_rgb_u8) @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+    return srgb_to_linear(image_rgb_u8) @ LUMA_709
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """The noise in an image from a camera whose sensor noise a rig calibrated at its locked
+    exposure (a photon transfer curve): each frame's linear value x (full scale 1, before its
+    8-bit sRGB encoding) carries noise of std sqrt(shot * x + read**2)
+    (gen.core.camera_pipeline's model), and the image is the rounded mean of ``frames`` frames."""
+
+    shot: float
+    """Shot noise: variance per unit of linear signal (full scale 1)."""
+    read: float
+    """Read noise: std (linear, full scale 1)."""
+    frames: int = 1
+    """Camera frames averaged in the image (count)."""
+
+
+#: :func:`unbiased_linear`'s design grid: true linear values (full scale 1) and their count.
+RESPONSE_RANGE = (0.0, 1.0)
+RESPONSE_STEPS = 1024
+
+
+def _phi(z: np.ndarray) -> np.ndarray:
+    """The standard normal CDF, elementwise (float64)."""
+    return 0.5 * (1.0 + np.vectorize(math.erf, otypes=[np.float64])(np.asarray(z, np.float64) / math.sqrt(2.0)))
+
+
+@functools.lru_cache(maxsize=64)
+def _unbiased_lut(shot: float, read: float, frames: int) -> np.ndarray:
+    """(256,) float64: the linear value to read for each 8-bit sRGB level k of a frame that is
+    the rounded mean of ``frames`` noisy frames, chosen so that its expectation is the true
+    value x: sum_k P(k | x) h(k) = x over :data:`RESPONSE_RANGE` (least squares, tied weakly to
+    plain linearisation where a level is rare).
+
+    One frame's level: x plus Gaussian noise of std sqrt(shot x + read**2), clipped to [0, 1],
+    8-bit sRGB: P(k | x) from the normal CDF at the linear edges of level k. The mean of
+    ``frames`` of them, rounded, is taken as normal with that level's mean and variance over
+    ``frames`` (JPEG left out)."""
+    x = np.linspace(*RESPONSE_RANGE, RESPONSE_STEPS)
+    std = np.sqrt(shot * x + read ** 2)[:, None]
+    k = np.arange(256, dtype=np.float64)
+    plain = srgb_to_linear(np.arange(256, dtype=np.uint8)).astype(np.float64)
+    lo = srgb_to_linear(np.clip((k - 0.5) / 255.0, 0, 1).astype(np.float32)).astype(np.float64)
+    lo[0] = -np.inf
+    hi = np.append(lo[1:], np.inf)
+    P = _phi((hi[None] - x[:, None]) / std) - _phi((lo[None] - x[:, None]) / std)
+    if frames > 1:
+        m = P @ k
+        sd = np.sqrt(np.clip(P @ k ** 2 - m ** 2, 1e-12, None) / frames)[:, None]
+        e_hi = np.append(k[:-1] + 0.5, np.inf)[None]
+        e_lo = np.insert(k[1:] - 0.5, 0, -np.inf)[None]
+        P = _phi((e_hi - m[:, None]) / sd) - _phi((e_lo - m[:, None]) / sd)
+    lam = 1e-3
+    A = np.concatenate([P, lam * np.eye(256)])
+    rhs = np.concatenate([x, lam * plain])
+    return np.linalg.lstsq(A, rhs, rcond=None)[0]
+
+
+def unbiased_linear(image_rgb_u8: np.ndarray, noise: SensorNoise | None) -> np.ndarray:
+    """Linear light (H, W, 3) float32 of an sRGB uint8 frame (the rounded mean of
+    ``noise.frames`` camera frames), read so that the camera's noise leaves no bias in it.
+
+    Each frame's noisy value is clipped at black and encoded to 8 bits of sRGB before it is
+    averaged, so the plain linearisation of a dark pixel reads brighter than its light (the
+    clip) and that of a mid one darker (the encoding is concave): a level-dependent bias that
+    no number of frames averages out, and that moves a blurred edge. On synthetic tags whose
+    paper is at 0.055 of full scale (read noise 0.01) it made the tag look 9e-4 of its side
+    larger over 8 frames (tests/test_detect.py; docs/design.md, "The camera's noise floor").
+    Each 8-bit level is read through :func:`_unbiased_lut`, whose expectation is the true
+    value; None: plain :func:`srgb_to_linear`."""
+    if noise is None:
+        return srgb_to_linear(image_rgb_u8)
+    lut = _unbiased_lut(float(noise.shot), float(noise.read), int(noise.frames)).astype(np.float32)
+    return lut[np.asarray(image_rgb_u8, np.uint8)]
 
 
 def linear_gray(image_rgb_u8: np.ndarray) -> np.ndarray:
@@ -342,7 +422,8 @@ def highlight_corners(image_rgb_u8: np.ndarray, reference_corners: np.ndarray,
 
 def refine_corners_ecc(image_rgb_u8: np.ndarray, det: Detection, family: str = "tag36h11",
                        max_shift_px: float | None = None, max_shift_glare_px: float = 4.0,
-                       mask_glare: bool = True, image_model: bool = True) -> np.ndarray:
+                       mask_glare: bool = True, image_model: bool = True,
+                       noise: SensorNoise | None = None) -> np.ndarray:
     """Sub-pixel tag corners from all of the tag's edges: ECC alignment of its own pattern.
 
     The tag's known bit pattern (with half a cell of white margin) is warped onto the image by
@@ -365,7 +446,8 @@ def refine_corners_ecc(image_rgb_u8: np.ndarray, det: Detection, family: str = "
     1 px: a homography that slips a whole cell is a wrong alignment, while the detector's own
     corners on a dark, noisy frame were measured up to 1.2 px off; ``max_shift_glare_px``
     with glare: the reflection drags the detector's own corners, by up to about 4 px on the
-    pseudo-real domain's glossy tags).
+    pseudo-real domain's glossy tags). ``noise``: the camera's calibrated sensor noise; the
+    fit then runs on :func:`unbiased_linear` light (None: plain linearisation).
     """
     from gen.core.tagimage import CELLS
 
@@ -382,11 +464,10 @@ def refine_corners_ecc(image_rgb_u8: np.ndarray, det: Detection, family: str = "
     a, b = m - 0.5, m + cells * ppc - 0.5  # the black square's edges in template pixels
     sq = np.array([[a, a], [b, a], [b, b], [a, b]], np.float32)
     H0 = cv2.getPerspectiveTransform(sq, c0.astype(np.float32))
-    lin = linear_luma(image_rgb_u8)
     # ECC on a crop around the tag keeps it fast
     x0, y0 = np.floor(c0.min(axis=0) - 3 * edge / cells).astype(int).clip(0)
     x1, y1 = np.ceil(c0.max(axis=0) + 3 * edge / cells).astype(int)
-    crop = np.ascontiguousarray(lin[y0:y1, x0:x1])
+    crop = np.ascontiguousarray(unbiased_linear(np.asarray(image_rgb_u8)[y0:y1, x0:x1], noise) @ LUMA_709)
     T = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64)
     warp = (T @ H0).astype(np.float32)
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-6)
@@ -549,18 +630,19 @@ def _metered_grays(image_rgb_u8: np.ndarray) -> list[np.ndarray]:
 
 def find_tag(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: bool = True,
              scales: tuple[float, ...] = (1.0, 2.0, 0.5), mask_glare: bool = True,
-             image_model: bool = True, channels: bool = True, max_shift_px: float | None = None) -> np.ndarray | None:
+             image_model: bool = True, channels: bool = True, max_shift_px: float | None = None,
+             noise: SensorNoise | None = None) -> np.ndarray | None:
     """Corners (4, 2) px of tag ``tag_id`` (None: the first tag found) in an sRGB uint8 frame,
     as a rig finds it; or None. :func:`find_tag_detection`'s corners."""
     det = find_tag_detection(image_rgb_u8, family, tag_id, ecc=ecc, scales=scales, mask_glare=mask_glare,
-                             image_model=image_model, channels=channels, max_shift_px=max_shift_px)
+                             image_model=image_model, channels=channels, max_shift_px=max_shift_px, noise=noise)
     return None if det is None else det.corners_px
 
 
 def find_tag_detection(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: bool = True,
                        scales: tuple[float, ...] = (1.0, 2.0, 0.5), mask_glare: bool = True,
                        image_model: bool = True, channels: bool = True,
-                       max_shift_px: float | None = None) -> Detection | None:
+                       max_shift_px: float | None = None, noise: SensorNoise | None = None) -> Detection | None:
     """Tag ``tag_id`` (None: the first tag found, whichever pass finds it) in an sRGB uint8
     frame as a rig finds it: its id and corners (4, 2) px; or None.
 
@@ -577,7 +659,8 @@ def find_tag_detection(image_rgb_u8: np.ndarray, family: str, tag_id: int | None
     ``ecc``: refine at full resolution with :func:`refine_corners_ecc`, on the luma whichever
     pass found the tag (``mask_glare``: without the pixels a reflection brightened;
     ``image_model``: against a template blurred and lit like the image; ``max_shift_px``: the
-    most ECC may move a detected corner, default a quarter of a cell).
+    most ECC may move a detected corner, default a quarter of a cell; ``noise``: the camera's
+    calibrated sensor noise, whose bias ECC's light then leaves out, :func:`unbiased_linear`).
     """
     def hit(dets, s):
         for d in dets:
@@ -604,10 +687,17 @@ def find_tag_detection(image_rgb_u8: np.ndarray, family: str, tag_id: int | None
     if det is None or not ecc:
         return det
     return Detection(det.tag_id, refine_corners_ecc(image_rgb_u8, det, family, max_shift_px=max_shift_px,
-                                                    mask_glare=mask_glare, image_model=image_model))
+                                                    mask_glare=mask_glare, image_model=image_model,
+                                                    noise=noise))
 
 
-def flat_field_frame(flat_rgb_u8: np.ndarray, dark_rgb_u8: np.ndarray) -> np.ndarray:
+#: :func:`flat_field_frame` with a noise model: the linear level (full scale 1) its black is
+#: lifted to, so the difference's noise around the ink is kept rather than clipped at 0 (which
+#: lifts the ink's mean, the bias :func:`unbiased_linear` removes from each frame).
+LIT_PEDESTAL = 0.05
+
+
+def flat_field_frame(flat_rgb_u8: np.ndarray, dark_rgb_u8: np.ndarray, noise: SensorNoise | None = None) -> np.ndarray:
     """(H, W, 3) sRGB uint8: the scene in the projector's light alone.
 
     ``flat_rgb_u8`` is a frame with the projector showing white, ``dark_rgb_u8`` one with it
@@ -618,12 +708,19 @@ def flat_field_frame(flat_rgb_u8: np.ndarray, dark_rgb_u8: np.ndarray) -> np.nda
     the table's"). It is scaled so its 99.5th percentile is half of full scale: the tag's
     paper is among the brightest things the projector lights, and clipping it (the 99.5th
     percentile at full scale) moved the corners 0.2 px inwards, +1 mm of δz·b/Z
-    (docs/design.md, "The tag in the projector's light")."""
-    from gen.core.camera_pipeline import linear_to_srgb_u8
+    (docs/design.md, "The tag in the projector's light").
 
-    d = np.clip(srgb_to_linear(flat_rgb_u8) - srgb_to_linear(dark_rgb_u8), 0.0, None)
+    ``noise`` (the camera's calibrated sensor noise): each frame is linearised by
+    :func:`unbiased_linear`, and the scaled difference is lifted by :data:`LIT_PEDESTAL` before
+    it is clipped, so that neither frame's noise floor nor the difference's clip biases the
+    ink's level (docs/design.md, "The camera's noise floor"). None: as before, bit for bit."""
+    if noise is None:
+        d = np.clip(srgb_to_linear(flat_rgb_u8) - srgb_to_linear(dark_rgb_u8), 0.0, None)
+        s = float(np.quantile(d, 0.995))
+        return linear_to_srgb_u8(0.5 * d / s if s > 0 else d)
+    d = unbiased_linear(flat_rgb_u8, noise) - unbiased_linear(dark_rgb_u8, noise)
     s = float(np.quantile(d, 0.995))
-    return linear_to_srgb_u8(0.5 * d / s if s > 0 else d)
+    return linear_to_srgb_u8(np.clip(LIT_PEDESTAL + 0.5 * d / (s if s > 0 else 1.0), 0.0, None))
 
 
 def checked_corners(ambient_px: np.ndarray | None, lit_px: np.ndarray | None,
@@ -644,7 +741,7 @@ def checked_corners(ambient_px: np.ndarray | None, lit_px: np.ndarray | None,
 
 def find_tag_checked(ambient_rgb_u8: np.ndarray, lit_rgb_u8: np.ndarray | None, family: str,
                      tag_id: int | None, check_px: float = FLAT_CHECK_PX, lit_first: bool = False,
-                     **kw) -> tuple[np.ndarray | None, str]:
+                     noise: SensorNoise | None = None, **kw) -> tuple[np.ndarray | None, str]:
     """``(corners (4, 2) px or None, source)``: the tag found in the ambient frame, checked
     against the same tag found in the projector's light alone (``lit_rgb_u8``, a
     :func:`flat_field_frame`), by :func:`checked_corners` (``lit_first``: the lit frame's
@@ -652,8 +749,11 @@ def find_tag_checked(ambient_rgb_u8: np.ndarray, lit_rgb_u8: np.ndarray | None, 
 
     Each frame's corners come from :func:`find_tag` (``kw``: its options); the lit frame is
     searched only when there is one and ``check_px`` > 0 or ``lit_first``. A lamp's reflection
-    across a glossy tag drags the ambient's corners by pixels and is absent from the lit frame."""
-    amb = find_tag(ambient_rgb_u8, family, tag_id, **kw)
+    across a glossy tag drags the ambient's corners by pixels and is absent from the lit frame.
+    ``noise`` (the camera's calibrated sensor noise) refines the ambient's corners on
+    :func:`unbiased_linear` light; the lit frame, a difference already made without that bias
+    (:func:`flat_field_frame`'s ``noise``), is refined as it is."""
+    amb = find_tag(ambient_rgb_u8, family, tag_id, noise=noise, **kw)
     lit = (find_tag(lit_rgb_u8, family, tag_id, **kw)
            if lit_rgb_u8 is not None and (check_px > 0 or lit_first) else None)
     return checked_corners(amb, lit, check_px, lit_first)
