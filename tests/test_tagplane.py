@@ -306,9 +306,20 @@ def test_predict_cli_tagplane_known_answer(small_spec, compositor, tmp_path):
     out = json.loads(r.stdout)
     lit_corners = find_tag(flat_field_frame(flat, amb), "tag36h11", small_spec.tag.tag_id)
     assert out["tag_source"] == "flat" and np.array_equal(out["tag_corners_px"], lit_corners.tolist())
+    # --sensor-noise (the camera's calibrated noise): the ambient's corners as find_tag reads
+    # them with that noise model, which moves them on this noisy frame
+    from gen.core.detect import SensorNoise
+
+    r = run_cli(*base, "--sensor-noise", "0.008", "0.01", "--frames", "2")
+    assert r.returncode == 0, r.stderr
+    want = find_tag(amb, "tag36h11", None, noise=SensorNoise(0.008, 0.01, 2))
+    assert np.array_equal(json.loads(r.stdout)["tag_corners_px"], want.tolist())
+    assert not np.array_equal(want, corners)
     cv2.imwrite(str(tmp_path / "small.png"), cv2.cvtColor(flat[:-2], cv2.COLOR_RGB2BGR))
     for extra, field in ((("--flat", tmp_path / "small.png"), "--flat"),
-                         (("--flat", tmp_path / "flat.png", "--flat-check", "-1"), "--flat-check")):
+                         (("--flat", tmp_path / "flat.png", "--flat-check", "-1"), "--flat-check"),
+                         (("--sensor-noise", "-1", "0.01"), "--sensor-noise"),
+                         (("--sensor-noise", "0.008", "0.01", "--frames", "0"), "--frames")):
         r = run_cli(*base, *extra)
         assert r.returncode == 2 and field in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
 

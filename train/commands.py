@@ -69,7 +69,8 @@ def run_predict(args) -> int:
                                    ambient_path=args.ambient, rig_path=args.rig, tag_id=args.tag_id,
                                    square_check_m=args.square_check, square_reader=args.square_reader,
                                    flat_path=args.flat, flat_check_px=args.flat_check,
-                                   tag_frame=args.tag_frame), indent=1))
+                                   tag_frame=args.tag_frame, sensor_noise=args.sensor_noise,
+                                   frames=args.frames), indent=1))
     return 0
 
 
@@ -95,6 +96,12 @@ def register(sub) -> None:
                    help="with --flat: lit takes the tag's corners from the projector's light alone wherever it "
                         "finds the tag; ambient, the ambient's, checked by --flat-check "
                         f"(gen.core.geometry.TAG_FRAME; default {TAG_FRAME})")
+    p.add_argument("--sensor-noise", type=float, nargs=2, metavar=("SHOT", "READ"),
+                   help="tagplane models: the camera's calibrated sensor noise at this exposure (std "
+                        "sqrt(SHOT * x + READ**2) of a linear value x, full scale 1); the tag's images are then "
+                        "read without the bias it leaves at black (gen.core.detect.SensorNoise; default: plain)")
+    p.add_argument("--frames", type=int, default=1,
+                   help="with --sensor-noise: camera frames averaged in each image (default 1)")
     p.add_argument("--square-check", type=float, default=SQUARE_CHECK_M,
                    help="tagplane models: where the network's fine displacement and the square fit's lie farther "
                         "apart than this (m), the fit's is given, with that distance as the expected error "

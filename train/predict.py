@@ -132,7 +132,8 @@ def _rig_json(path) -> dict:
 def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambient_path=None, rig_path=None,
                   tag_id=None, tag_family="tag36h11", square_check_m: float | None = None,
                   square_reader: str | None = None, flat_path=None, flat_check_px: float | None = None,
-                  tag_frame: str | None = None) -> dict:
+                  tag_frame: str | None = None, sensor_noise: tuple[float, float] | None = None,
+                  frames: int = 1) -> dict:
     """One image -> JSON-ready dict. Paper-formulation models: the correction. Tag-plane
     models (need ``ambient_path``, the same view with the projector black): the highlight's
     displacement in the tag plane (m), its visibility and the expected error; with
@@ -144,7 +145,11 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
     the same view with the projector white, against which the ambient's tag corners are
     checked (gen.core.detect.find_tag_checked; ``flat_check_px`` px, None: FLAT_CHECK_PX, 0 = off),
     or with ``tag_frame`` "lit" (None: gen.core.geometry.TAG_FRAME) taken from the lit frame
-    wherever it finds the tag."""
+    wherever it finds the tag. ``sensor_noise`` (shot, read: the camera's calibrated noise,
+    gen.core.detect.SensorNoise; None: plain linearisation) with ``frames`` (camera frames
+    averaged in each image): the tag's frames are read without the bias that noise leaves
+    (gen.core.detect.unbiased_linear; docs/design.md, "The camera's noise floor")."""
+    from gen.core.detect import SensorNoise
     from gen.core.geometry import FLAT_CHECK_PX, TAG_FRAME
     from gen.core.squarefit import SQUARE_CHECK_M, SQUARE_READER, reader_problem
 
@@ -155,6 +160,15 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
     if tag_frame not in ("ambient", "lit"):
         raise ProcamError("--tag-frame", "must be ambient or lit", tag_frame)
     lit_first = tag_frame == "lit"
+    if not (isinstance(frames, int) and frames >= 1):
+        raise ProcamError("--frames", "must be an integer >= 1", frames)
+    noise = None
+    if sensor_noise is not None:
+        shot, read = (float(v) for v in sensor_noise)
+        if not (shot >= 0 and read >= 0 and shot + read > 0):
+            raise ProcamError("--sensor-noise", "must be SHOT READ, both >= 0 and not both 0 "
+                              "(linear, full scale 1)", f"{shot:g} {read:g}")
+        noise = SensorNoise(shot, read, frames)
 
     square_check_m = SQUARE_CHECK_M if square_check_m is None else square_check_m
     square_reader = SQUARE_READER if square_reader is None else square_reader
@@ -187,8 +201,8 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
         if flat.shape != img.shape:
             raise ProcamError("--flat", f"must have the image's size {img.shape[1]}x{img.shape[0]}",
                               f"{flat.shape[1]}x{flat.shape[0]}")
-        lit = flat_field_frame(flat, amb)
-    det = find_tag_detection(amb, tag_family, tag_id)  # tag_id None: the first found, whose id tells its cells
+        lit = flat_field_frame(flat, amb, noise)
+    det = find_tag_detection(amb, tag_family, tag_id, noise=noise)  # tag_id None: the first found, whose id tells its cells
     lit_det = (find_tag_detection(lit, tag_family, tag_id if det is None else det.tag_id)
                if lit is not None and (flat_check_px > 0 or lit_first) else None)
     if det is None and lit_det is None:
