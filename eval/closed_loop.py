@@ -139,7 +139,7 @@ def rig_noise(pipe, ecfg: EvalConfig):
     ``ecfg.captures`` frames it averages) when ``ecfg.tag_noise`` is "model", else None."""
     from gen.core.detect import SensorNoise
 
-    if ecfg.tag_noise != "model":
+    if ecfg.tag_noise != "model" or not pipe.is_noisy:
         return None
     return SensorNoise(float(pipe.shot_noise), float(pipe.read_noise), int(ecfg.captures))
 

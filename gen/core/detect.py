@@ -117,8 +117,8 @@ def unbiased_linear(image_rgb_u8: np.ndarray, noise: SensorNoise | None) -> np.n
     paper is at 0.055 of full scale (read noise 0.01) it made the tag look 9e-4 of its side
     larger over 8 frames (tests/test_detect.py; docs/design.md, "The camera's noise floor").
     Each 8-bit level is read through :func:`_unbiased_lut`, whose expectation is the true
-    value; None: plain :func:`srgb_to_linear`."""
-    if noise is None:
+    value; None, or a noiseless camera: plain :func:`srgb_to_linear`."""
+    if noise is None or not noise.shot > 0 and not noise.read > 0:
         return srgb_to_linear(image_rgb_u8)
     lut = _unbiased_lut(float(noise.shot), float(noise.read), int(noise.frames)).astype(np.float32)
     return lut[np.asarray(image_rgb_u8, np.uint8)]
