@@ -103,13 +103,14 @@ class EvalConfig:
     image-model: ECC against a template blurred and lit like the image (the tag's blur σ, px,
     and an affine light across it are fitted); plain: the previous release's ECC, a sharp
     template with one gain and offset (docs/design.md, "The closed loop's error budget", term 2)."""
-    tag_noise: Literal["model", "none"] = "none"
+    tag_noise: Literal["model", "none"] = "model"
     """How the detector reads light from the tag's frames. model: the rig knows its camera's
     sensor noise (a photon-transfer calibration at the locked exposure; in simulation the
     camera pipeline's shot and read noise), and the ambient's and the lit frame's values are
     corrected for the bias that noise leaves after clipping and 8-bit sRGB encoding before the
     corners are refined (gen.core.detect.unbiased_linear, flat_field_frame's ``noise``);
-    none: plain sRGB linearisation (docs/design.md, "The camera's noise floor")."""
+    none: plain sRGB linearisation, the default until rule 11 kept the model (docs/design.md,
+    "The camera's noise floor")."""
 
     def check(self):
         out = []
