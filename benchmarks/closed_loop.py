@@ -100,7 +100,7 @@ def _record(r) -> dict:
 def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int, offset_range_m=None,
                  bases_samples: int | None = None, **loop):
     """One domain's trials (resumable: --out/<domain>.jsonl) and its summary per tag pose.
-    ``loop``: EvalConfig fields (plane_sigma_m, tag_refine, stop_sigma_m, captures, flat_check_px,
+    ``loop``: EvalConfig fields (plane_sigma_m, tag_refine, tag_noise, stop_sigma_m, captures, flat_check_px,
     tag_frame, contradict_sigmas); returns ``({pose: summary}, wall s)``."""
     from tqdm import tqdm
 
