@@ -258,7 +258,8 @@ def main():
         policies.update(make_policies(args.policies, dof))
         tables, wall = domain_table(name, config, args.trials or n, policies, tuple(args.tag_pose), out, args.seed,
                                     args.offset_range, args.bases_samples, plane_sigma_m=args.plane_sigma,
-                                    tag_refine=args.tag_refine, tag_noise=args.tag_noise, stop_sigma_m=args.stop_sigma, captures=args.captures,
+                                    tag_refine=args.tag_refine, tag_noise=args.tag_noise, stop_sigma_m=args.stop_sigma,
+                                    captures=args.captures,
                                     flat_check_px=args.flat_check, tag_frame=args.tag_frame,
                                     contradict_sigmas=args.contradict_sigmas)
         if args.offset_range is not None:

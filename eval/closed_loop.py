@@ -159,8 +159,7 @@ def lit_capture(spec, fr, pipe, noise_seed: int, noise=None) -> np.ndarray:
     looks = [SimRig(spec, fr, pipe, np.random.default_rng(np.random.SeedSequence(entropy=noise_seed, spawn_key=(k,))),
                     geo.FLAT_CAPTURES).project_capture(np.full(shape, level, np.float32))
              for k, level in ((3, 1.0), (4, 0.0))]
-    return flat_field_frame(*looks, 
-                            noise=None if noise is None else replace(noise, frames=geo.FLAT_CAPTURES))
+    return flat_field_frame(*looks, noise=None if noise is None else replace(noise, frames=geo.FLAT_CAPTURES))
 
 
 def calibrated_plane(spec, ecfg: EvalConfig, i: int) -> tuple[np.ndarray, float]:

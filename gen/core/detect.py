@@ -714,13 +714,10 @@ def flat_field_frame(flat_rgb_u8: np.ndarray, dark_rgb_u8: np.ndarray, noise: Se
     :func:`unbiased_linear`, and the scaled difference is lifted by :data:`LIT_PEDESTAL` before
     it is clipped, so that neither frame's noise floor nor the difference's clip biases the
     ink's level (docs/design.md, "The camera's noise floor"). None: as before, bit for bit."""
-    if noise is None:
-        d = np.clip(srgb_to_linear(flat_rgb_u8) - srgb_to_linear(dark_rgb_u8), 0.0, None)
-        s = float(np.quantile(d, 0.995))
-        return linear_to_srgb_u8(0.5 * d / s if s > 0 else d)
     d = unbiased_linear(flat_rgb_u8, noise) - unbiased_linear(dark_rgb_u8, noise)
     s = float(np.quantile(d, 0.995))
-    return linear_to_srgb_u8(np.clip(LIT_PEDESTAL + 0.5 * d / (s if s > 0 else 1.0), 0.0, None))
+    pedestal = 0.0 if noise is None else LIT_PEDESTAL
+    return linear_to_srgb_u8(np.clip(pedestal + (0.5 * d / s if s > 0 else d), 0.0, None))
 
 
 def checked_corners(ambient_px: np.ndarray | None, lit_px: np.ndarray | None,
