@@ -63,6 +63,10 @@ def run_gap(args) -> int:
                      device=args.device)
     for name, v in res["open_loop"].items():
         print(f"{name:>5}: open-loop L2 median {v['l2_mm']['median']:.2f} mm over {v['frames']} frames")
+        if "against_truth" in v:  # a PROXY's ground truth: the model's error and its labels' apart
+            m, lab = v["against_truth"]["model"], v["against_truth"]["labels"]
+            print(f"{'':>5}  against the true displacement: the model {m['l2_mm']['median']:.2f} mm median, "
+                  f"the labels (the recording rig's aim) {lab['l2_mm']['median']:.2f} mm")
     for kind, block in res["features"].items():
         for name, b in block.items():
             if b:

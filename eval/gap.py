@@ -182,6 +182,32 @@ def axis_errors(preds_m: np.ndarray, labels_m: np.ndarray, axes) -> dict:
     return out
 
 
+def true_labels(dom: Domain, axes) -> np.ndarray | None:
+    """(N, n) m: for a PROXY capture whose frames carry their ground truth (``proxy_truth``,
+    gen.sim2real.capture.proxy_truth), the correction each frame's image actually calls for:
+    the highlight's true displacement from the tag (gen.core.detect.highlight_displacement of
+    the true corners) through the shared Jacobian with the frame's believed extrinsic and its
+    detected tag pose, as a prediction is (so the two differ only in the displacement read).
+    A capture's label is the offset its rig injected, relative to the tag pose *its* detector
+    found: where that pose is off, the highlight lands off by more than the offset and the
+    label misses the difference. None where a row has no truth or the dof is not ``xy`` (a
+    displacement in the tag plane does not give z or a rotation)."""
+    if list(axes) != ["x", "y"] or not dom.rows or not all("proxy_truth" in r for r in dom.rows):
+        return None
+    from gen.core.detect import highlight_displacement, tag_pose_from_corners
+    from gen.core.geometry import correction_from_displacement
+
+    out = []
+    for r, c in zip(dom.rows, dom.corners):
+        t, size = r["proxy_truth"], r["tag_size_m"]
+        d = highlight_displacement(np.asarray(t["highlight_corners_px"], float), np.asarray(t["tag_corners_px"], float),
+                                   size)
+        T_cam_from_tag = tag_pose_from_corners(np.asarray(c, float), np.asarray(r["K_cam"], float), size)
+        out.append(correction_from_displacement(d, T_cam_from_tag, np.asarray(r["T_proj_from_cam_believed"], float),
+                                                "xy"))
+    return np.array(out)
+
+
 def per_frame(dom: Domain, axes) -> list[dict]:
     """One record per frame of a domain, in its rows' order: ``frame`` (path in its set),
     ``sequence`` (the scene for a synthetic set), ``step``, ``label`` and ``error`` over the
@@ -349,8 +375,15 @@ def gap_report(model_path, real_root, out, sim_root=None, twin_root=None, cfg: G
            "twin": None if twin_root is None else str(twin_root), "config": dataclasses.asdict(cfg),
            "versions": versions(), "axes": pred.axes, "open_loop": {}, "features": {}, "imagenet": inet_status}
     for d in doms:
-        res["open_loop"][d.name] = dict(axis_errors(d.preds_m, np.array([r["label"] for r in d.rows]), pred.axes),
+        labels = np.array([r["label"] for r in d.rows])
+        res["open_loop"][d.name] = dict(axis_errors(d.preds_m, labels, pred.axes),
                                         tag_misses=d.tag_misses, per_frame=per_frame(d, pred.axes))
+        true = true_labels(d, pred.axes) if d.name == "real" else None
+        if true is not None:  # a PROXY's truth: the model's error and the labels' own, apart
+            res["open_loop"][d.name]["against_truth"] = {
+                "model": axis_errors(d.preds_m, true, pred.axes), "labels": axis_errors(true, labels, pred.axes)}
+            for rec, t in zip(res["open_loop"][d.name]["per_frame"], true):
+                rec["true_label"] = (t * 1e3).tolist()
     pairs_feats = []
     if "sim" in by:
         pairs_feats += [("sim_vs_real", by["sim"], real), ("sim_half_vs_half", None, by["sim"])]
@@ -414,10 +447,17 @@ def write_html(res: dict, out: Path, worst_imgs) -> Path:
     axes = res["axes"]
     ol = res["open_loop"]
     head = "".join(f"<th>{a} MAE</th><th>{a} bias</th>" for a in axes)
+    table = []
+    for n, v in ol.items():
+        table.append((n, v))
+        for k, what in (("model", "the model against the true displacement"),
+                         ("labels", "the labels against it (the recording rig's aim)")):
+            if k in v.get("against_truth", {}):
+                table.append((f"{n}: {what}", dict(v["against_truth"][k], tag_misses=v.get("tag_misses", 0))))
     rows = "".join(
         f"<tr><td>{html.escape(n)}</td><td>{v['frames']}</td><td>{v.get('tag_misses', 0)}</td>"
         + "".join(f"<td>{_f(v[a]['mae'])}</td><td>{_f(v[a]['bias'])}</td>" for a in axes)
-        + f"<td>{_f(v['l2_mm']['median'])}</td><td>{_f(v['l2_mm']['p95'])}</td></tr>" for n, v in ol.items())
+        + f"<td>{_f(v['l2_mm']['median'])}</td><td>{_f(v['l2_mm']['p95'])}</td></tr>" for n, v in table)
     worst = ""
     for n, v in ol.items():
         pf = sorted(v.get("per_frame", []), key=lambda f: -f["error_l2_mm"])[:res["config"]["worst"]]

@@ -82,6 +82,8 @@ def test_import_accepts_the_pseudo_real_set(world):
         q, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), cap.K_cam, np.asarray(meta["undistorted_from"]))
         moved.append(np.linalg.norm(q.reshape(-1, 2) - t, axis=1))
         assert np.allclose(r["label"], -np.asarray(r["offset"]))
+        # the proxy's ground truth came along, for procam gap's model-versus-labels split
+        assert r["proxy_truth"] == {k: truth[r["source_image"]][k] for k in ("highlight_corners_px", "tag_corners_px")}
         # the projector-white image came along; the corners are the ambient's or the lit frame's
         assert (world["real"] / r["flat"]).is_file() and (world["real"] / r["dark"]).is_file()
         assert r["tag_corners_source"] in ("detector", "detector-lit")
@@ -384,3 +386,45 @@ def test_gap_with_a_tag_plane_model_known_answer(world, tmp_path):
     assert len(res["open_loop"]["sim"]["per_frame"]) == res["open_loop"]["sim"]["frames"]
     worst = max(pf, key=lambda f: f["error_l2_mm"])
     assert worst["frame"] in (out / "gap.html").read_text()
+
+    # Against the proxy's truth. The labels' own error is the recording rig's aim: the rig
+    # placed the highlight with the tag pose its detector found, so it landed off by the shift
+    # that pose's error makes, which the label (the injected offset) does not hold. Known
+    # answer from the poses: the displacement of the highlight aimed with the rig's pose less
+    # that of one aimed with the true pose (gen.core.pattern's projection of each), through
+    # the frame's Jacobian. Bound 0.02 mm: the Jacobian is exact for the centre ray's landing,
+    # and the highlight's centre is its four corners' mean, whose rays differ by a few degrees
+    # (0.003 mm measured); the rig's pose errors here move the landing by 0.04-0.6 mm.
+    from gen.core.detect import highlight_displacement
+    from gen.core.pattern import highlight_corners_px
+    from gen.core.spec import SceneSpec
+
+    seqs = {}
+    for f in (world["src"] / ".sequences").glob("s*.json"):
+        seqs.update({t["image"]: t for t in json.loads(f.read_text())["truth"]})
+    want_lab, want_model, shifts = [], [], []
+    for row, c_pred in zip(rows, (np.asarray(e) + np.asarray(r["label"]) for e, r in zip(errs, rows))):
+        t = seqs[row["source_image"]]
+        spec, size = SceneSpec.from_dict(t["spec"]), row["tag_size_m"]
+        T_b = np.asarray(row["T_proj_from_cam_believed"], float)
+        tag = np.asarray(t["tag_corners_px"], float)
+        d_rig, d_true = (highlight_displacement(highlight_corners_px(spec, T_b, np.asarray(t[k], float)), tag, size)
+                         for k in ("T_cam_from_tag_rig", "T_cam_from_tag_true"))
+        T_cam_from_tag = tag_pose_from_corners(np.asarray(row["tag_corners_px"], float), np.asarray(row["K_cam"], float),
+                                               size)
+        want_lab.append(correction_from_displacement(d_rig - d_true, T_cam_from_tag, T_b, "xy"))
+        want_model.append(c_pred - correction_from_displacement(d_rig, T_cam_from_tag, T_b, "xy"))
+        shifts.append(np.linalg.norm(d_rig - d_true))
+    got_lab = np.array([np.subtract(f["true_label"], f["label"]) for f in pf]) * 1e-3
+    got_model = np.array([np.subtract(f["error"], np.subtract(f["true_label"], f["label"])) for f in pf]) * 1e-3
+    print(f"the rig's aim: landing shifts {min(shifts) * 1e3:.3f}-{max(shifts) * 1e3:.3f} mm; labels' error against "
+          f"the poses' answer: max {np.abs(got_lab - want_lab).max() * 1e3:.4f} mm")
+    np.testing.assert_allclose(got_lab, want_lab, atol=2e-5)
+    np.testing.assert_allclose(got_model, want_model, atol=1e-9)
+    tr = res["open_loop"]["real"]["against_truth"]
+    assert tr["model"]["frames"] == tr["labels"]["frames"] == len(rows)
+    np.testing.assert_allclose(tr["labels"]["l2_mm"]["median"], np.median(np.linalg.norm(want_lab, axis=1)) * 1e3,
+                               atol=0.02)
+    assert "recording rig's aim" in (out / "gap.html").read_text()
+    # the synthetic set has no such split: its labels are the truth
+    assert "against_truth" not in res["open_loop"]["sim"]

@@ -350,6 +350,38 @@ def test_camera_redraw_ranges_and_stream():
     assert p1 == p2
 
 
+def test_camera_redraw_joint_moves_the_camera_as_one():
+    """TrainConfig.tp_camera_joint: at 1 one draw sets all four (the same fraction of each
+    range: noise up, blur up, JPEG quality down, to JPEG's rounding of 0.5 / 55); at 0.5 the
+    shot and read noise correlate by j^2 / (j^2 + (1 - j)^2) = 0.5 (a shared uniform weighted
+    j, each its own weighted 1 - j), bound 0.35: 400 draws estimate it to about
+    (1 - 0.5^2) / sqrt(400) = 0.04; either way exactly 6 draws, and 0 is the 5-draw stream
+    of before."""
+    from gen.core.camera_pipeline import CameraPipeline
+    from train.config import TrainConfig
+    from train.tagplane import CameraRedraw
+
+    pipe = CameraPipeline(shot_noise=0.001, read_noise=0.002, blur_px=0.2, jpeg_quality=90)
+    one = CameraRedraw.from_config(TrainConfig(tp_camera_fraction=1.0, tp_camera_joint=1.0))
+    assert one == CameraRedraw(1.0, 0.012, 1.3, 45, 1.0)
+    half = CameraRedraw(1.0, 0.012, 1.3, 45, 0.5)
+    shot, read = [], []
+    for s in range(400):
+        a, b = np.random.default_rng(s), np.random.default_rng(s)
+        p = one(pipe, a)
+        b.random(6)
+        assert a.random() == b.random()  # 6 draws
+        q = p.shot_noise / 0.012
+        assert abs(p.read_noise / 0.012 - q) < 1e-12 and abs(p.blur_px / 1.3 - q) < 1e-12
+        assert abs((100 - p.jpeg_quality) / 55 - q) <= 0.5 / 55 + 1e-12
+        h = half(pipe, np.random.default_rng(s))
+        shot.append(h.shot_noise)
+        read.append(h.read_noise)
+    assert np.corrcoef(shot, read)[0, 1] > 0.35
+    assert CameraRedraw(1.0, 0.012, 1.3, 45, 0.0)(pipe, np.random.default_rng(5)) == \
+        CameraRedraw(1.0, 0.012, 1.3, 45)(pipe, np.random.default_rng(5))
+
+
 @pytest.mark.parametrize("offset,jitter_px", [((0.006, 0.004), 0.0), ((-0.03, 0.02), 0.0), ((0.004, -0.002), 0.5)])
 def test_footprints_centroids_are_the_true_quads(small_spec, offset, jitter_px):
     """Known answer (geometry, no rendering): the centroid head's training masks

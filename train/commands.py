@@ -17,7 +17,8 @@ from train.config import TrainConfig
 
 TRAIN_FLAGS = ("data", "out", "backbone", "weights", "input", "tp_head", "tp_added_light", "tp_specular_clamp", "tp_prior", "tp_beta", "tp_size", "tp_span",
                "tp_coarse_span",
-               "tp_camera_fraction", "tp_camera_noise", "tp_camera_blur_px", "tp_camera_jpeg_min", "tp_light_level_max", "tp_veil_fraction",
+               "tp_camera_fraction", "tp_camera_noise", "tp_camera_blur_px", "tp_camera_jpeg_min", "tp_camera_joint",
+               "tp_light_level_max", "tp_veil_fraction",
                "tp_veil", "tp_glare_fraction", "tp_glare", "val_frames",
                "source", "epochs", "batch_size", "lr", "frames_per_epoch", "max_steps", "time_budget_min", "roi_size", "workers",
                "threads", "channels_last", "scene_cache_mb", "seed", "val_fraction", "device")

@@ -70,6 +70,11 @@ class TrainConfig:
     """tagplane: largest optical blur of a re-drawn camera (Gaussian sigma, camera px)."""
     tp_camera_jpeg_min: int = 45
     """tagplane: lowest JPEG quality of a re-drawn camera (drawn in [this, 100])."""
+    tp_camera_joint: float = 0.0
+    """tagplane: how far a re-drawn camera's shot noise, read noise, blur and JPEG move
+    together (fraction, in [0, 1]): each is drawn at ``(1 - joint) * u + joint * q`` of its
+    range, ``u`` its own uniform and ``q`` one shared by the four, as a cheap camera is noisy,
+    soft and compressed at once. 0 = each on its own (the recipe; its items are as before)."""
     tp_light_level_max: float = 4.0
     """tagplane: the largest room light level (the factor on world strength and lamp power,
     gen.config.RandomizeConfig.light_level; default.toml draws 0.6-1.6) that training items
@@ -188,6 +193,8 @@ class TrainConfig:
             out.append(("tp_camera_blur_px", "must lie in [0, 5] px", self.tp_camera_blur_px))
         if not 1 <= self.tp_camera_jpeg_min <= 100:
             out.append(("tp_camera_jpeg_min", "must lie in [1, 100]", self.tp_camera_jpeg_min))
+        if not 0 <= self.tp_camera_joint <= 1:
+            out.append(("tp_camera_joint", "must lie in [0, 1]", self.tp_camera_joint))
         if not 0 <= self.tp_corner_noise_px <= 5:
             out.append(("tp_corner_noise_px", "must lie in [0, 5] px", self.tp_corner_noise_px))
         if self.tp_coarse_span < self.tp_span:

@@ -214,15 +214,23 @@ class CameraRedraw:
     """Largest Gaussian blur sigma (camera px), drawn in [0, this]."""
     jpeg_min: int = 100
     """Lowest JPEG quality, drawn in [this, 100]."""
+    joint: float = 0.0
+    """How far the four move together (fraction): each at ``(1 - joint) u + joint q`` of its
+    range, ``q`` shared (TrainConfig.tp_camera_joint)."""
 
     @classmethod
     def from_config(cls, cfg) -> "CameraRedraw":
-        return cls(cfg.tp_camera_fraction, cfg.tp_camera_noise, cfg.tp_camera_blur_px, cfg.tp_camera_jpeg_min)
+        return cls(cfg.tp_camera_fraction, cfg.tp_camera_noise, cfg.tp_camera_blur_px, cfg.tp_camera_jpeg_min,
+                   cfg.tp_camera_joint)
 
     def __call__(self, pipe, rng: np.random.Generator):
         """``pipe`` (CameraPipeline), re-drawn with probability ``fraction``; always 5 draws
-        from ``rng`` so the rest of an item's stream does not depend on the outcome."""
+        from ``rng`` (6 with ``joint`` > 0) so the rest of an item's stream does not depend on
+        the outcome."""
         u = rng.random(5)
+        if self.joint > 0:  # one draw more, only when set (else the stream is as before)
+            q = rng.random()  # the camera's badness: noisier, softer and lower JPEG quality together
+            u[1:] = (1.0 - self.joint) * u[1:] + self.joint * np.array([q, q, q, 1.0 - q])
         if not u[0] < self.fraction:
             return pipe
         return dataclasses.replace(pipe, shot_noise=float(u[1] * self.noise), read_noise=float(u[2] * self.noise),

@@ -339,11 +339,33 @@ def write_manifest(root: Path, fmt: str, extra: dict) -> dict:
     return man
 
 
+PROXY_TRUTH_KEYS = ("highlight_corners_px", "tag_corners_px")
+"""What a PROXY capture's ``truth.jsonl`` gives each imported frame (``proxy_truth``): the
+highlight's and the tag's true corners (4, 2) in pinhole camera px, the undistorted frame's."""
+
+
+def proxy_truth(src: Path) -> dict:
+    """``{image: {key: corners (4, 2) list}}`` from a PROXY capture's ``truth.jsonl`` (written
+    by ``procam pseudo-real``; a real rig has none: ``{}``), keys :data:`PROXY_TRUTH_KEYS`."""
+    path = Path(src) / "truth.jsonl"
+    if not path.is_file():
+        return {}
+    out = {}
+    for n, t in enumerate(read_jsonl(path, src), start=1):
+        try:
+            out[t["image"]] = {k: np.asarray(t[k], float).reshape(4, 2).tolist() for k in PROXY_TRUTH_KEYS}
+        except (KeyError, TypeError, ValueError):
+            raise ProcamError(f"{path}: line {n}", f"expected image and 4 x 2 {' and '.join(PROXY_TRUTH_KEYS)}") from None
+    return out
+
+
 def import_real(src, out, progress: bool = True) -> dict:
     """Validate capture ``src`` and write its normalized copy to ``out``; returns the manifest.
 
     All validation happens before anything is written; the output is built in a hidden
-    sibling folder and renamed into place at the end, so a failure leaves no ``out``.
+    sibling folder and renamed into place at the end, so a failure leaves no ``out``. A PROXY
+    capture's ground truth (:func:`proxy_truth`) goes with each of its frames as
+    ``proxy_truth``, so ``procam gap`` can tell the model's error from the capture's labels'.
     """
     from tqdm import tqdm
 
@@ -359,6 +381,7 @@ def import_real(src, out, progress: bool = True) -> dict:
         for k in ("image", "ambient", "flat", "dark"):
             if r[k]:
                 _read_checked(src / r[k], r[k], cap.camera_size)
+    truth = proxy_truth(src) if cap.proxy else {}
     tmp = _fresh_out(out)
     try:
         seqs = list(dict.fromkeys(r["sequence"] for r in rows))
@@ -393,6 +416,8 @@ def import_real(src, out, progress: bool = True) -> dict:
                 write_png(tmp / rel, img)
                 row = frame_row(cap, rel, seq, r["step"], r["offset"], corners, amb_rel, flat_rel, source, dark_rel)
                 row["source_image"] = r["image"]
+                if r["image"] in truth:
+                    row["proxy_truth"] = truth[r["image"]]
                 norm_rows.append(row)
         norm = Capture(cap.camera_size, cap.K_cam, np.zeros(0), cap.proj_size, cap.K_proj, cap.T_proj_from_cam,
                        cap.tag_family, cap.tag_id, cap.tag_size_m, cap.highlight_size_m, cap.highlight_color, cap.dof,
