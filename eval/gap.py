@@ -184,14 +184,16 @@ def axis_errors(preds_m: np.ndarray, labels_m: np.ndarray, axes) -> dict:
 
 def true_labels(dom: Domain, axes) -> np.ndarray | None:
     """(N, n) m: for a PROXY capture whose frames carry their ground truth (``proxy_truth``,
-    gen.sim2real.capture.proxy_truth), the correction each frame's image actually calls for:
-    the highlight's true displacement from the tag (gen.core.detect.highlight_displacement of
-    the true corners) through the shared Jacobian with the frame's believed extrinsic and its
-    detected tag pose, as a prediction is (so the two differ only in the displacement read).
+    gen.sim2real.capture.proxy_truth), the correction each frame's image actually calls for.
     A capture's label is the offset its rig injected, relative to the tag pose *its* detector
-    found: where that pose is off, the highlight lands off by more than the offset and the
-    label misses the difference. None where a row has no truth or the dof is not ``xy`` (a
-    displacement in the tag plane does not give z or a rotation)."""
+    found: where that pose is off, the highlight lands off by more than the offset, and the
+    label misses the difference. The true label is the label plus that difference: the
+    displacement between where the highlight landed and where it would have with the true
+    pose (both from the truth's corners, gen.core.detect.highlight_displacement), through the
+    shared Jacobian with the frame's believed extrinsic and detected tag pose, as a prediction
+    is. So the model's error against it is what it is on a synthetic set, whose labels are
+    true. None where a row has no truth or the dof is not ``xy`` (a displacement in the tag
+    plane gives neither z nor a rotation)."""
     if list(axes) != ["x", "y"] or not dom.rows or not all("proxy_truth" in r for r in dom.rows):
         return None
     from gen.core.detect import highlight_displacement, tag_pose_from_corners
@@ -200,11 +202,12 @@ def true_labels(dom: Domain, axes) -> np.ndarray | None:
     out = []
     for r, c in zip(dom.rows, dom.corners):
         t, size = r["proxy_truth"], r["tag_size_m"]
-        d = highlight_displacement(np.asarray(t["highlight_corners_px"], float), np.asarray(t["tag_corners_px"], float),
-                                   size)
+        tag = np.asarray(t["tag_corners_px"], float)
+        d_aim = (highlight_displacement(np.asarray(t["highlight_corners_px"], float), tag, size)
+                 - highlight_displacement(np.asarray(t["highlight_corners_px_true_pose"], float), tag, size))
         T_cam_from_tag = tag_pose_from_corners(np.asarray(c, float), np.asarray(r["K_cam"], float), size)
-        out.append(correction_from_displacement(d, T_cam_from_tag, np.asarray(r["T_proj_from_cam_believed"], float),
-                                                "xy"))
+        out.append(np.asarray(r["label"], float) + correction_from_displacement(
+            d_aim, T_cam_from_tag, np.asarray(r["T_proj_from_cam_believed"], float), "xy"))
     return np.array(out)
 
 

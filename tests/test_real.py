@@ -83,7 +83,9 @@ def test_import_accepts_the_pseudo_real_set(world):
         moved.append(np.linalg.norm(q.reshape(-1, 2) - t, axis=1))
         assert np.allclose(r["label"], -np.asarray(r["offset"]))
         # the proxy's ground truth came along, for procam gap's model-versus-labels split
-        assert r["proxy_truth"] == {k: truth[r["source_image"]][k] for k in ("highlight_corners_px", "tag_corners_px")}
+        from gen.sim2real.capture import PROXY_TRUTH_KEYS
+
+        assert r["proxy_truth"] == {k: truth[r["source_image"]][k] for k in PROXY_TRUTH_KEYS}
         # the projector-white image came along; the corners are the ambient's or the lit frame's
         assert (world["real"] / r["flat"]).is_file() and (world["real"] / r["dark"]).is_file()
         assert r["tag_corners_source"] in ("detector", "detector-lit")
@@ -387,44 +389,49 @@ def test_gap_with_a_tag_plane_model_known_answer(world, tmp_path):
     worst = max(pf, key=lambda f: f["error_l2_mm"])
     assert worst["frame"] in (out / "gap.html").read_text()
 
-    # Against the proxy's truth. The labels' own error is the recording rig's aim: the rig
-    # placed the highlight with the tag pose its detector found, so it landed off by the shift
-    # that pose's error makes, which the label (the injected offset) does not hold. Known
-    # answer from the poses: the displacement of the highlight aimed with the rig's pose less
-    # that of one aimed with the true pose (gen.core.pattern's projection of each), through
-    # the frame's Jacobian. Bound 0.02 mm: the Jacobian is exact for the centre ray's landing,
-    # and the highlight's centre is its four corners' mean, whose rays differ by a few degrees
-    # (0.003 mm measured); the rig's pose errors here move the landing by 0.04-0.6 mm.
+    # Against the proxy's truth. The rig placed the highlight with the tag pose its detector
+    # found, so where that pose is off the highlight landed off by more than the injected
+    # offset, which the label does not hold. Known answer, by the projection alone
+    # (gen.core.pattern.highlight_corners_px, as pseudo-real places it): the true label, applied
+    # to the believed extrinsic as a correction, puts the highlight (placed with the rig's pose,
+    # as the rig does) on the true tag's centre; the label alone leaves it off by the rig's aim.
+    # Bound: exact at zero offset (under 0.005 mm: the Jacobian is exact for a translation of
+    # the projector along a fixed ray, and the detected pose's normal is a few tenths of a
+    # degree off); at an offset the aim's shift is measured where the offset put the believed
+    # projector, up to 30 mm along a 0.2-0.4 m baseline, so its parallax there differs from the
+    # corrected extrinsic's by up to about |offset| / baseline, 15 % of the aim (0.01 mm + 15 %;
+    # 9 % measured at 30 mm). The labels alone leave the aims, 0.05-0.6 mm here.
+    from gen.core import geometry as geo
     from gen.core.detect import highlight_displacement
     from gen.core.pattern import highlight_corners_px
     from gen.core.spec import SceneSpec
 
     seqs = {}
-    for f in (world["src"] / ".sequences").glob("s*.json"):
+    for f in (world["src"] / ".sequences").glob("s[0-9]*.json"):
         seqs.update({t["image"]: t for t in json.loads(f.read_text())["truth"]})
-    want_lab, want_model, shifts = [], [], []
-    for row, c_pred in zip(rows, (np.asarray(e) + np.asarray(r["label"]) for e, r in zip(errs, rows))):
+    left_true, left_label = [], []
+    for row, f, e in zip(rows, pf, errs):
         t = seqs[row["source_image"]]
         spec, size = SceneSpec.from_dict(t["spec"]), row["tag_size_m"]
-        T_b = np.asarray(row["T_proj_from_cam_believed"], float)
-        tag = np.asarray(t["tag_corners_px"], float)
-        d_rig, d_true = (highlight_displacement(highlight_corners_px(spec, T_b, np.asarray(t[k], float)), tag, size)
-                         for k in ("T_cam_from_tag_rig", "T_cam_from_tag_true"))
-        T_cam_from_tag = tag_pose_from_corners(np.asarray(row["tag_corners_px"], float), np.asarray(row["K_cam"], float),
-                                               size)
-        want_lab.append(correction_from_displacement(d_rig - d_true, T_cam_from_tag, T_b, "xy"))
-        want_model.append(c_pred - correction_from_displacement(d_rig, T_cam_from_tag, T_b, "xy"))
-        shifts.append(np.linalg.norm(d_rig - d_true))
-    got_lab = np.array([np.subtract(f["true_label"], f["label"]) for f in pf]) * 1e-3
-    got_model = np.array([np.subtract(f["error"], np.subtract(f["true_label"], f["label"])) for f in pf]) * 1e-3
-    print(f"the rig's aim: landing shifts {min(shifts) * 1e3:.3f}-{max(shifts) * 1e3:.3f} mm; labels' error against "
-          f"the poses' answer: max {np.abs(got_lab - want_lab).max() * 1e3:.4f} mm")
-    np.testing.assert_allclose(got_lab, want_lab, atol=2e-5)
-    np.testing.assert_allclose(got_model, want_model, atol=1e-9)
+        T_b, T_rig = np.asarray(row["T_proj_from_cam_believed"], float), np.asarray(t["T_cam_from_tag_rig"], float)
+        for lab, out_list in ((np.asarray(f["true_label"]) * 1e-3, left_true), (np.asarray(row["label"]), left_label)):
+            h = highlight_corners_px(spec, geo.apply_offset(T_b, lab), T_rig)
+            out_list.append(np.linalg.norm(highlight_displacement(h, np.asarray(t["tag_corners_px"], float), size)))
+        # the model's error against it is the prediction less the true label
+        np.testing.assert_allclose(np.subtract(f["error"], np.subtract(f["true_label"], f["label"])),
+                                   (np.asarray(e) + np.asarray(row["label"])) * 1e3 - np.asarray(f["true_label"]),
+                                   atol=1e-6)
+    left_true, left_label = np.array(left_true) * 1e3, np.array(left_label) * 1e3
+    zero = np.array([not np.any(r["offset"]) for r in rows])
+    print(f"the highlight's distance from the tag's centre after the correction: with the labels "
+          f"{left_label.min():.3f}-{left_label.max():.3f} mm, with the true labels max {left_true.max():.4f} mm "
+          f"({left_true[zero].max():.4f} at zero offset)")
+    assert zero.any() and left_true[zero].max() < 0.005
+    assert np.all(left_true <= 0.01 + 0.15 * left_label) and left_label.max() > 0.05
     tr = res["open_loop"]["real"]["against_truth"]
     assert tr["model"]["frames"] == tr["labels"]["frames"] == len(rows)
-    np.testing.assert_allclose(tr["labels"]["l2_mm"]["median"], np.median(np.linalg.norm(want_lab, axis=1)) * 1e3,
-                               atol=0.02)
-    assert "recording rig's aim" in (out / "gap.html").read_text()
+    np.testing.assert_allclose(tr["labels"]["l2_mm"]["median"],
+                               np.median([np.linalg.norm(np.subtract(f["true_label"], f["label"])) for f in pf]), rtol=1e-9)
+    assert "the recording rig" in (out / "gap.html").read_text()
     # the synthetic set has no such split: its labels are the truth
     assert "against_truth" not in res["open_loop"]["sim"]

@@ -339,19 +339,24 @@ def write_manifest(root: Path, fmt: str, extra: dict) -> dict:
     return man
 
 
-PROXY_TRUTH_KEYS = ("highlight_corners_px", "tag_corners_px")
-"""What a PROXY capture's ``truth.jsonl`` gives each imported frame (``proxy_truth``): the
-highlight's and the tag's true corners (4, 2) in pinhole camera px, the undistorted frame's."""
+PROXY_TRUTH_KEYS = ("highlight_corners_px", "highlight_corners_px_true_pose", "tag_corners_px")
+"""What a PROXY capture's ``truth.jsonl`` gives each imported frame (``proxy_truth``), each
+(4, 2) in pinhole camera px, the undistorted frame's: the highlight's true corners, where
+they would be had the rig placed it with the tag's true pose, and the tag's true corners."""
 
 
 def proxy_truth(src: Path) -> dict:
     """``{image: {key: corners (4, 2) list}}`` from a PROXY capture's ``truth.jsonl`` (written
-    by ``procam pseudo-real``; a real rig has none: ``{}``), keys :data:`PROXY_TRUTH_KEYS`."""
+    by ``procam pseudo-real``; a real rig has none, and a proxy made before 12-24's thirteenth
+    session lacks a key: ``{}``), keys :data:`PROXY_TRUTH_KEYS`."""
     path = Path(src) / "truth.jsonl"
     if not path.is_file():
         return {}
     out = {}
-    for n, t in enumerate(read_jsonl(path, src), start=1):
+    rows = read_jsonl(path, src)
+    if rows and not all(k in rows[0] for k in PROXY_TRUTH_KEYS):
+        return {}
+    for n, t in enumerate(rows, start=1):
         try:
             out[t["image"]] = {k: np.asarray(t[k], float).reshape(4, 2).tolist() for k in PROXY_TRUTH_KEYS}
         except (KeyError, TypeError, ValueError):

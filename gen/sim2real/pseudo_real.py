@@ -143,6 +143,8 @@ def _sequence(cfg, settings: PseudoRealSettings, i: int) -> tuple[list[dict], li
                      "ambient": f"images/{name}_ambient.png", **lit})
         truth.append({"image": rel, "sequence": name, "step": k, "proxy": True,
                       "highlight_corners_px": highlight_corners_px(spec, T_b, T_cam_from_tag).tolist(),
+                      # where it would land had the rig's detector found the true pose
+                      "highlight_corners_px_true_pose": highlight_corners_px(spec, T_b).tolist(),
                       "tag_corners_px": tag_corners_px(spec).tolist(),
                       "T_cam_from_tag_true": spec.T_cam_from_tag.tolist(),
                       "T_cam_from_tag_rig": T_cam_from_tag.tolist(),
