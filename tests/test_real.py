@@ -67,7 +67,7 @@ def test_import_accepts_the_pseudo_real_set(world):
     on the proxy's glossy paper a specular gradient across the ink biases them (measured
     up to 1.0 px on one sequence, 0.05-0.45 px on the others), and strong noise, JPEG 60-70
     and the undistortion's resampling add a little."""
-    from gen.sim2real.capture import load_real
+    from gen.sim2real.capture import PROXY_TRUTH_KEYS, load_real
 
     cap, rows = load_real(world["real"])
     assert cap.proxy and len(rows) == 20 and not np.any(cap.dist_cam)
@@ -83,8 +83,6 @@ def test_import_accepts_the_pseudo_real_set(world):
         moved.append(np.linalg.norm(q.reshape(-1, 2) - t, axis=1))
         assert np.allclose(r["label"], -np.asarray(r["offset"]))
         # the proxy's ground truth came along, for procam gap's model-versus-labels split
-        from gen.sim2real.capture import PROXY_TRUTH_KEYS
-
         assert r["proxy_truth"] == {k: truth[r["source_image"]][k] for k in PROXY_TRUTH_KEYS}
         # the projector-white image came along; the corners are the ambient's or the lit frame's
         assert (world["real"] / r["flat"]).is_file() and (world["real"] / r["dark"]).is_file()
