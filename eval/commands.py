@@ -25,7 +25,8 @@ EVAL_FLAGS = {"trials": ("--trials",), "policies": ("--policy",), "renderer": ("
 """EvalConfig field -> its flags (``--step`` is the old name of ``--alpha``)."""
 
 GAP_FLAGS = {"max_sim": ("--max-sim",), "worst": ("--worst",), "imagenet_weights": ("--imagenet-weights",),
-             "square_check_m": ("--square-check",), "square_reader": ("--square-reader",), "seed": ("--seed",)}
+             "square_check_m": ("--square-check",), "square_reader": ("--square-reader",),
+             "ratio_resamples": ("--ratio-resamples",), "ratio_level": ("--ratio-level",), "seed": ("--seed",)}
 """GapConfig field -> its flags."""
 
 
@@ -67,6 +68,16 @@ def run_gap(args) -> int:
             m, lab = v["against_truth"]["model"], v["against_truth"]["labels"]
             print(f"{'':>5}  against the true displacement: the model {m['l2_mm']['median']:.2f} mm median, "
                   f"the labels (the recording rig's aim) {lab['l2_mm']['median']:.2f} mm")
+    if "gap_ratio" in res:  # issue 14's gap figure, with its sampling interval over sequences
+        g = res["gap_ratio"]
+        for key, what in (("against_labels", "against the labels"), ("against_truth", "the model against the truth")):
+            if key in g:
+                r = g[key]
+                print(f"  gap: {what}, {r['medians'][0]:.2f} / {r['medians'][1]:.2f} mm = {r['ratio']:.2f}x "
+                      f"({100 * r['level']:.0f} % interval over sequences {r['low']:.2f}-{r['high']:.2f}x; "
+                      f"{r['groups'][0]} and {r['groups'][1]} sequences)")
+        print("  gap by step (" + g["by_step_against"] + "): " + "; ".join(
+            f"step {s['step']} |o| {s['offset_mm'][0]:.1f} mm {s['ratio']:.2f}x" for s in g["by_step"]))
     for kind, block in res["features"].items():
         for name, b in block.items():
             if b:

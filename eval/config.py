@@ -149,7 +149,8 @@ class GapConfig:
     max_sim: int = 300
     """At most this many synthetic frames (drawn from the dataset's test split, else all)."""
     seed: int = 0
-    """Seed of every draw here: the synthetic subset, the halves, KID subsets, classifier folds."""
+    """Seed of every draw here: the synthetic subset, the halves, KID subsets, classifier folds,
+    and (from a stream of its own, so the others do not move) the gap ratio's bootstrap."""
     batch_size: int = 16
     """Frames per forward pass."""
     kid_subsets: int = 100
@@ -170,10 +171,17 @@ class GapConfig:
     (EvalConfig.square_check_m; m, 0 = off)."""
     square_reader: Literal["nominal", "side"] = SQUARE_READER
     """The square check's fit, as in the closed loop (EvalConfig.square_reader)."""
+    ratio_resamples: int = 2000
+    """The gap ratio (the real set's median open-loop error over the synthetic set's): bootstrap
+    resamples of its interval, each drawing whole sequences of both sets with replacement."""
+    ratio_level: float = 0.9
+    """The gap ratio's interval: the central fraction of its bootstrap distribution."""
 
     def check(self):
         out = []
-        for n in ("max_sim", "batch_size", "kid_subsets", "worst"):
+        if not 0 < self.ratio_level < 1:
+            out.append(("--ratio-level", "must lie in (0, 1)", self.ratio_level))
+        for n in ("max_sim", "batch_size", "kid_subsets", "worst", "ratio_resamples"):
             if getattr(self, n) < 1:
                 out.append((f"--{n.replace('_', '-')}", "must be >= 1", getattr(self, n)))
         if self.folds < 2:

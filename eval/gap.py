@@ -329,6 +329,51 @@ def side_by_side(real_img, twin_img, box, tile: int = 256):
     return np.hstack([cv2.resize(x, (tile, tile), interpolation=cv2.INTER_NEAREST) for x in (a, b, d)])
 
 
+def _l2_against(records: list[dict], truth: bool) -> np.ndarray:
+    """(N,) mm: each :func:`per_frame` record's translation error, against its label or, with
+    ``truth``, against its ``true_label`` (xy captures only, where every component is mm)."""
+    if not truth:
+        return np.array([f["error_l2_mm"] for f in records])
+    return np.array([np.linalg.norm(np.add(f["error"], f["label"]) - np.asarray(f["true_label"])) for f in records])
+
+
+def gap_ratio(open_loop: dict, cfg: GapConfig, rng: np.random.Generator) -> dict | None:
+    """Issue 14's gap figure: the real set's median open-loop L2 over the synthetic set's.
+
+    ``open_loop``: gap.json's block (``real`` and ``sim``, each with ``per_frame``). Returns
+    ``against_labels`` (eval.gap_metrics.median_ratio: the ratio, its bootstrap interval
+    over sequences, the two medians and counts), ``against_truth`` (the same with the real
+    frames' true labels, on a PROXY that carries them) and ``by_step``: per sequence step
+    (the offset shrinks along a sequence, so a step is an offset size), each set's frames,
+    median |offset| and median error (mm), and their ratio. None without a synthetic set."""
+    from eval.gap_metrics import median_ratio
+
+    if "sim" not in open_loop:
+        return None
+    real, sim = open_loop["real"]["per_frame"], open_loop["sim"]["per_frame"]
+    e_sim, g_sim = _l2_against(sim, False), [f["sequence"] for f in sim]
+    g_real = [f["sequence"] for f in real]
+    truth = bool(real) and all("true_label" in f for f in real)
+    out = {"definition": "median open-loop L2 error (mm) on the real set / on the synthetic set; the "
+                         "interval resamples whole sequences of both sets"}
+    for key, t in (("against_labels", False), ("against_truth", True)):
+        if t and not truth:
+            continue
+        out[key] = median_ratio(_l2_against(real, t), g_real, e_sim, g_sim, rng, cfg.ratio_resamples, cfg.ratio_level)
+    rows = []
+    for step in sorted({f["step"] for f in real if f["step"] is not None} & {f["step"] for f in sim}):
+        a = [f for f in real if f["step"] == step]
+        b = [f for f in sim if f["step"] == step]
+        ea, eb = _l2_against(a, truth), _l2_against(b, False)
+        off = [np.median([np.linalg.norm(f.get("true_label", f["label"])) for f in x]) for x in (a, b)]
+        med = [float(np.median(ea)), float(np.median(eb))]
+        rows.append({"step": step, "frames": [len(a), len(b)], "offset_mm": [float(v) for v in off],
+                     "median_mm": med, "ratio": med[0] / med[1] if med[1] > 0 else float("inf")})
+    out["by_step"] = rows
+    out["by_step_against"] = "truth" if truth else "labels"
+    return out
+
+
 def gap_report(model_path, real_root, out, sim_root=None, twin_root=None, cfg: GapConfig = GapConfig(),
                device: str = "cpu", progress: bool = True) -> dict:
     """Compute every metric and write gap.json, gap.html and the worst pairs; returns gap.json's dict."""
@@ -387,6 +432,9 @@ def gap_report(model_path, real_root, out, sim_root=None, twin_root=None, cfg: G
                 "model": axis_errors(d.preds_m, true, pred.axes), "labels": axis_errors(true, labels, pred.axes)}
             for rec, t in zip(res["open_loop"][d.name]["per_frame"], true):
                 rec["true_label"] = (t * 1e3).tolist()
+    ratio = gap_ratio(res["open_loop"], cfg, np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(1,))))
+    if ratio is not None:
+        res["gap_ratio"] = ratio
     pairs_feats = []
     if "sim" in by:
         pairs_feats += [("sim_vs_real", by["sim"], real), ("sim_half_vs_half", None, by["sim"])]
@@ -461,6 +509,23 @@ def write_html(res: dict, out: Path, worst_imgs) -> Path:
         f"<tr><td>{html.escape(n)}</td><td>{v['frames']}</td><td>{v.get('tag_misses', 0)}</td>"
         + "".join(f"<td>{_f(v[a]['mae'])}</td><td>{_f(v[a]['bias'])}</td>" for a in axes)
         + f"<td>{_f(v['l2_mm']['median'])}</td><td>{_f(v['l2_mm']['p95'])}</td></tr>" for n, v in table)
+    ratio = ""
+    if "gap_ratio" in res:
+        g = res["gap_ratio"]
+        rr = "".join(f"<tr><td>{k.replace('_', ' ')}</td><td>{_f(r['medians'][0])}</td><td>{_f(r['medians'][1])}</td>"
+                     f"<td>{_f(r['ratio'])}</td><td>{_f(r['low'])} – {_f(r['high'])}</td>"
+                     f"<td>{r['groups'][0]} / {r['groups'][1]}</td></tr>"
+                     for k in ("against_labels", "against_truth") if k in g for r in (g[k],))
+        lvl = next(g[k]["level"] for k in ("against_labels", "against_truth") if k in g)
+        sr = "".join(f"<tr><td>{s['step']}</td><td>{_f(s['offset_mm'][0])} / {_f(s['offset_mm'][1])}</td>"
+                     f"<td>{s['frames'][0]} / {s['frames'][1]}</td><td>{_f(s['median_mm'][0])}</td>"
+                     f"<td>{_f(s['median_mm'][1])}</td><td>{_f(s['ratio'])}</td></tr>" for s in g["by_step"])
+        ratio = (f"<h2>The gap ratio: real median / synthetic median</h2><table><tr><th></th><th>real mm</th>"
+                 f"<th>synthetic mm</th><th>ratio</th><th>{100 * lvl:.0f} % interval (sequences resampled)</th>"
+                 f"<th>sequences</th></tr>{rr}</table><h3>By sequence step (real {html.escape(g['by_step_against'])}"
+                 "; the offset shrinks along a sequence)</h3><table><tr><th>step</th><th>median |offset| mm real / "
+                 "synthetic</th><th>frames</th><th>real mm</th><th>synthetic mm</th><th>ratio</th></tr>"
+                 f"{sr}</table>")
     worst = ""
     for n, v in ol.items():
         pf = sorted(v.get("per_frame", []), key=lambda f: -f["error_l2_mm"])[:res["config"]["worst"]]
@@ -505,7 +570,7 @@ sim <code>{html.escape(str(res['sim']))}</code>; twin <code>{html.escape(str(res
 ImageNet features: {html.escape(res['imagenet'])}.</p>
 <h2>Open-loop prediction error (mm; per axis, and the translation L2)</h2>
 <table><tr><th>frames</th><th>n</th><th>tag misses</th>{head}<th>L2 median</th><th>L2 p95</th></tr>{rows}</table>
-{worst}
+{ratio}{worst}
 <h2>Feature distributions</h2><p>sim_half_vs_half is the no-gap reference: two random halves of the synthetic set.</p>
 {feat}{twin}</body></html>"""
     p = out / "gap.html"

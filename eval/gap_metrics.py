@@ -380,3 +380,54 @@ def region_box(corners_px, margin: float, shape) -> tuple[int, int, int, int]:
         raise ProcamError("corners_px", f"box lies outside the {h}x{w} image",
                           [[float(v) for v in row] for row in c])
     return y0, y1, x0, x1
+
+
+# ------------------------------------------------------------------ the ratio of two sets' errors
+
+
+def median_ratio(errors_a, groups_a, errors_b, groups_b, rng: np.random.Generator, resamples: int = 2000,
+                 level: float = 0.9) -> dict:
+    """How many times set a's median error is set b's, with a bootstrap interval over groups.
+
+    ``errors_a`` (N,), ``errors_b`` (M,): one non-negative error per frame (e.g. the open
+    loop's L2, mm); ``groups_a`` (N,), ``groups_b`` (M,): each frame's group (its sequence).
+    Frames of one sequence share a scene, so their errors are not independent: the interval
+    resamples whole groups of each set with replacement (``resamples`` times, from ``rng``)
+    and gives the central ``level`` of the ratio's bootstrap distribution (percentiles,
+    numpy's linear interpolation). Returns ``ratio`` (median(a) / median(b)), ``low``,
+    ``high``, ``level``, ``resamples``, ``medians`` [a, b], ``groups`` [a, b] and
+    ``frames`` [a, b]. ``ratio`` is inf where b's median is 0."""
+    rng = _rng(rng)
+    resamples = _int_at_least(resamples, 1, "resamples")
+    if not 0 < level < 1:
+        raise ProcamError("level", "must lie in (0, 1)", level)
+    sets = []
+    for e, g, name in ((errors_a, groups_a, "a"), (errors_b, groups_b, "b")):
+        e = np.asarray(e, float)
+        g = np.asarray(g).tolist()
+        if e.ndim != 1 or len(e) == 0 or not np.all(np.isfinite(e)) or np.any(e < 0):
+            raise ProcamError(f"errors_{name}", "must be a non-empty 1-D array of finite errors >= 0", e.shape)
+        if len(g) != len(e):
+            raise ProcamError(f"groups_{name}", f"must give one group per error ({len(e)})", len(g))
+        by = {}  # group -> its frames' errors, in first-seen order (the draw does not depend on sorting)
+        for x, k in zip(e, g):
+            by.setdefault(k, []).append(x)
+        sets.append([np.array(v) for v in by.values()])
+
+    def med(parts):
+        return float(np.median(np.concatenate(parts)))
+
+    def ratio(ma, mb):
+        return ma / mb if mb > 0 else float("inf")
+
+    ma, mb = med(sets[0]), med(sets[1])
+    boot = np.empty(resamples)
+    for k in range(resamples):
+        pa = [sets[0][j] for j in rng.integers(0, len(sets[0]), len(sets[0]))]
+        pb = [sets[1][j] for j in rng.integers(0, len(sets[1]), len(sets[1]))]
+        boot[k] = ratio(med(pa), med(pb))
+    tail = 50.0 * (1.0 - level)
+    lo, hi = np.percentile(boot, [tail, 100.0 - tail])
+    return {"ratio": ratio(ma, mb), "low": float(lo), "high": float(hi), "level": float(level),
+            "resamples": resamples, "medians": [ma, mb], "groups": [len(sets[0]), len(sets[1])],
+            "frames": [int(sum(map(len, sets[0]))), int(sum(map(len, sets[1])))]}

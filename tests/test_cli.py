@@ -19,7 +19,7 @@ FLAGS = {
     'pseudo-real': ['--config', '--dist', '--flat', '--height', '--no-flat', '--out', '--samples', '--seed', '--sequences', '--width'],
     'import-real': ['--out', 'src'],
     'twin': ['--config', '--out', '--real', '--render-device', '--samples'],
-    'gap': ['--device', '--imagenet-weights', '--max-sim', '--model', '--out', '--real', '--seed', '--sim', '--square-check', '--square-reader', '--twin', '--worst'],
+    'gap': ['--device', '--imagenet-weights', '--max-sim', '--model', '--out', '--ratio-level', '--ratio-resamples', '--real', '--seed', '--sim', '--square-check', '--square-reader', '--twin', '--worst'],
 }
 
 

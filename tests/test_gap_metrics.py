@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from eval.gap_metrics import (
-    ClassifierConfig, domain_classifier_accuracy, fid, frechet_distance, kid, mmd2_unbiased,
+    ClassifierConfig, domain_classifier_accuracy, fid, frechet_distance, kid, median_ratio, mmd2_unbiased,
     psnr, region_box, ssim, ssim_map,
 )
 from gen.core.errors import ProcamError
@@ -283,3 +283,84 @@ def test_bad_images(call, field):
     with pytest.raises(ProcamError) as e:
         call(a)
     assert e.value.field == field
+
+
+# ----------------------------------------------------------------------- the gap ratio
+
+
+def test_median_ratio_bootstrap_known_answer():
+    """Set a: two sequences of one frame, errors 1 and 3 (median 2); set b: one, error 1. A
+    resample of a is {1, 1}, {1, 3}, {3, 1} or {3, 3}: the ratio is 1, 2 or 3 with chances
+    1/4, 1/2, 1/4, so the 5th and 95th percentiles fall inside the atoms at 1 and 3 (exact
+    for any draw in which each atom holds over 5 % of the 2000 resamples; the seed is fixed)."""
+    r = median_ratio([1.0, 3.0], ["A", "B"], [1.0], ["s"], np.random.default_rng(0), resamples=2000, level=0.9)
+    assert r["ratio"] == 2.0 and r["medians"] == [2.0, 1.0]
+    assert (r["low"], r["high"]) == (1.0, 3.0)
+    assert r["groups"] == [2, 1] and r["frames"] == [2, 1] and r["level"] == 0.9
+    again = median_ratio([1.0, 3.0], ["A", "B"], [1.0], ["s"], np.random.default_rng(0), resamples=2000, level=0.9)
+    assert again == r  # the same generator state gives the same interval
+
+
+def test_median_ratio_resamples_sequences_not_frames():
+    """Sequence A: 9 frames at 1.0; sequence B: 1 frame at 3.0. Drawing sequences, {B, B}
+    (chance 1/4) has median 3, so the 95th percentile is 3. Drawing the 10 frames instead,
+    a median of 3 needs 6 of 10 draws on B's frame (chance about 1e-4): the upper end would
+    be 1. So an upper end of 3 says the frames of a sequence are drawn together."""
+    e = [1.0] * 9 + [3.0]
+    g = ["A"] * 9 + ["B"]
+    r = median_ratio(e, g, [1.0, 1.0], ["s", "t"], np.random.default_rng(3))
+    assert r["ratio"] == 1.0 and r["low"] == 1.0 and r["high"] == 3.0
+    assert r["groups"] == [2, 2] and r["frames"] == [10, 2]
+    # constant errors: the interval has no width and sits on the exact ratio
+    c = median_ratio([0.6] * 6, [0, 0, 1, 1, 2, 2], [0.4] * 4, [5, 5, 6, 7], np.random.default_rng(4), resamples=50)
+    assert c["ratio"] == pytest.approx(1.5, rel=1e-12) and c["low"] == pytest.approx(1.5, rel=1e-12)
+    assert c["high"] == pytest.approx(1.5, rel=1e-12)
+
+
+@pytest.mark.parametrize("kwargs, field", [
+    (dict(errors_a=[]), "errors_a"),
+    (dict(errors_b=[1.0, np.nan], groups_b=[0, 1]), "errors_b"),
+    (dict(errors_a=[-1.0]), "errors_a"),
+    (dict(groups_a=[0, 1]), "groups_a"),
+    (dict(level=1.0), "level"),
+    (dict(resamples=0), "resamples"),
+    (dict(rng=None), "rng"),
+])
+def test_median_ratio_bad_input(kwargs, field):
+    args = dict(errors_a=[1.0], groups_a=[0], errors_b=[1.0], groups_b=[0], rng=np.random.default_rng(0))
+    args.update(kwargs)
+    with pytest.raises(ProcamError) as e:
+        median_ratio(**args)
+    assert e.value.field == field
+
+
+def test_gap_ratio_splits_truth_and_steps():
+    """gap.json's open-loop records -> eval.gap.gap_ratio. Real frame 0 (step 0): label
+    (10, 0) mm, error (1, 0), so the prediction is (11, 0); its true label (10.5, 0) leaves
+    0.5 mm against the truth. Real frame 1 (step 1): label (0, 2), error (0, 3), true label
+    (0, 2): 3 mm both ways. Synthetic: 2 mm at step 0, 1 mm at step 1 (one sequence)."""
+    from eval.config import GapConfig
+    from eval.gap import gap_ratio
+
+    real = [{"sequence": "s0", "step": 0, "label": [10.0, 0.0], "error": [1.0, 0.0], "error_l2_mm": 1.0,
+             "true_label": [10.5, 0.0]},
+            {"sequence": "s1", "step": 1, "label": [0.0, 2.0], "error": [0.0, 3.0], "error_l2_mm": 3.0,
+             "true_label": [0.0, 2.0]}]
+    sim = [{"sequence": 7, "step": 0, "label": [20.0, 0.0], "error": [0.0, 2.0], "error_l2_mm": 2.0},
+           {"sequence": 7, "step": 1, "label": [0.0, 1.0], "error": [1.0, 0.0], "error_l2_mm": 1.0}]
+    g = gap_ratio({"real": {"per_frame": real}, "sim": {"per_frame": sim}}, GapConfig(ratio_resamples=20),
+                  np.random.default_rng(0))
+    assert g["against_labels"]["medians"] == [2.0, 1.5]  # median(1, 3); median(2, 1)
+    assert g["against_truth"]["medians"] == pytest.approx([1.75, 1.5], abs=1e-12)  # median(0.5, 3)
+    assert g["by_step_against"] == "truth"
+    s0, s1 = g["by_step"]
+    assert (s0["step"], s0["frames"], s0["offset_mm"]) == (0, [1, 1], [10.5, 20.0])
+    assert s0["median_mm"] == pytest.approx([0.5, 2.0]) and s0["ratio"] == pytest.approx(0.25)
+    assert s1["median_mm"] == pytest.approx([3.0, 1.0]) and s1["ratio"] == pytest.approx(3.0)
+    # without a synthetic set there is no ratio; without truth, labels only
+    assert gap_ratio({"real": {"per_frame": real}}, GapConfig(), np.random.default_rng(0)) is None
+    plain = [{k: v for k, v in f.items() if k != "true_label"} for f in real]
+    g2 = gap_ratio({"real": {"per_frame": plain}, "sim": {"per_frame": sim}}, GapConfig(ratio_resamples=20),
+                   np.random.default_rng(0))
+    assert "against_truth" not in g2 and g2["by_step_against"] == "labels"
+    assert g2["by_step"][0]["median_mm"] == [1.0, 2.0]

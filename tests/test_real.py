@@ -433,3 +433,11 @@ def test_gap_with_a_tag_plane_model_known_answer(world, tmp_path):
     assert "the recording rig" in (out / "gap.html").read_text()
     # the synthetic set has no such split: its labels are the truth
     assert "against_truth" not in res["open_loop"]["sim"]
+    # the gap ratio is the two sets' medians as reported above, against the labels and the truth
+    g, ol = res["gap_ratio"], res["open_loop"]
+    np.testing.assert_allclose(g["against_labels"]["medians"],
+                               [ol["real"]["l2_mm"]["median"], ol["sim"]["l2_mm"]["median"]], rtol=1e-12)
+    np.testing.assert_allclose(g["against_truth"]["medians"][0], tr["model"]["l2_mm"]["median"], rtol=1e-9)
+    assert g["against_labels"]["groups"][0] == len({f["sequence"] for f in pf}) > 1
+    assert sum(s["frames"][0] for s in g["by_step"]) == len(rows)
+    assert "The gap ratio" in (out / "gap.html").read_text() and "gap: against the labels" in r.stdout
