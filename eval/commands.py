@@ -77,7 +77,8 @@ def run_gap(args) -> int:
                       f"({100 * r['level']:.0f} % interval over sequences {r['low']:.2f}-{r['high']:.2f}x; "
                       f"{r['groups'][0]} and {r['groups'][1]} sequences)")
         print("  gap by step (" + g["by_step_against"] + "): " + "; ".join(
-            f"step {s['step']} |o| {s['offset_mm'][0]:.1f} mm {s['ratio']:.2f}x" for s in g["by_step"]))
+            f"step {s['step']} |o| {s['offset_mm'][0]:.1f} mm {s['ratio']:.2f}x ({s['low']:.2f}-{s['high']:.2f})"
+            for s in g["by_step"]))
     for kind, block in res["features"].items():
         for name, b in block.items():
             if b:

@@ -345,7 +345,8 @@ def gap_ratio(open_loop: dict, cfg: GapConfig, rng: np.random.Generator) -> dict
     over sequences, the two medians and counts), ``against_truth`` (the same with the real
     frames' true labels, on a PROXY that carries them) and ``by_step``: per sequence step
     (the offset shrinks along a sequence, so a step is an offset size), each set's frames,
-    median |offset| and median error (mm), and their ratio. None without a synthetic set."""
+    median |offset| and median error (mm), their ratio and its interval (against the truth
+    where the real set has it). None without a synthetic set."""
     from eval.gap_metrics import median_ratio
 
     if "sim" not in open_loop:
@@ -364,11 +365,11 @@ def gap_ratio(open_loop: dict, cfg: GapConfig, rng: np.random.Generator) -> dict
     for step in sorted({f["step"] for f in real if f["step"] is not None} & {f["step"] for f in sim}):
         a = [f for f in real if f["step"] == step]
         b = [f for f in sim if f["step"] == step]
-        ea, eb = _l2_against(a, truth), _l2_against(b, False)
+        r = median_ratio(_l2_against(a, truth), [f["sequence"] for f in a], _l2_against(b, False),
+                         [f["sequence"] for f in b], rng, cfg.ratio_resamples, cfg.ratio_level)
         off = [np.median([np.linalg.norm(f.get("true_label", f["label"])) for f in x]) for x in (a, b)]
-        med = [float(np.median(ea)), float(np.median(eb))]
-        rows.append({"step": step, "frames": [len(a), len(b)], "offset_mm": [float(v) for v in off],
-                     "median_mm": med, "ratio": med[0] / med[1] if med[1] > 0 else float("inf")})
+        rows.append({"step": step, "frames": r["frames"], "offset_mm": [float(v) for v in off],
+                     "median_mm": r["medians"], "ratio": r["ratio"], "low": r["low"], "high": r["high"]})
     out["by_step"] = rows
     out["by_step_against"] = "truth" if truth else "labels"
     return out
@@ -519,12 +520,13 @@ def write_html(res: dict, out: Path, worst_imgs) -> Path:
         lvl = next(g[k]["level"] for k in ("against_labels", "against_truth") if k in g)
         sr = "".join(f"<tr><td>{s['step']}</td><td>{_f(s['offset_mm'][0])} / {_f(s['offset_mm'][1])}</td>"
                      f"<td>{s['frames'][0]} / {s['frames'][1]}</td><td>{_f(s['median_mm'][0])}</td>"
-                     f"<td>{_f(s['median_mm'][1])}</td><td>{_f(s['ratio'])}</td></tr>" for s in g["by_step"])
+                     f"<td>{_f(s['median_mm'][1])}</td><td>{_f(s['ratio'])}</td>"
+                     f"<td>{_f(s['low'])} – {_f(s['high'])}</td></tr>" for s in g["by_step"])
         ratio = (f"<h2>The gap ratio: real median / synthetic median</h2><table><tr><th></th><th>real mm</th>"
                  f"<th>synthetic mm</th><th>ratio</th><th>{100 * lvl:.0f} % interval (sequences resampled)</th>"
                  f"<th>sequences</th></tr>{rr}</table><h3>By sequence step (real {html.escape(g['by_step_against'])}"
                  "; the offset shrinks along a sequence)</h3><table><tr><th>step</th><th>median |offset| mm real / "
-                 "synthetic</th><th>frames</th><th>real mm</th><th>synthetic mm</th><th>ratio</th></tr>"
+                 "synthetic</th><th>frames</th><th>real mm</th><th>synthetic mm</th><th>ratio</th><th>interval</th></tr>"
                  f"{sr}</table>")
     worst = ""
     for n, v in ol.items():

@@ -357,6 +357,8 @@ def test_gap_ratio_splits_truth_and_steps():
     assert (s0["step"], s0["frames"], s0["offset_mm"]) == (0, [1, 1], [10.5, 20.0])
     assert s0["median_mm"] == pytest.approx([0.5, 2.0]) and s0["ratio"] == pytest.approx(0.25)
     assert s1["median_mm"] == pytest.approx([3.0, 1.0]) and s1["ratio"] == pytest.approx(3.0)
+    # one frame a set at each step: every resample is that frame, so the interval is the ratio
+    assert (s0["low"], s0["high"]) == pytest.approx((0.25, 0.25)) and (s1["low"], s1["high"]) == pytest.approx((3.0, 3.0))
     # without a synthetic set there is no ratio; without truth, labels only
     assert gap_ratio({"real": {"per_frame": real}}, GapConfig(), np.random.default_rng(0)) is None
     plain = [{k: v for k, v in f.items() if k != "true_label"} for f in real]
