@@ -13,7 +13,11 @@ with --paper-model, the paper's formulation), geometric, structured light and or
 ratio printed per domain is the model's median final error over the geometric baseline's,
 measured on the same trials in the same run. Trials use --seed (default 100), a stream no
 choice of the model or its settings was made on. Per-trial records go to --out/<domain>.jsonl,
-so a killed run resumes where it stopped.
+so a killed run resumes where it stopped (and a finished one, run again with the same
+arguments, only summarizes). Below each table it prints how well its trials pin its figures
+(eval.closed_loop.bar_intervals; --out/intervals.json): each policy's median and p95 with a
+90 % bootstrap interval over the trials, its success rate's one-sided 95 % lower bound, and
+its median and p95 less geometric's, the trials drawn together (the same trials).
 
 --offset-range M (m) replaces each domain's initial offsets (±M per axis) for issue 14's
 large-offset recovery: ±0.07 m per axis puts |offset| up to 0.099 m, one tag side and more,
@@ -32,6 +36,8 @@ import dataclasses
 import json
 import time
 from pathlib import Path
+
+import numpy as np
 
 from eval.config import EvalConfig
 from gen.core.squarefit import SQUARE_READER, SQUARE_READERS
@@ -101,10 +107,12 @@ def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int
                  bases_samples: int | None = None, **loop):
     """One domain's trials (resumable: --out/<domain>.jsonl) and its summary per tag pose.
     ``loop``: EvalConfig fields (plane_sigma_m, tag_refine, tag_noise, stop_sigma_m, captures, flat_check_px,
-    tag_frame, contradict_sigmas); returns ``({pose: summary}, wall s)``."""
+    tag_frame, contradict_sigmas); returns ``({pose: summary}, {pose: intervals}, wall s)``, the
+    intervals eval.closed_loop.bar_intervals' (from ``SeedSequence(seed, spawn_key=(9, j))`` for
+    the j-th tag pose, so they do not depend on which other poses ran)."""
     from tqdm import tqdm
 
-    from eval.closed_loop import TrialResult, run_trial, summarize
+    from eval.closed_loop import TrialResult, bar_intervals, run_trial, summarize
     from gen.config import load_config, override
 
     cfg = load_config(config)
@@ -160,10 +168,12 @@ def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int
             done[i] = rs
     results = [r for i in range(trials) for r in done[i]]
     wall = time.perf_counter() - t0
-    tables = {}
-    for pose in tag_poses:
-        tables[pose] = summarize([r for r in results if r.tag_pose == pose], ecfg)
-    return tables, wall
+    tables, intervals = {}, {}
+    for j, pose in enumerate(tag_poses):
+        rs = [r for r in results if r.tag_pose == pose]
+        tables[pose] = summarize(rs, ecfg)
+        intervals[pose] = bar_intervals(rs, ecfg.success_m, np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(9, j))))
+    return tables, intervals, wall
 
 
 def main():
@@ -237,14 +247,14 @@ def main():
         cost(load_config(args.config))
     if not args.model and not args.paper_model and not args.policies:
         return  # the cost table alone
-    from eval.closed_loop import format_summary, make_policies
+    from eval.closed_loop import format_intervals, format_summary, make_policies
     from eval.policies import ModelPolicy
     from train.predict import Predictor
 
     known = {d[0]: d for d in DOMAINS}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    report = {}
+    report, bands = {}, {}
     for name in args.domains:
         if name not in known:
             raise SystemExit(f"--domains: unknown domain {name!r}; known: {', '.join(known)}")
@@ -256,7 +266,7 @@ def main():
         if args.paper_model:
             policies["model (offset)"] = ModelPolicy(Predictor(args.paper_model), "model (offset)")
         policies.update(make_policies(args.policies, dof))
-        tables, wall = domain_table(name, config, args.trials or n, policies, tuple(args.tag_pose), out, args.seed,
+        tables, intervals, wall = domain_table(name, config, args.trials or n, policies, tuple(args.tag_pose), out, args.seed,
                                     args.offset_range, args.bases_samples, plane_sigma_m=args.plane_sigma,
                                     tag_refine=args.tag_refine, tag_noise=args.tag_noise, stop_sigma_m=args.stop_sigma,
                                     captures=args.captures,
@@ -267,6 +277,7 @@ def main():
         if args.bases_samples is not None:
             name = f"{name}, {args.bases_samples}-sample bases"
         report[name] = tables
+        bands[name] = intervals
         for pose, summary in tables.items():
             by = {r["policy"]: r for r in summary}
             print(f"\n### {name} ({config}), tag pose from {pose}, {args.trials or n} trials, seed {args.seed}, "
@@ -277,10 +288,12 @@ def main():
                     ratio = by[p]["median_final_error_mm"] / by["geometric"]["median_final_error_mm"]
                     print(f"ratio {p} / geometric median final error: {ratio:.2f}x "
                           f"({by[p]['median_final_error_mm']:.3f} vs {by['geometric']['median_final_error_mm']:.3f} mm)")
-    merged = json.loads((out / "summary.json").read_text()) if (out / "summary.json").is_file() else {}
-    merged.update(report)  # runs over other domains into the same --out add to it
-    (out / "summary.json").write_text(json.dumps(merged, indent=1))
-    print(f"\nwrote {out / 'summary.json'}")
+            print(format_intervals(intervals[pose]))
+    for fname, block in (("summary.json", report), ("intervals.json", bands)):
+        merged = json.loads((out / fname).read_text()) if (out / fname).is_file() else {}
+        merged.update(block)  # runs over other domains into the same --out add to it
+        (out / fname).write_text(json.dumps(merged, indent=1))
+        print(f"\nwrote {out / fname}")
 
 
 if __name__ == "__main__":

@@ -386,6 +386,66 @@ def summarize(results: list[TrialResult], ecfg: EvalConfig) -> list[dict]:
     return rows
 
 
+def success_lower_bound(k: int, n: int, confidence: float) -> float:
+    """One-sided Clopper-Pearson lower bound on a success rate from ``k`` of ``n`` trials: the
+    rate p at which ``k`` or more successes have chance ``1 - confidence`` (0 for k = 0;
+    ``(1 - confidence) ** (1 / n)`` for k = n). Exact binomial tail, bisection to 1e-12."""
+    import math
+
+    if not 0 <= k <= n or n < 1:
+        raise ProcamError("k", f"must lie in [0, n] with n >= 1 (n = {n})", k)
+    if k == 0:
+        return 0.0
+
+    def tail(p):  # P(X >= k), increasing in p
+        return sum(math.comb(n, j) * p ** j * (1.0 - p) ** (n - j) for j in range(k, n + 1))
+
+    lo, hi = 0.0, 1.0
+    while hi - lo > 1e-12:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if tail(mid) < 1.0 - confidence else (lo, mid)
+    return lo
+
+
+def bar_intervals(results: list[TrialResult], success_m: float, rng: np.random.Generator, resamples: int = 2000,
+                  level: float = 0.9, reference: str = "geometric") -> dict:
+    """How well a table's trials pin its figures: per policy, from ``results`` of one tag pose.
+
+    ``median_mm`` and ``p95_mm``: the central ``level`` of their bootstrap distributions
+    (``resamples`` draws of the trials with replacement, from ``rng``; numpy's percentiles);
+    ``success_lower``: the one-sided lower bound on the success rate at the confidence of
+    that interval's upper tail, ``1 - (1 - level) / 2`` (:func:`success_lower_bound`); and
+    with ``reference`` among the policies, ``minus_reference``: the same intervals for the
+    policy's median and p95 less the reference's, with the trials drawn together (every
+    policy runs on the same trials, so the difference is paired). Every policy must hold the
+    same trials."""
+    by = {}
+    for r in results:
+        by.setdefault(r.policy, {})[r.trial] = r
+    trials = sorted(next(iter(by.values()))) if by else []
+    if any(sorted(v) != trials for v in by.values()):
+        raise ProcamError("results", "every policy must hold the same trials", {p: len(v) for p, v in by.items()})
+    fe = {p: np.array([v[i].final_error_m for i in trials]) * 1e3 for p, v in by.items()}
+    ok = {p: sum((v[i].final_error_m < success_m) and not v[i].lost for i in trials) for p, v in by.items()}
+    n = len(trials)
+    idx = rng.integers(0, n, (resamples, n))
+    boot = {p: (np.median(e[idx], axis=1), np.percentile(e[idx], 95, axis=1)) for p, e in fe.items()}
+    tail = 50.0 * (1.0 - level)
+
+    def band(v):
+        return [float(x) for x in np.percentile(v, [tail, 100.0 - tail])]
+
+    out = {}
+    for p in fe:
+        row = {"trials": n, "median_mm": band(boot[p][0]), "p95_mm": band(boot[p][1]),
+               "success_lower": success_lower_bound(ok[p], n, 1.0 - (1.0 - level) / 2.0)}
+        if reference in fe and p != reference:
+            row["minus_reference"] = {"reference": reference, "median_mm": band(boot[p][0] - boot[reference][0]),
+                                      "p95_mm": band(boot[p][1] - boot[reference][1])}
+        out[p] = row
+    return {"level": level, "resamples": resamples, "policies": out}
+
+
 SUMMARY_COLUMNS = (("policy", "policy", "{}"), ("trials", "trials", "{}"), ("median_images", "images", "{:.0f}"),
                    ("median_final_error_mm", "median mm", "{:.3f}"), ("p95_final_error_mm", "p95 mm", "{:.3f}"),
                    ("max_final_error_mm", "max mm", "{:.3f}"), ("median_final_rot_error_mrad", "rot mrad", "{:.3f}"),
@@ -409,6 +469,23 @@ def format_summary(summary: list[dict], paper: bool = True) -> str:
 
 FACTORS = ("light_level", "table_texture", "tag_roughness", "tag_size_m", "camera_distance_m", "projector_baseline_m",
            "projector_gamma", "projector_black_level", "projector_blur_px")
+
+
+def format_intervals(intervals: dict) -> str:
+    """:func:`bar_intervals`' result as lines: each policy's median and p95 intervals (mm), its
+    success rate's lower bound, and its differences from the reference."""
+    lvl = intervals["level"]
+    lines = [f"intervals ({100 * lvl:.0f} %, the trials resampled {intervals['resamples']} times; success: one-sided "
+             f"{100 * (1 - (1 - lvl) / 2):.0f} % lower bound)"]
+    for p, r in intervals["policies"].items():
+        s = (f"  {p}: median {r['median_mm'][0]:.3f}-{r['median_mm'][1]:.3f} mm, p95 {r['p95_mm'][0]:.3f}-"
+             f"{r['p95_mm'][1]:.3f} mm, success >= {100 * r['success_lower']:.0f} % of {r['trials']}")
+        if "minus_reference" in r:
+            m = r["minus_reference"]
+            s += (f"; less {m['reference']}: median {m['median_mm'][0]:+.3f} to {m['median_mm'][1]:+.3f}, "
+                  f"p95 {m['p95_mm'][0]:+.3f} to {m['p95_mm'][1]:+.3f} mm")
+        lines.append(s)
+    return "\n".join(lines)
 
 
 def breakdown(results: list[TrialResult]) -> dict:

@@ -518,3 +518,47 @@ def test_plane_tag_pose_puts_the_detected_tag_on_the_calibrated_plane():
     offs = np.array([calibrated_plane(spec, e, i)[1] - d for i in range(400)])
     assert np.std(offs) == pytest.approx(3e-4, rel=0.15) and abs(np.mean(offs)) < 4 * 3e-4 / 20
     assert calibrated_plane(spec, e, 7)[1] == calibrated_plane(spec, e, 7)[1]
+
+
+# ------------------------------------------------------------ how well trials pin a table's figures
+
+
+def test_success_lower_bound_known_answers():
+    """One-sided Clopper-Pearson: all of n succeed -> (1 - c)^(1/n) (20 of 20 at 95 %: 0.861,
+    so 20 trials cannot show a 98 % rate); 19 of 20 -> 0.7839 (the tables' value); none -> 0;
+    and at the bound the chance of k or more successes is 1 - c (to the bisection's 1e-12)."""
+    from eval.closed_loop import success_lower_bound
+
+    assert success_lower_bound(20, 20, 0.95) == pytest.approx(0.05 ** (1 / 20), abs=1e-10)
+    assert success_lower_bound(19, 20, 0.95) == pytest.approx(0.78389, abs=1e-5)
+    assert success_lower_bound(0, 7, 0.95) == 0.0
+    p = success_lower_bound(7, 10, 0.9)
+    tail = sum(math.comb(10, j) * p ** j * (1 - p) ** (10 - j) for j in range(7, 11))
+    assert tail == pytest.approx(0.1, abs=1e-9)
+
+
+def test_bar_intervals_resample_the_trials_together():
+    """Policy b ends every trial 0.1 mm further off than a (a's errors spread 0.1-2 mm). Drawn
+    together, every resample's median and p95 differ by exactly 0.1 mm, so the paired
+    interval is [0.1, 0.1] (float round-off only); a's own median interval is wide. Constant
+    errors give intervals of no width. Trials that differ between policies are an error."""
+    from eval.closed_loop import TrialResult, bar_intervals
+    from gen.core.errors import ProcamError
+
+    rng = np.random.default_rng(5)
+    e = rng.uniform(1e-4, 2e-3, 20)
+    res = ([TrialResult(i, "a", errors_m=[0.02, float(x)]) for i, x in enumerate(e)]
+           + [TrialResult(i, "b", errors_m=[0.02, float(x) + 1e-4]) for i, x in enumerate(e)]
+           + [TrialResult(i, "geometric", errors_m=[0.02, 5e-4], lost=i == 3) for i in range(20)])
+    out = bar_intervals(res, 1e-3, np.random.default_rng(0), resamples=500, level=0.9, reference="a")
+    b, a, g = out["policies"]["b"], out["policies"]["a"], out["policies"]["geometric"]
+    assert b["minus_reference"]["reference"] == "a"
+    np.testing.assert_allclose(b["minus_reference"]["median_mm"], [0.1, 0.1], atol=1e-9)
+    np.testing.assert_allclose(b["minus_reference"]["p95_mm"], [0.1, 0.1], atol=1e-9)
+    assert a["median_mm"][1] - a["median_mm"][0] > 0.2 and "minus_reference" not in a
+    assert g["median_mm"] == g["p95_mm"] == [0.5, 0.5]
+    # geometric: 19 of 20 (trial 3 lost, though under 1 mm) -> the one-sided 95 % bound
+    assert g["success_lower"] == pytest.approx(0.78389, abs=1e-5) and g["trials"] == 20
+    with pytest.raises(ProcamError) as err:
+        bar_intervals(res[:-1], 1e-3, np.random.default_rng(0))
+    assert err.value.field == "results"
