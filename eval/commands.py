@@ -36,7 +36,9 @@ def run_eval(args) -> int:
     from gen.core.serde import to_dict
     from gen.core.versions import versions
 
-    from eval.closed_loop import evaluate, format_summary
+    import numpy as np
+
+    from eval.closed_loop import bar_intervals, evaluate, format_intervals, format_summary
     from eval.report import write_report
 
     cfg = load_overridden(args)
@@ -49,9 +51,13 @@ def run_eval(args) -> int:
     if "model" in ecfg.policies and not args.model:
         raise ProcamError("--model", "is required for --policy model", hint="pass --model RUN/best.pt or drop the model policy")
     results, summary = evaluate(cfg, ecfg, args.model, device=args.device)
-    meta = {"config": to_dict(cfg), "eval": to_dict(ecfg), "model": args.model, "versions": versions()}
+    # how well the trials pin each figure, from a stream of its own (the benchmark's, for one tag pose)
+    intervals = bar_intervals(results, ecfg.success_m, np.random.default_rng(np.random.SeedSequence(ecfg.seed, spawn_key=(9, 0))))
+    meta = {"config": to_dict(cfg), "eval": to_dict(ecfg), "model": args.model, "versions": versions(),
+            "intervals": intervals}
     path = write_report(results, summary, args.out, meta)
     print(format_summary(summary))
+    print(format_intervals(intervals))
     print(path)
     return 0
 

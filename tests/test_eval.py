@@ -98,6 +98,14 @@ def test_report_files(report):
     html = (report / "report.html").read_text()
     assert "ResNet-50, 100 real sequences" in html and "median mm" in html and "false stops" in html
     assert "<td>0.500</td>" in html or "<td>0.5</td>" in html  # the paper's 5e-4 m, shown in mm
+    # how well the 2 trials pin each figure, in the manifest: the oracle's paired difference
+    # from geometric, and bounds that hold the reported medians
+    iv = json.loads((report / "manifest.json").read_text())["intervals"]["policies"]
+    by = {s["policy"]: s for s in summary}
+    for p in ("geometric", "oracle"):
+        lo, hi = iv[p]["median_mm"]
+        assert lo <= by[p]["median_final_error_mm"] <= hi and iv[p]["trials"] == 2
+    assert iv["oracle"]["minus_reference"]["reference"] == "geometric" and "minus_reference" not in iv["geometric"]
 
 
 @pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian's chromium is installed by .ci/run")
