@@ -37,8 +37,6 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
-
 from eval.config import EvalConfig
 from gen.core.squarefit import SQUARE_READER, SQUARE_READERS
 
@@ -108,11 +106,10 @@ def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int
     """One domain's trials (resumable: --out/<domain>.jsonl) and its summary per tag pose.
     ``loop``: EvalConfig fields (plane_sigma_m, tag_refine, tag_noise, stop_sigma_m, captures, flat_check_px,
     tag_frame, contradict_sigmas); returns ``({pose: summary}, {pose: intervals}, wall s)``, the
-    intervals eval.closed_loop.bar_intervals' (from ``SeedSequence(seed, spawn_key=(9, j))`` for
-    the j-th tag pose, so they do not depend on which other poses ran)."""
+    intervals eval.closed_loop.eval_intervals' (the j-th tag pose's from its own stream)."""
     from tqdm import tqdm
 
-    from eval.closed_loop import TrialResult, bar_intervals, run_trial, summarize
+    from eval.closed_loop import TrialResult, eval_intervals, run_trial, summarize
     from gen.config import load_config, override
 
     cfg = load_config(config)
@@ -172,7 +169,7 @@ def domain_table(name, config, trials, policies, tag_poses, out: Path, seed: int
     for j, pose in enumerate(tag_poses):
         rs = [r for r in results if r.tag_pose == pose]
         tables[pose] = summarize(rs, ecfg)
-        intervals[pose] = bar_intervals(rs, ecfg.success_m, np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(9, j))))
+        intervals[pose] = eval_intervals(rs, ecfg, j)
     return tables, intervals, wall
 
 

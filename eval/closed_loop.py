@@ -471,6 +471,14 @@ FACTORS = ("light_level", "table_texture", "tag_roughness", "tag_size_m", "camer
            "projector_gamma", "projector_black_level", "projector_blur_px")
 
 
+def eval_intervals(results: list[TrialResult], ecfg: EvalConfig, pose_index: int = 0) -> dict:
+    """:func:`bar_intervals` of one evaluation's results of one tag pose (the ``pose_index``-th
+    run), drawn from ``SeedSequence(ecfg.seed, spawn_key=(9, pose_index))``: a stream of its
+    own, so no trial's draws move, and the same in procam eval, the demo and the benchmark."""
+    rng = np.random.default_rng(np.random.SeedSequence(ecfg.seed, spawn_key=(9, pose_index)))
+    return bar_intervals(results, ecfg.success_m, rng)
+
+
 def format_intervals(intervals: dict) -> str:
     """:func:`bar_intervals`' result as lines: each policy's median and p95 intervals (mm), its
     success rate's lower bound, and its differences from the reference."""

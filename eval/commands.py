@@ -36,9 +36,7 @@ def run_eval(args) -> int:
     from gen.core.serde import to_dict
     from gen.core.versions import versions
 
-    import numpy as np
-
-    from eval.closed_loop import bar_intervals, evaluate, format_intervals, format_summary
+    from eval.closed_loop import eval_intervals, evaluate, format_intervals, format_summary
     from eval.report import write_report
 
     cfg = load_overridden(args)
@@ -51,8 +49,7 @@ def run_eval(args) -> int:
     if "model" in ecfg.policies and not args.model:
         raise ProcamError("--model", "is required for --policy model", hint="pass --model RUN/best.pt or drop the model policy")
     results, summary = evaluate(cfg, ecfg, args.model, device=args.device)
-    # how well the trials pin each figure, from a stream of its own (the benchmark's, for one tag pose)
-    intervals = bar_intervals(results, ecfg.success_m, np.random.default_rng(np.random.SeedSequence(ecfg.seed, spawn_key=(9, 0))))
+    intervals = eval_intervals(results, ecfg)  # how well the trials pin each figure
     meta = {"config": to_dict(cfg), "eval": to_dict(ecfg), "model": args.model, "versions": versions(),
             "intervals": intervals}
     path = write_report(results, summary, args.out, meta)

@@ -158,7 +158,7 @@ def run_demo(args) -> int:
     from gen.core.versions import versions
     from gen.dataset import generate
 
-    from eval.closed_loop import evaluate, format_summary
+    from eval.closed_loop import eval_intervals, evaluate, format_intervals, format_summary
     from eval.config import EvalConfig
     from eval.report import write_report
     from train.config import TrainConfig
@@ -189,10 +189,13 @@ def run_demo(args) -> int:
                                   "captures": demo.captures})
     model = run / DEMO_CHECKPOINT
     results, summary = evaluate(cfg, ecfg, model)
+    intervals = eval_intervals(results, ecfg)  # what its few trials settle
     path = write_report(results, summary, out / "report",
                         {"config": to_dict(cfg), "eval": to_dict(ecfg), "model": str(model),
-                         "train": to_dict(tcfg), "demo": to_dict(demo), "versions": versions()})
+                         "train": to_dict(tcfg), "demo": to_dict(demo), "versions": versions(),
+                         "intervals": intervals})
     print(format_summary(summary))
+    print(format_intervals(intervals))
     took = (time.perf_counter() - t0) / 60
     over = f", over its {demo.minutes:g}-minute budget (the loop or generation took longer than estimated)" \
         if demo.minutes and took > demo.minutes else ""
