@@ -64,6 +64,10 @@ class DemoConfig:
     of it, less the closed loop's estimated share (:func:`train_budget_min`), and fits its steps
     to that (TrainConfig.time_budget_min: fewer than 96 on a slow machine, never more); 0 = no
     budget (the 96 steps whatever they take)."""
+    coarse_fraction: float = 0.2
+    """TrainConfig's tp_coarse_fraction for the demo's training: the share of items drawn in
+    the coarse view (6 tag sides across, about 9x a fine view's pixels), which the loop uses
+    only when the fine view cannot see the highlight."""
     bases: Literal["throughput", "config"] = "throughput"
     """How the scenes' transport bases are rendered, for the dataset and the trials alike.
     throughput: RenderSettings.throughput_bases (configs/paper.toml's: 4 samples, OIDN fast,
@@ -82,6 +86,8 @@ class DemoConfig:
             out.append(("lr", "must be positive", self.lr))
         if not 0 <= self.light_level_max <= 100:
             out.append(("light_level_max", "must lie in [0, 100] (0 = the dataset's range)", self.light_level_max))
+        if not 0 <= self.coarse_fraction < 1:
+            out.append(("coarse_fraction", "must lie in [0, 1)", self.coarse_fraction))
         if not self.minutes >= 0:
             out.append(("minutes", "must be >= 0 (min; 0 = no budget)", self.minutes))
         from eval.config import EvalConfig
@@ -182,7 +188,8 @@ def run_demo(args) -> int:
             else dict(tp_head="pooled", tp_added_light=False, tp_beta=0.5))
     tcfg = TrainConfig(data=str(out / "dataset"), out=str(run), epochs=demo.epochs,
                        frames_per_epoch=demo.frames_per_epoch, val_frames=demo.val_frames, device="cpu", seed=cfg.seed,
-                       lr=demo.lr, tp_light_level_max=demo.light_level_max, time_budget_min=budget, **head)
+                       lr=demo.lr, tp_light_level_max=demo.light_level_max, tp_coarse_fraction=demo.coarse_fraction,
+                       time_budget_min=budget, **head)
     train(tcfg, resume=(run / "last.pt").exists())
     print(f"[3/3] closed loop, {demo.trials} trials x {len(demo.policies)} policies -> {out / 'report'}", flush=True)
     ecfg = from_dict(EvalConfig, {"trials": demo.trials, "seed": cfg.seed, "policies": list(demo.policies),
@@ -209,8 +216,8 @@ def register(sub) -> None:
     p = sub.add_parser("demo", help="end to end on the default config: generate, train briefly, evaluate, report")
     p.add_argument("--config", default="configs/default.toml", help="scene config (default: configs/default.toml)")
     p.add_argument("--out", default="out/demo", help="folder for dataset/, run/ and report/ (default: out/demo)")
-    for name in ("sequences", "epochs", "frames_per_epoch", "trials", "policies", "captures", "head", "lr", "minutes",
-                 "bases"):
+    for name in ("sequences", "epochs", "frames_per_epoch", "trials", "policies", "captures", "head", "lr",
+                 "coarse_fraction", "minutes", "bases"):
         add_field_flag(p, DemoConfig, name)
     add_size_overrides(p)
     p.set_defaults(func=run_demo)
