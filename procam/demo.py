@@ -67,7 +67,8 @@ class DemoConfig:
     coarse_fraction: float = 0.2
     """TrainConfig's tp_coarse_fraction for the demo's training: the share of items drawn in
     the coarse view (6 tag sides across, about 9x a fine view's pixels), which the loop uses
-    only when the fine view cannot see the highlight."""
+    only when the fine view cannot see the highlight. 0 made the steps cheaper but the seed-7
+    demo's model three times worse (rule 13, docs/design.md, "The demo without coarse items")."""
     bases: Literal["throughput", "config"] = "throughput"
     """How the scenes' transport bases are rendered, for the dataset and the trials alike.
     throughput: RenderSettings.throughput_bases (configs/paper.toml's: 4 samples, OIDN fast,
