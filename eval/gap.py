@@ -517,7 +517,7 @@ def write_html(res: dict, out: Path, worst_imgs) -> Path:
                      f"<td>{_f(r['ratio'])}</td><td>{_f(r['low'])} – {_f(r['high'])}</td>"
                      f"<td>{r['groups'][0]} / {r['groups'][1]}</td></tr>"
                      for k in ("against_labels", "against_truth") if k in g for r in (g[k],))
-        lvl = next(g[k]["level"] for k in ("against_labels", "against_truth") if k in g)
+        lvl = res["config"]["ratio_level"]
         sr = "".join(f"<tr><td>{s['step']}</td><td>{_f(s['offset_mm'][0])} / {_f(s['offset_mm'][1])}</td>"
                      f"<td>{s['frames'][0]} / {s['frames'][1]}</td><td>{_f(s['median_mm'][0])}</td>"
                      f"<td>{_f(s['median_mm'][1])}</td><td>{_f(s['ratio'])}</td>"
