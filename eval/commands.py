@@ -71,6 +71,11 @@ def run_gap(args) -> int:
             m, lab = v["against_truth"]["model"], v["against_truth"]["labels"]
             print(f"{'':>5}  against the true displacement: the model {m['l2_mm']['median']:.2f} mm median, "
                   f"the labels (the recording rig's aim) {lab['l2_mm']['median']:.2f} mm")
+    caps = res["captures"]
+    print("camera frames averaged per image: " + ", ".join(f"{k} {v}" for k, v in caps.items()))
+    if len(set(caps.values())) > 1:
+        print("note: the sets were recorded with different numbers of frames per image, so the gap below "
+              "includes the camera noise that averaging removes (procam pseudo-real --captures, gen's [dataset] captures)")
     if "gap_ratio" in res:  # issue 14's gap figure, with its sampling interval over sequences
         g = res["gap_ratio"]
         for key, what in (("against_labels", "against the labels"), ("against_truth", "the model against the truth")):

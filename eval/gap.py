@@ -36,6 +36,8 @@ class Domain:
     rows: list
     corners: list
     proxy: bool = False
+    captures: int = 1
+    """Camera frames averaged into each image (capture.json's ``captures``; a dataset's rows')."""
     preds_m: np.ndarray | None = None
     sigmas_m: list | None = None
     """Tag-plane models: the network's expected absolute error of each frame's displacement (m)."""
@@ -51,7 +53,7 @@ def _real_domain(root, name: str) -> Domain:
 
     cap, rows = load_real(root, "--real" if name == "real" else "--twin")
     imgs = [read_image_rgb(Path(root) / r["frame"]) for r in rows]
-    return Domain(name, imgs, rows, [np.asarray(r["tag_corners_px"], float) for r in rows], cap.proxy)
+    return Domain(name, imgs, rows, [np.asarray(r["tag_corners_px"], float) for r in rows], cap.proxy, cap.captures)
 
 
 def _sim_domain(root, n: int, rng: np.random.Generator) -> Domain:
@@ -75,13 +77,15 @@ def _sim_domain(root, n: int, rng: np.random.Generator) -> Domain:
         imgs.append(img)
         corners.append(c)
         kept.append(r)
-    return Domain("sim", imgs, kept, corners, tag_misses=misses)
+    captures = max((int(r.get("captures", 1)) for r in rows), default=1)  # one per dataset (DatasetConfig)
+    return Domain("sim", imgs, kept, corners, captures=captures, tag_misses=misses)
 
 
 def _ambients(dom: Domain, root, rng: np.random.Generator) -> list:
     """The ambient frame (projector black) of each frame of a domain, for tag-plane models:
     a capture's ``ambient`` image, or for a transport dataset the scene's ambient light
-    composited from its bases through the frame's camera pipeline."""
+    composited from its bases through the frame's camera pipeline, averaged over as many
+    frames as the frame itself (its row's ``captures``, DatasetConfig.captures)."""
     from gen.core.io import read_image_rgb
 
     out, cache = [], {}
@@ -95,7 +99,7 @@ def _ambients(dom: Domain, root, rng: np.random.Generator) -> list:
                 cache[key] = read_image_rgb(Path(root) / key)
             out.append(cache[key])
             continue
-        from gen.core.camera_pipeline import CameraPipeline, apply
+        from gen.core.camera_pipeline import CameraPipeline, capture
         from gen.core.pattern import projector_emission
         from gen.core.transport import load_compositor
 
@@ -107,7 +111,7 @@ def _ambients(dom: Domain, root, rng: np.random.Generator) -> list:
             p = comp.spec.projector
             cache[r["scene_id"]] = comp.composite(projector_emission(p, np.zeros((p.height, p.width, 1), np.float32)))
         pipe = CameraPipeline(**{k: tuple(v) if isinstance(v, list) else v for k, v in r["camera_pipeline"].items()})
-        out.append(apply(cache[r["scene_id"]], pipe, rng))
+        out.append(capture(cache[r["scene_id"]], pipe, rng, int(r.get("captures", 1))))  # as its frames were
     return out
 
 
@@ -422,7 +426,8 @@ def gap_report(model_path, real_root, out, sim_root=None, twin_root=None, cfg: G
     res = {"format": "procam-gap/1", "proxy": real.proxy,
            "model": str(model_path), "real": str(real_root), "sim": None if sim_root is None else str(sim_root),
            "twin": None if twin_root is None else str(twin_root), "config": dataclasses.asdict(cfg),
-           "versions": versions(), "axes": pred.axes, "open_loop": {}, "features": {}, "imagenet": inet_status}
+           "versions": versions(), "axes": pred.axes, "captures": {d.name: d.captures for d in doms},
+           "open_loop": {}, "features": {}, "imagenet": inet_status}
     for d in doms:
         labels = np.array([r["label"] for r in d.rows])
         res["open_loop"][d.name] = dict(axis_errors(d.preds_m, labels, pred.axes),
@@ -569,7 +574,8 @@ td,th{{border:1px solid #bbb;padding:4px 8px;font-size:13px;text-align:right}} t
 </head><body><h1>Sim-to-real gap</h1>{proxy}
 <p>model <code>{html.escape(res['model'])}</code>; real <code>{html.escape(res['real'])}</code>;
 sim <code>{html.escape(str(res['sim']))}</code>; twin <code>{html.escape(str(res['twin']))}</code>.
-ImageNet features: {html.escape(res['imagenet'])}.</p>
+ImageNet features: {html.escape(res['imagenet'])}. Camera frames averaged per image:
+{html.escape(", ".join(f"{k} {v}" for k, v in res.get("captures", {}).items()))}.</p>
 <h2>Open-loop prediction error (mm; per axis, and the translation L2)</h2>
 <table><tr><th>frames</th><th>n</th><th>tag misses</th>{head}<th>L2 median</th><th>L2 p95</th></tr>{rows}</table>
 {ratio}{worst}

@@ -299,11 +299,20 @@ class DatasetConfig:
     """transport: one Cycles render per scene, frames composited; cycles: a render per frame."""
     write_exr: bool = False
     """Also write each frame as linear EXR (frames/<id>.exr)."""
+    captures: int = 1
+    """Camera frames averaged into each saved frame (gen.core.camera_pipeline.capture: each
+    with its own noise draw), as a rig averages the frames its camera streams. 1: one frame
+    (the paper's protocol; the same draws as before this field). The closed loop's looks are
+    8 (EvalConfig.captures), so a test set that measures the model as the loop reads (procam
+    gap beside a capture recorded with ``procam pseudo-real --captures 8``) uses 8. Training
+    on the fly draws its own frames and does not read it."""
 
     def check(self):
         out = [] if self.sequences >= 0 else [("sequences", "must be >= 0", self.sequences)]
         if not 0.0 <= self.test_fraction <= 1.0:
             out.append(("test_fraction", "must lie in [0, 1]", self.test_fraction))
+        if self.captures < 1:
+            out.append(("captures", "must be >= 1 (camera frames averaged per saved frame)", self.captures))
         return out
 
 

@@ -32,7 +32,7 @@ def generate_scene(cfg, out, seed: int, i: int) -> str:
     Everything is drawn from :func:`scene_rng` (seed, i), so the result does not depend on
     which process or machine makes it.
     """
-    from gen.core.camera_pipeline import apply
+    from gen.core.camera_pipeline import capture
     from gen.randomize import sample_config
     from gen.render import FrameRenderer, lock_exposure
 
@@ -56,12 +56,13 @@ def generate_scene(cfg, out, seed: int, i: int) -> str:
         T_b = geo.apply_offset(spec.projector.T, off)
         linear = fr.frame(T_b)
         name = f"frames/{sid}_{k:02d}.png"
-        write_png(out / name, apply(linear, pipe, frame_rng))
+        write_png(out / name, capture(linear, pipe, frame_rng, cfg.dataset.captures))
         if cfg.dataset.write_exr:
             write_exr(out / name.replace(".png", ".exr"), {"": linear})
         row = {"scene_id": sid, "step": k, "split": split_of(i, n, cfg.dataset.test_fraction), "frame": name}
         row.update(frame_labels(spec, T_b, dof=seq.dof))
         row["camera_pipeline"] = to_dict(pipe)
+        row["captures"] = cfg.dataset.captures
         row["factors"] = factors
         rows.append(row)
     write_text(sdir / "labels.jsonl", "".join(json.dumps(r) + "\n" for r in rows))

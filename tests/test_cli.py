@@ -16,7 +16,7 @@ FLAGS = {
     'eval': ['--alpha', '--captures', '--config', '--confirm', '--contradict-sigmas', '--device', '--eps', '--flat-check', '--height', '--max-iters', '--model', '--out', '--plane-sigma', '--policy', '--render-device', '--renderer', '--samples', '--seed', '--square-check', '--square-reader', '--step', '--step-rule', '--stop-sigma', '--success', '--tag-frame', '--tag-noise', '--tag-pose', '--tag-refine', '--trials', '--width'],
     'demo': ['--bases', '--captures', '--coarse-fraction', '--config', '--epochs', '--frames-per-epoch', '--head', '--height', '--lr', '--minutes', '--out', '--policies', '--samples', '--sequences', '--trials', '--width'],
     'preview': ['--n', '--out', 'dataset'],
-    'pseudo-real': ['--config', '--dist', '--flat', '--height', '--no-flat', '--out', '--samples', '--seed', '--sequences', '--width'],
+    'pseudo-real': ['--captures', '--config', '--dist', '--flat', '--height', '--no-flat', '--out', '--samples', '--seed', '--sequences', '--width'],
     'import-real': ['--out', 'src'],
     'twin': ['--config', '--out', '--real', '--render-device', '--samples'],
     'gap': ['--device', '--imagenet-weights', '--max-sim', '--model', '--out', '--ratio-level', '--ratio-resamples', '--real', '--seed', '--sim', '--square-check', '--square-reader', '--twin', '--worst'],

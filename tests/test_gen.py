@@ -107,6 +107,7 @@ def test_a_dataset_of_the_retired_format_is_refused_by_name(tmp_path, clean_run)
     ("[dataset]\nsequences = -3\n", "dataset.sequences"),
     ("[randomize]\nsparkle = 1\n", "randomize.sparkle"),
     ("[randomize]\nglossy_tag_fraction = 1.5\n", "randomize.glossy_tag_fraction"),
+    ("[dataset]\ncaptures = 0\n", "dataset.captures"),
 ])
 def test_gen_bad_input(tmp_path, toml, field):
     cfg = tmp_path / "bad.toml"
@@ -193,6 +194,25 @@ def test_transport_and_cycles_datasets_have_identical_labels(tmp_path, clean_run
     assert r.returncode == 0, r.stderr
     assert (out / "labels.jsonl").read_bytes() == (clean_run / "labels.jsonl").read_bytes()
     assert load_manifest(out)["renderer"] == "cycles"
+
+
+def test_averaged_captures_change_the_frames_not_the_labels(tmp_path, clean_run):
+    """[dataset] captures = 4: every saved frame the mean of 4 camera frames (the frames'
+    noise has a stream of its own, so the scenes, offsets and labels are the one-frame run's);
+    each row records its count, and the one-frame rows say 1."""
+    from gen.core.io import read_image_rgb
+
+    cfg = tmp_path / "c4.toml"
+    cfg.write_text(f'extends = "{DEFAULT_CONFIG}"\n[dataset]\ncaptures = 4\n')
+    out = tmp_path / "c4"
+    r = subprocess.run([*gen_cmd(out, 5)[:5], str(cfg), *gen_cmd(out, 5)[6:]], cwd=ROOT, capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    four, one = read_labels(out), read_labels(clean_run)
+    assert {r["captures"] for r in four} == {4} and {r["captures"] for r in one} == {1}
+    strip = [{k: v for k, v in r.items() if k != "captures"} for r in four]
+    assert strip == [{k: v for k, v in r.items() if k != "captures"} for r in one]
+    assert not np.array_equal(read_image_rgb(out / four[0]["frame"]), read_image_rgb(clean_run / one[0]["frame"]))
 
 
 def test_preview_contact_sheet(tmp_path, clean_run):

@@ -98,6 +98,59 @@ def test_import_accepts_the_pseudo_real_set(world):
     assert "procam" in man["versions"]
 
 
+def _frame_noise(img_a: np.ndarray, img_b: np.ndarray) -> float:
+    """One frame's noise std (8-bit levels) from two images of the same sequence, over the
+    top and bottom 40 rows, where no highlight lands (the tag sits mid-frame and the
+    highlight within 30 mm of it): their difference is two independent noise draws."""
+    d = np.concatenate([(img_a[s].astype(float) - img_b[s]).ravel() for s in (np.s_[:40], np.s_[-40:])])
+    return float(np.std(d) / np.sqrt(2))
+
+
+def test_pseudo_real_captures_average_the_frames_of_one_scene(world, tmp_path):
+    """``--captures 4``: each image the mean of 4 camera frames, in the same scene with the
+    same offsets and the same true tag pose as the one-frame capture of the same seed (the
+    frames' noise has a stream of its own); the flat and dark images, FLAT_CAPTURES frames
+    either way and from a stream of their own, are the same bytes. capture.json records the
+    count and import-real carries it. Known answer for the noise: 1/sqrt(4) = 0.5 of one
+    frame's, away from the highlight (the proxy's read and shot noise dominate there: about 6
+    levels a frame; 8 frames measured 0.36 against 1/sqrt(8) = 0.354, so the JPEG and the
+    rounding of the mean move it by a few %; band 0.42-0.58 for those and the estimate's
+    own scatter over 2 x 40 rows of blur-correlated pixels)."""
+    from gen.core.io import read_image_rgb
+    from gen.sim2real.capture import load_real
+
+    cfg = _small(ROOT / "configs" / "pseudo_real.toml", tmp_path)
+    src4, real4 = tmp_path / "src4", tmp_path / "real4"
+    r = run_cli("pseudo-real", "--config", cfg, "--out", src4, "--sequences", "1", "--seed", "5", "--flat",
+                "--captures", "4")
+    assert r.returncode == 0, r.stderr
+    one = json.loads((world["src"] / ".sequences" / "s000.json").read_text())
+    four = json.loads((src4 / ".sequences" / "s000.json").read_text())
+    assert [r["offset"] for r in four["rows"]] == [r["offset"] for r in one["rows"]]
+    assert [t["T_cam_from_tag_true"] for t in four["truth"]] == [t["T_cam_from_tag_true"] for t in one["truth"]]
+    assert json.loads((src4 / "capture.json").read_text())["captures"] == 4
+    assert json.loads((world["src"] / "capture.json").read_text())["captures"] == 1
+    for k in ("flat", "dark"):
+        assert np.array_equal(read_image_rgb(src4 / four["rows"][0][k]), read_image_rgb(world["src"] / one["rows"][0][k]))
+    noise = []
+    for src, rows in ((world["src"], one["rows"]), (src4, four["rows"])):
+        imgs = [read_image_rgb(src / r["image"]) for r in rows]
+        noise.append(np.median([_frame_noise(a, b) for a, b in zip(imgs, imgs[1:])]))
+    print(f"noise a frame: one frame {noise[0]:.2f} levels, 4 averaged {noise[1]:.2f} ({noise[1] / noise[0]:.3f})")
+    assert noise[0] > 2.0 and 0.42 < noise[1] / noise[0] < 0.58, noise
+    r = run_cli("import-real", src4, "--out", real4)
+    assert r.returncode == 0, r.stderr
+    assert load_real(real4)[0].captures == 4 and load_real(world["real"])[0].captures == 1
+
+
+@pytest.mark.parametrize("flag, value", [("--captures", "0"), ("--sequences", "0")])
+def test_pseudo_real_bad_sizes_are_one_line_errors(tmp_path, flag, value):
+    r = run_cli("pseudo-real", "--out", tmp_path / "px", flag, value)
+    lines = [l for l in r.stderr.splitlines() if l.strip()]
+    assert r.returncode == 2 and len(lines) == 1 and flag in lines[0] and value in lines[0], r.stderr
+    assert not (tmp_path / "px").exists()
+
+
 def test_distortion_round_trip_lands_on_the_lens_model():
     """A dot drawn at pinhole pixel p appears, after :func:`gen.sim2real.capture.distort`, where
     cv2.projectPoints with the same K and distortion puts it; undistort brings it back to p.
@@ -302,6 +355,7 @@ def test_gap_report_files(gap):
     tp = res["twin_pairs"]
     assert len(tp["pairs"]) == 20 and tp["ssim"]["n"] == 20 and 0 < tp["ssim"]["median"] < 1
     assert res["proxy"] is True and "skipped" in res["imagenet"]
+    assert res["captures"] == {"real": 1, "sim": 1, "twin": 1}  # one camera frame per image, each set
     assert len(res["worst_pairs"]) == 4 and all((out / p).is_file() for p in res["worst_pairs"])
     page = (out / "gap.html").read_text()
     assert "PROXY" in page and "sim_half_vs_half" in page and page.count("<img") == 4

@@ -71,6 +71,10 @@ class Capture:
     """Offset axes: xy | xyz | 6dof."""
     proxy: bool
     """True for pseudo-real captures rendered by procam (never real data)."""
+    captures: int = 1
+    """Camera frames averaged into each image (the ambient and the step images): capture.json's
+    optional ``captures``, 1 when absent. Recorded so that ``procam gap`` compares a capture
+    with a synthetic set of the same protocol (DatasetConfig.captures)."""
 
     def to_json_dict(self, fmt: str, **extra) -> dict:
         return {
@@ -81,7 +85,7 @@ class Capture:
             "T_proj_from_cam": self.T_proj_from_cam.tolist(),
             "tag": {"family": self.tag_family, "id": self.tag_id, "size_m": self.tag_size_m},
             "highlight": {"size_m": self.highlight_size_m, "color": list(self.highlight_color)},
-            "dof": self.dof, **extra,
+            "dof": self.dof, "captures": self.captures, **extra,
         }
 
 
@@ -156,8 +160,9 @@ def parse_capture(d: dict, fname: str = "capture.json") -> Capture:
     dof = d.get("dof", "xy")
     if dof not in geo.DOF_AXES:
         raise ProcamError(f"{fname}: dof", f"must be one of {', '.join(geo.DOF_AXES)}", dof)
+    captures = _number(d, "captures", fname, int) if "captures" in d else 1
     return Capture((w, h), K, dist, (pw, ph), Kp, T, fam, tid, size, hsize, tuple(float(c) for c in color), dof,
-                   bool(d.get("proxy", False)))
+                   bool(d.get("proxy", False)), captures)
 
 
 def read_capture_json(path: Path) -> Capture:
@@ -426,7 +431,7 @@ def import_real(src, out, progress: bool = True) -> dict:
                 norm_rows.append(row)
         norm = Capture(cap.camera_size, cap.K_cam, np.zeros(0), cap.proj_size, cap.K_proj, cap.T_proj_from_cam,
                        cap.tag_family, cap.tag_id, cap.tag_size_m, cap.highlight_size_m, cap.highlight_color, cap.dof,
-                       cap.proxy)
+                       cap.proxy, cap.captures)
         write_json(tmp / "capture.json", norm.to_json_dict(REAL_FORMAT, undistorted_from=cap.dist_cam.tolist(),
                                                            **({"note": PROXY_NOTE} if cap.proxy else {})))
         write_text(tmp / "frames.jsonl", "".join(json.dumps(r) + "\n" for r in norm_rows))

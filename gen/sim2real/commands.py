@@ -24,7 +24,7 @@ def run_pseudo_real(args) -> int:
     if len(dist) not in (4, 5):
         raise ProcamError("--dist", "expects 4 or 5 OpenCV coefficients (k1 k2 p1 p2 [k3])", list(dist))
     st = PseudoRealSettings(sequences=args.sequences, seed=cfg.seed if args.seed is None else args.seed, dist=dist,
-                            flat=args.flat)
+                            flat=args.flat, captures=args.captures)
     out = make_pseudo_real(cfg, args.out, st)
     print(f"wrote a PROXY capture (not real data): {out}")
     return 0
@@ -69,6 +69,7 @@ def register(sub) -> None:
     add_field_flag(p, PseudoRealSettings, "seed", default_from="the config's seed")
     add_field_flag(p, PseudoRealSettings, "dist", metavar="K", default_from="a barrel webcam, k1 k2 p1 p2 [k3]")
     add_field_flag(p, PseudoRealSettings, "flat")
+    add_field_flag(p, PseudoRealSettings, "captures", default=PseudoRealSettings.captures)
     add_size_overrides(p)
     p.set_defaults(func=run_pseudo_real)
 

@@ -78,7 +78,7 @@ def rig_tag_pose(amb_u8: np.ndarray, spec, K: np.ndarray, dist: np.ndarray, flat
 
 def _sequence(cfg, settings: PseudoRealSettings, i: int) -> tuple[list[dict], list[dict], dict]:
     """Render sequence ``i``: (frame rows, truth rows, {image name: sRGB uint8})."""
-    from gen.core.camera_pipeline import apply, capture
+    from gen.core.camera_pipeline import capture
     from gen.core.geometry import FLAT_CAPTURES
     from gen.config import check_visibility, scene_from_config
     from gen.core.pattern import highlight_corners_px, projector_emission, tag_corners_px
@@ -109,7 +109,7 @@ def _sequence(cfg, settings: PseudoRealSettings, i: int) -> tuple[list[dict], li
         flat_rng = np.random.default_rng(rng.integers(0, 2**63 - 1)) if settings.flat else None
         fr = FrameRenderer(spec, cfg.render, "transport")
         K = spec.camera.K
-        amb = apply(distort(fr.frame_emission(black), K, dist), pipe, noise_rng)
+        amb = capture(distort(fr.frame_emission(black), K, dist), pipe, noise_rng, settings.captures)
         flat = dark = None
         if settings.flat:
             def look(e):
@@ -135,7 +135,7 @@ def _sequence(cfg, settings: PseudoRealSettings, i: int) -> tuple[list[dict], li
     rows, truth = [], []
     for k, off in enumerate(seq.offsets(o0)):
         T_b = geo.apply_offset(spec.projector.T, off)
-        img = apply(distort(fr.frame(T_b, T_cam_from_tag), K, dist), pipe, noise_rng)
+        img = capture(distort(fr.frame(T_b, T_cam_from_tag), K, dist), pipe, noise_rng, settings.captures)
         rel = f"images/{name}_{k:02d}.png"
         images[rel] = img
         n = len(geo.DOF_AXES[seq.dof])
@@ -179,7 +179,8 @@ def make_pseudo_real(cfg, out, settings: PseudoRealSettings, progress: bool = Tr
         raise ProcamError("--out", "exists and is not an unfinished pseudo-real capture; choose a new folder", str(out))
     sp = out / ".sequences"
     key = {"seed": settings.seed, "dist": list(settings.dist), "config": cfg_to_dict(cfg),
-           **({"flat": True} if settings.flat else {})}
+           **({"flat": True} if settings.flat else {}),
+           **({"captures": settings.captures} if settings.captures != 1 else {})}  # one frame: the key as before
     if (sp / "settings.json").exists():
         if json.loads((sp / "settings.json").read_text()) != json.loads(json.dumps(key)):
             raise ProcamError("--out", "holds an unfinished pseudo-real capture made with other settings; "
@@ -204,7 +205,8 @@ def make_pseudo_real(cfg, out, settings: PseudoRealSettings, progress: bool = Tr
     s0 = SceneSpec.from_dict(truth[0]["spec"])
     cap = Capture((s0.camera.width, s0.camera.height), s0.camera.K, np.asarray(settings.dist, float),
                   (s0.projector.width, s0.projector.height), s0.projector.K, s0.projector.T, s0.tag.family,
-                  s0.tag.tag_id, s0.tag.size_m, s0.highlight.size_m, s0.highlight.color, cfg.sequence.dof, True)
+                  s0.tag.tag_id, s0.tag.size_m, s0.highlight.size_m, s0.highlight.color, cfg.sequence.dof, True,
+                  settings.captures)
     d = cap.to_json_dict(SRC_FORMAT, note=PROXY_NOTE,
                          generator={"seed": settings.seed, "sequences": settings.sequences, "config": cfg_to_dict(cfg),
                                     "versions": versions()})

@@ -22,8 +22,18 @@ class PseudoRealSettings:
     mend the open loop (docs/design.md, "The tag in the projector's light"), and off, the
     capture is the one the README's gap figure was measured on."""
 
+    captures: int = 1
+    """Camera frames averaged into the ambient and each step's image (each with its own noise
+    draw: gen.core.camera_pipeline.capture), as a rig averages what its camera streams; written
+    to capture.json's ``captures``. 1: one frame, the paper's protocol and the capture the
+    README's one-frame gap figure was measured on; 8: the closed loop's looks
+    (EvalConfig.captures). The flat and dark images average gen.core.geometry.FLAT_CAPTURES
+    frames either way."""
+
     def check(self):
         out = [] if self.sequences >= 1 else [("--sequences", "must be >= 1", self.sequences)]
+        if self.captures < 1:
+            out.append(("--captures", "must be >= 1 (camera frames averaged per image)", self.captures))
         if self.seed < 0:
             out.append(("--seed", "must be >= 0", self.seed))
         return out
