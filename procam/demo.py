@@ -69,6 +69,10 @@ class DemoConfig:
     the coarse view (6 tag sides across, about 9x a fine view's pixels), which the loop uses
     only when the fine view cannot see the highlight. 0 made the steps cheaper but the seed-7
     demo's model three times worse (rule 13, docs/design.md, "The demo without coarse items")."""
+    echo: int = 1
+    """TrainConfig's tp_echo for the demo's training: epochs trained on each drawn epoch's
+    items (data echoing), so that within its budget the network takes more steps of fewer
+    distinct items (docs/design.md, "Data echoing for the demo"). 1: every epoch draws its own."""
     bases: Literal["throughput", "config"] = "throughput"
     """How the scenes' transport bases are rendered, for the dataset and the trials alike.
     throughput: RenderSettings.throughput_bases (configs/paper.toml's: 4 samples, OIDN fast,
@@ -87,6 +91,8 @@ class DemoConfig:
             out.append(("lr", "must be positive", self.lr))
         if not 0 <= self.light_level_max <= 100:
             out.append(("light_level_max", "must lie in [0, 100] (0 = the dataset's range)", self.light_level_max))
+        if self.echo < 1:
+            out.append(("echo", "must be >= 1 (1 = no echo)", self.echo))
         if not 0 <= self.coarse_fraction < 1:
             out.append(("coarse_fraction", "must lie in [0, 1)", self.coarse_fraction))
         if not self.minutes >= 0:
@@ -190,6 +196,7 @@ def run_demo(args) -> int:
     tcfg = TrainConfig(data=str(out / "dataset"), out=str(run), epochs=demo.epochs,
                        frames_per_epoch=demo.frames_per_epoch, val_frames=demo.val_frames, device="cpu", seed=cfg.seed,
                        lr=demo.lr, tp_light_level_max=demo.light_level_max, tp_coarse_fraction=demo.coarse_fraction,
+                       tp_echo=demo.echo,
                        time_budget_min=budget, **head)
     train(tcfg, resume=(run / "last.pt").exists())
     print(f"[3/3] closed loop, {demo.trials} trials x {len(demo.policies)} policies -> {out / 'report'}", flush=True)
@@ -218,7 +225,7 @@ def register(sub) -> None:
     p.add_argument("--config", default="configs/default.toml", help="scene config (default: configs/default.toml)")
     p.add_argument("--out", default="out/demo", help="folder for dataset/, run/ and report/ (default: out/demo)")
     for name in ("sequences", "epochs", "frames_per_epoch", "trials", "policies", "captures", "head", "lr",
-                 "coarse_fraction", "minutes", "bases"):
+                 "coarse_fraction", "echo", "minutes", "bases"):
         add_field_flag(p, DemoConfig, name)
     add_size_overrides(p)
     p.set_defaults(func=run_demo)

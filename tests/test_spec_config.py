@@ -146,7 +146,8 @@ def test_demo_training_budget_known_answers():
                                                ("--trials", "0", "trials"), ("--lr", "-0.001", "lr"),
                                                ("--policies", "gray-code", "policies"),
                                                ("--policies", "geometric", "policies"),
-                                               ("--coarse-fraction", "1", "coarse_fraction")])
+                                               ("--coarse-fraction", "1", "coarse_fraction"),
+                                               ("--echo", "0", "echo")])
 def test_demo_bad_sizes_are_one_line_errors(tmp_path, flag, value, field):
     """`procam demo` with a bad size: exit 2, one line naming the field and value, before
     anything is generated or written (sequences: one of at least two must validate)."""

@@ -226,6 +226,8 @@ def test_train_bad_input(tiny_ds, tmp_path):
     assert "--data" in fails("--data", corrupt, "--out", tmp_path / "r2")
     err = fails("--data", tiny_ds, "--out", tmp_path / "r6", "--tp-specular-clamp", "0.5")
     assert "tp_specular_clamp" in err and "0.5" in err and not (tmp_path / "r6").exists()
+    err = fails("--data", tiny_ds, "--out", tmp_path / "r7", "--tp-echo", "0")
+    assert "tp_echo" in err and "0" in err and not (tmp_path / "r7").exists()
     if not torch.cuda.is_available():
         assert "--device" in fails("--data", tiny_ds, "--out", tmp_path / "r3", "--device", "cuda")
     # corrupt checkpoint
@@ -419,3 +421,78 @@ def test_the_demos_checkpoint_holds_the_runs_last_step(tiny_ds, tmp_path):
     ck = load_checkpoint(tmp_path / "run" / DEMO_CHECKPOINT)
     assert ck["step"] == 4 and ck["epoch"] == 1
     assert ck["scheduler"]["_last_lr"][0] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_echo_epochs_train_on_the_drawn_items_and_resume_inside_a_cycle(tiny_ds, tmp_path, monkeypatch):
+    """TrainConfig.tp_echo = 2: epoch 1 trains on epoch 0's 16 items (the same targets, in a
+    new order), epoch 2 draws its own; a run stopped after epoch 0 and resumed (so epoch 1
+    has no cache and draws epoch 0's items again) ends with the uninterrupted run's weights
+    and trained on the same batches in the same order."""
+    import shutil
+
+    import train.loop as loop
+    import train.tagplane as tagplane
+
+    seen = []  # (run, targets of each step)
+    real_loss, real_save = tagplane.tagplane_loss, loop.save_checkpoint
+
+    def spy(out, target, *a, **kw):
+        seen[-1][1].append(target.clone())
+        return real_loss(out, target, *a, **kw)
+
+    def keep(path, *a, **kw):  # the run as it stood after epoch 0, as a kill would leave it
+        real_save(path, *a, **kw)
+        if path.name == "last.pt" and a[3] == 0 and seen[-1][0] == "a":
+            shutil.copy(path, tmp_path / "epoch0.pt")
+
+    monkeypatch.setattr(tagplane, "tagplane_loss", spy)
+    monkeypatch.setattr(loop, "save_checkpoint", keep)
+    seen.append(("a", []))
+    train(TrainConfig(**_tiny_tagplane(tiny_ds, tmp_path / "a"), epochs=3, tp_echo=2), progress=False)
+    steps = seen[-1][1]
+    assert len(steps) == 6  # 3 epochs of 2 steps
+
+    def rows(batches):
+        return sorted(map(tuple, torch.cat(batches).tolist()))
+
+    assert rows(steps[2:4]) == rows(steps[0:2])  # epoch 1: epoch 0's items
+    assert not torch.equal(torch.cat(steps[2:4]), torch.cat(steps[0:2]))  # dealt out anew
+    assert rows(steps[4:6]) != rows(steps[0:2])  # epoch 2 draws its own
+
+    (tmp_path / "b").mkdir()
+    shutil.copy(tmp_path / "epoch0.pt", tmp_path / "b" / "last.pt")
+    seen.append(("b", []))
+    train(TrainConfig(**_tiny_tagplane(tiny_ds, tmp_path / "b"), epochs=3, tp_echo=2), resume=True, progress=False)
+    assert len(seen[-1][1]) == 4 and all(torch.equal(x, y) for x, y in zip(seen[-1][1], steps[2:]))
+    a, b = (load_checkpoint(tmp_path / r / "last.pt") for r in "ab")
+    assert a["step"] == b["step"] == 6
+    for k, v in a["model"].items():
+        assert torch.allclose(v.float(), b["model"][k].float(), atol=1e-5), k
+
+
+def test_echo_epochs_are_planned_over_their_cycle():
+    """RunClock(cycle = 2) on a fake clock: a drawn epoch of 10 steps at 8 s, then an echo
+    epoch at 4 s, no validation items (2 s of checkpoints kept per epoch). After the drawn
+    epoch the plan takes 8 s a step; after the echo epoch the mean of both epochs' steps, the
+    first of each left out: (9 x 8 + 9 x 4) / 18 = 6 s. The plan at the echo epoch's end
+    (t = 80 + 2 + 40 = 122 s, budget 300 s) reserves 2 s for each epoch still to end: 9 of
+    the nominal 100 steps' (18 s), so floor(160 / 6) = 26 more steps fit (46), whose 4 epochs
+    to end leave floor(170 / 6) = 28: 48. With cycle 1, the echo epoch's 4 s alone: 40 (60),
+    then 5 epochs to end, floor(168 / 4) = 42: 62."""
+    from train.budget import RunClock
+
+    for cycle, want_s, want_total in ((2, 6.0, 48), (1, 4.0, 62)):
+        t = [0.0]
+        clock = RunClock(300.0, 100, 0, steps_per_epoch=10, val_items=0, batch_size=8, cycle=cycle,
+                         now=lambda: t[0], started=0.0)
+        for epoch, step_s in ((0, 8.0), (1, 4.0)):
+            for s in range(epoch * 10 + 1, epoch * 10 + 11):
+                t[0] += step_s
+                clock.after_step(s, epoch)
+            clock.epoch_end(epoch * 10 + 10, epoch)
+            if epoch == 0:
+                assert clock.step_s == 8.0
+            t[0] += 2.0
+            clock.validated(2.0)
+        assert clock.step_s == want_s
+        assert clock.total == want_total, (cycle, clock.total)

@@ -44,7 +44,7 @@ class RunClock:
     """Seconds kept for writing checkpoints after a validation (two ~135 MB files)."""
 
     def __init__(self, budget_s: float | None, nominal: int, start_step: int = 0, saved: dict | None = None, *,
-                 steps_per_epoch: int, val_items: int, batch_size: int,
+                 steps_per_epoch: int, val_items: int, batch_size: int, cycle: int = 1,
                  now: Callable[[], float] = time.perf_counter, started: float | None = None):
         saved = saved or {}
         self.budget_s, self.nominal, self.start_step = budget_s, nominal, start_step
@@ -61,6 +61,9 @@ class RunClock:
         self.t0 = now() if started is None else started  # this process's start on ``now``'s scale
         self.t_from = self.t_prev = None
         self.epoch_steps: list[float] = []  # the seconds of this epoch's steps
+        # epochs whose step times differ by design (a drawn epoch, then TrainConfig.tp_echo - 1
+        # cheaper echo epochs) are planned from the mean over the last ``cycle`` of them
+        self.cycle, self.cycle_steps = max(1, int(cycle)), []
 
     def elapsed(self) -> float:
         """Seconds of this run so far, earlier processes included."""
@@ -104,11 +107,14 @@ class RunClock:
 
     def epoch_end(self, step: int, epoch: int) -> None:
         """Call at an epoch's end, before its validation: plan again from this epoch's steps
-        (their mean, the first left out: it waits for the loader)."""
+        (their mean, the first left out: it waits for the loader), or with ``cycle`` > 1 from
+        the steps of the last ``cycle`` epochs (the epochs of a cycle cost differently)."""
         steps, self.epoch_steps = self.epoch_steps[1:], []
+        self.cycle_steps = (self.cycle_steps + [steps])[-self.cycle:]
         if self.budget_s is None or self.stopped or step >= self.total or not steps:
             return
-        self.step_s = sum(steps) / len(steps)
+        pooled = [t for ep in self.cycle_steps for t in ep]
+        self.step_s = sum(pooled) / len(pooled)
         self.plan(step, epoch)
 
     def validated(self, seconds: float) -> None:

@@ -16,7 +16,7 @@ from gen.core.geometry import FLAT_CHECK_PX, TAG_FRAME
 from train.config import TrainConfig
 
 TRAIN_FLAGS = ("data", "out", "backbone", "weights", "input", "tp_head", "tp_added_light", "tp_specular_clamp", "tp_prior", "tp_beta", "tp_size", "tp_span",
-               "tp_coarse_span",
+               "tp_coarse_span", "tp_echo",
                "tp_camera_fraction", "tp_camera_noise", "tp_camera_blur_px", "tp_camera_jpeg_min", "tp_camera_joint",
                "tp_light_level_max", "tp_veil_fraction",
                "tp_veil", "tp_glare_fraction", "tp_glare", "val_frames",

@@ -101,6 +101,14 @@ class TrainConfig:
     tp_glare: float = 30.0
     """tagplane: largest glare peak, as a multiple of the window's mean ambient light (each
     item draws its peak log-uniformly in [0.3, this]; tens clip the camera)."""
+    tp_echo: int = 1
+    """tagplane: epochs trained on each drawn epoch's items (data echoing: Choi et al., 2019).
+    Epoch ``e`` trains on the items drawn for epoch ``e - e % tp_echo``, kept in memory
+    (about 0.8 MB an item at 160 px: ``frames_per_epoch`` of them) and dealt out in a new
+    order; an echo epoch costs only the network's share of a step (about half of it on 2
+    CPU cores: docs/design.md, "Where a CPU step goes"), so a time budget fits more steps, of
+    fewer distinct items. 1: every epoch draws its own (the recipe). A run resumed inside a
+    cycle draws its cycle's items again."""
     val_frames: int = 128
     """tagplane: validation items (drawn once from the validation scenes, through the detector)."""
     full_size: int = 700
@@ -167,6 +175,8 @@ class TrainConfig:
         for n in ("lr", "label_scale", "roi_side_m", "tp_span", "tp_coarse_span", "tp_beta"):
             if not getattr(self, n) > 0:
                 out.append((n, "must be positive", getattr(self, n)))
+        if self.tp_echo < 1:
+            out.append(("tp_echo", "must be >= 1 (1 = no echo)", self.tp_echo))
         if not 0 <= self.tp_coarse_fraction < 1:
             out.append(("tp_coarse_fraction", "must lie in [0, 1)", self.tp_coarse_fraction))
         if self.input == "tagplane" and self.tp_head == "centroid" and self.tp_prior and not self.tp_added_light:

@@ -62,6 +62,38 @@ def _loader(ds, cfg: TrainConfig, shuffle: bool, epoch: int, sampler=None):
                       pin_memory=torch.cuda.is_available())
 
 
+class EchoCache:
+    """The items of one drawn epoch, kept for the echo epochs that follow it (data echoing:
+    TrainConfig.tp_echo; Choi et al., "Faster Neural Network Training with Data Echoing",
+    2019). Each field is stacked over the epoch's batches as drawn (the sampler's order, the
+    last partial batch dropped), so a resumed run that draws its cycle's epoch again holds
+    the same items in the same order; an echo epoch deals them out anew, in batches of
+    ``batch_size``, in an order of its own (``torch.randperm`` under ``seed * 1000003 + epoch``,
+    the loaders' rule)."""
+
+    def __init__(self, epoch: int):
+        self.epoch, self.batches, self.fields = epoch, [], None
+
+    def add(self, batch) -> None:
+        self.batches.append(tuple(batch))
+
+    def close(self) -> None:
+        self.fields = [torch.cat([b[k] for b in self.batches]) for k in range(len(self.batches[0]))] \
+            if self.batches else []
+        self.batches = []
+
+    def __len__(self) -> int:
+        return len(self.fields[0]) if self.fields else 0
+
+    def epoch_batches(self, batch_size: int, seed: int, epoch: int):
+        g = torch.Generator()
+        g.manual_seed(seed * 1000003 + epoch)
+        perm = torch.randperm(len(self), generator=g)
+        for s in range(0, len(perm) - batch_size + 1, batch_size):
+            idx = perm[s:s + batch_size]
+            yield tuple(f[idx] for f in self.fields)
+
+
 @torch.no_grad()
 def evaluate(model, loader, device, label_scale: float, axes) -> dict:
     """Per-axis mean absolute error and L2 error of predictions, in mm (or mrad).
@@ -197,7 +229,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
     val_items = (len(val_ds) if val_ds is not None else 0) if rank == 0 else 0
     clock = RunClock(resolve_budget_s(cfg, device), nominal, step, saved=ck.get("plan") if ck else None,
                      steps_per_epoch=steps_per_epoch, val_items=val_items, batch_size=cfg.batch_size,
-                     started=t_start)
+                     cycle=cfg.tp_echo if tp else 1, started=t_start)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     warm = max(1, nominal // 100)
     # cosine over the run's length: the nominal one, or what fits the time budget (train.budget)
@@ -232,32 +264,49 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
         ep_sampler = EpochSampler(len(train_ds), cfg.seed)
         persistent = DataLoader(train_ds, batch_size=cfg.batch_size, sampler=ep_sampler, num_workers=cfg.workers,
                                 drop_last=True, persistent_workers=True, pin_memory=torch.cuda.is_available())
-    for epoch in range(start_epoch, cfg.epochs):
-        if step >= clock.total:
-            break
+    echo = cfg.tp_echo if tp else 1
+    cache = None  # EchoCache of the cycle's drawn epoch
+
+    def epoch_loader(epoch: int):
+        """The loader of a drawn epoch's items (each process's shard under DDP)."""
         train_ds.set_epoch(epoch)
         sampler = None
         if world > 1:
             sampler = torch.utils.data.distributed.DistributedSampler(train_ds, num_replicas=world, rank=rank,
                                                                       shuffle=True, seed=cfg.seed, drop_last=True)
             sampler.set_epoch(epoch)
-        net.train()
-        t0, seen, run = time.perf_counter(), 0, None
         if persistent is not None:
             ep_sampler.set_epoch(epoch)
-        if persistent is not None:
-            loader = persistent
-        elif tp and sampler is None:  # the persistent path's order, without persistent workers
+            return persistent
+        if tp and sampler is None:  # the persistent path's order, without persistent workers
             from .tagplane import EpochSampler
 
             es = EpochSampler(len(train_ds), cfg.seed)
             es.set_epoch(epoch)
-            loader = _loader(train_ds, cfg, True, epoch, es)
+            return _loader(train_ds, cfg, True, epoch, es)
+        return _loader(train_ds, cfg, True, epoch, sampler)
+
+    for epoch in range(start_epoch, cfg.epochs):
+        if step >= clock.total:
+            break
+        drawn = epoch - epoch % echo  # the epoch whose items this one trains on (itself unless echoing)
+        net.train()
+        t0, seen, run = time.perf_counter(), 0, None
+        if drawn == epoch:
+            loader = epoch_loader(epoch)
+            cache = EchoCache(epoch) if echo > 1 else None
         else:
-            loader = _loader(train_ds, cfg, True, epoch, sampler)
-        bar = tqdm(loader, total=steps_per_epoch, desc=f"epoch {epoch}",
+            if cache is None or cache.epoch != drawn:  # resumed inside a cycle: its items drawn again
+                cache = EchoCache(drawn)
+                for batch in epoch_loader(drawn):
+                    cache.add(batch)
+                cache.close()
+            loader = cache.epoch_batches(cfg.batch_size, cfg.seed, epoch)
+        bar = tqdm(loader, total=steps_per_epoch, desc=f"epoch {epoch}" + ("" if drawn == epoch else " (echo)"),
                    disable=not progress or rank != 0, unit="batch")
         for batch in bar:
+            if cache is not None and drawn == epoch:
+                cache.add(batch)
             x, y = batch[0].to(device, non_blocking=True), batch[1].to(device, non_blocking=True)
             x = x.contiguous(memory_format=fmt)
             logits = masks = None
@@ -288,6 +337,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
             if _stop(clock, step, epoch, world, device, rank, bar):
                 break
         bar.close()
+        if cache is not None and drawn == epoch:
+            cache.close()
         n_before = clock.total
         if rank == 0:
             clock.epoch_end(step, epoch)
