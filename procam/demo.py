@@ -72,7 +72,8 @@ class DemoConfig:
     echo: int = 1
     """TrainConfig's tp_echo for the demo's training: epochs trained on each drawn epoch's
     items (data echoing), so that within its budget the network takes more steps of fewer
-    distinct items (docs/design.md, "Data echoing for the demo"). 1: every epoch draws its own."""
+    distinct items. 1 (the default): every epoch draws its own; 2 with 1024 items an epoch was
+    tried and not kept (rule 14, docs/design.md, "Data echoing for the demo")."""
     bases: Literal["throughput", "config"] = "throughput"
     """How the scenes' transport bases are rendered, for the dataset and the trials alike.
     throughput: RenderSettings.throughput_bases (configs/paper.toml's: 4 samples, OIDN fast,
@@ -106,9 +107,12 @@ class DemoConfig:
 
 
 #: The closed loop's time per trial over generation's time per sequence: a trial renders its
-#: scene's bases as a sequence does, then runs every policy (the 8.0-min demo of 12-23 in the
-#: README: generation 0:59 for 12 sequences, the loop 1:24 for 6 trials, 2.85; rounded up).
-LOOP_PER_SEQUENCE = 3.0
+#: scene's bases as a sequence does, then runs every policy. 3.0 until 12-25 (12-23's demo:
+#: 2.85), since when the loop's checks (the square fit, the lit frame) cost more: demos of
+#: 12-24 and 12-25 measured 3.4-4.6 (the loop 124-166 s for 6 trials), and two ran over
+#: their 10 minutes by 1-6 s at 3.0 (docs/design.md, "Data echoing for the demo"). 4.5 covers
+#: all but the two 4.56s, which OTHER_S covers.
+LOOP_PER_SEQUENCE = 4.5
 #: Seconds kept for what is neither generation, training nor the loop: the interpreter's
 #: start and imports before the demo's clock starts (about 6 s here), training's set-up, the
 #: report, and a margin (the first budgeted demo, with 30, took 10:06 by `time`).

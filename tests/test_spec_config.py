@@ -132,12 +132,12 @@ def test_override_bases_samples_renders_the_bases_with_that_many():
 def test_demo_training_budget_known_answers():
     """The demo's training gets what is left of its minutes once generation is done, less the
     loop's estimate (trials x generation's time per sequence x LOOP_PER_SEQUENCE) and OTHER_S:
-    10 min, 45 s spent on 12 sequences (3.75 s each), 6 trials: 600 - 45 - 6 x 3.75 x 3 - 45
-    = 442.5 s, 7.375 min. Never under 1 min; 0 when the demo has no budget."""
+    10 min, 45 s spent on 12 sequences (3.75 s each), 6 trials: 600 - 45 - 6 x 3.75 x 4.5 - 45
+    = 408.75 s, 6.8125 min. Never under 1 min; 0 when the demo has no budget."""
     from procam.demo import LOOP_PER_SEQUENCE, OTHER_S, train_budget_min
 
-    assert (LOOP_PER_SEQUENCE, OTHER_S) == (3.0, 45.0)
-    assert train_budget_min(10.0, 45.0, 3.75, 6) == 7.375
+    assert (LOOP_PER_SEQUENCE, OTHER_S) == (4.5, 45.0)
+    assert train_budget_min(10.0, 45.0, 3.75, 6) == 6.8125
     assert train_budget_min(10.0, 590.0, 5.0, 6) == 1.0
     assert train_budget_min(0.0, 60.0, 5.0, 6) == 0.0
 
