@@ -141,6 +141,12 @@ def test_pseudo_real_captures_average_the_frames_of_one_scene(world, tmp_path):
     r = run_cli("import-real", src4, "--out", real4)
     assert r.returncode == 0, r.stderr
     assert load_real(real4)[0].captures == 4 and load_real(world["real"])[0].captures == 1
+    # procam gap against a one-frame synthetic set: both counts recorded, and a warning
+    r = run_cli("gap", "--model", world["model"], "--real", real4, "--sim", world["ds"], "--out", tmp_path / "gap4",
+                "--imagenet-weights", "none")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "gap4" / "gap.json").read_text())["captures"] == {"real": 4, "sim": 1}
+    assert "real 4, sim 1" in r.stdout and "different numbers of frames per image" in r.stdout, r.stdout
 
 
 @pytest.mark.parametrize("flag, value", [("--captures", "0"), ("--sequences", "0")])
