@@ -60,7 +60,7 @@ def run_eval(args) -> int:
 
 
 def run_gap(args) -> int:
-    from eval.gap import gap_report
+    from eval.gap import format_captures, gap_report
 
     cfg = from_dict(GapConfig, flag_values(args, GAP_FLAGS))
     res = gap_report(args.model, args.real, args.out, sim_root=args.sim, twin_root=args.twin, cfg=cfg,
@@ -72,7 +72,7 @@ def run_gap(args) -> int:
             print(f"{'':>5}  against the true displacement: the model {m['l2_mm']['median']:.2f} mm median, "
                   f"the labels (the recording rig's aim) {lab['l2_mm']['median']:.2f} mm")
     caps = res["captures"]
-    print("camera frames averaged per image: " + ", ".join(f"{k} {v}" for k, v in caps.items()))
+    print("camera frames averaged per image: " + format_captures(caps))
     if len(set(caps.values())) > 1:
         print("note: the sets were recorded with different numbers of frames per image, so the gap below "
               "includes the camera noise that averaging removes (procam pseudo-real --captures, gen's [dataset] captures)")

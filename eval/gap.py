@@ -47,6 +47,11 @@ class Domain:
     """Frames left out because the detector did not find the tag."""
 
 
+def format_captures(captures: dict) -> str:
+    """gap.json's ``captures`` ({set: frames averaged per image}) as one line: "real 8, sim 8"."""
+    return ", ".join(f"{k} {v}" for k, v in captures.items())
+
+
 def _real_domain(root, name: str) -> Domain:
     from gen.sim2real.capture import load_real
     from gen.core.io import read_image_rgb
@@ -575,7 +580,7 @@ td,th{{border:1px solid #bbb;padding:4px 8px;font-size:13px;text-align:right}} t
 <p>model <code>{html.escape(res['model'])}</code>; real <code>{html.escape(res['real'])}</code>;
 sim <code>{html.escape(str(res['sim']))}</code>; twin <code>{html.escape(str(res['twin']))}</code>.
 ImageNet features: {html.escape(res['imagenet'])}. Camera frames averaged per image:
-{html.escape(", ".join(f"{k} {v}" for k, v in res.get("captures", {}).items()))}.</p>
+{html.escape(format_captures(res.get("captures", {})))}.</p>
 <h2>Open-loop prediction error (mm; per axis, and the translation L2)</h2>
 <table><tr><th>frames</th><th>n</th><th>tag misses</th>{head}<th>L2 median</th><th>L2 p95</th></tr>{rows}</table>
 {ratio}{worst}

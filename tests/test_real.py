@@ -198,6 +198,10 @@ def _mutate(src: Path, dst: Path, kind: str) -> str:
         cap["T_proj_from_cam"][0][0] = 3.0
         (dst / "capture.json").write_text(json.dumps(cap))
         return "T_proj_from_cam"
+    if kind == "bad_captures":
+        cap["captures"] = 0
+        (dst / "capture.json").write_text(json.dumps(cap))
+        return "captures"
     if kind == "size_mismatch":
         img = cv2.imread(str(dst / first))
         cv2.imwrite(str(dst / first), cv2.resize(img, (W + 8, W)))
@@ -222,8 +226,8 @@ def _mutate(src: Path, dst: Path, kind: str) -> str:
     raise ValueError(kind)
 
 
-@pytest.mark.parametrize("kind", ["missing_K", "missing_tag_size", "bad_extrinsic", "size_mismatch", "unreadable",
-                                  "missing_image", "missing_column", "flat_without_ambient"])
+@pytest.mark.parametrize("kind", ["missing_K", "missing_tag_size", "bad_extrinsic", "bad_captures", "size_mismatch",
+                                  "unreadable", "missing_image", "missing_column", "flat_without_ambient"])
 def test_import_rejects_malformed_captures(world, tmp_path, kind):
     """One line on stderr naming the file and the field, exit 2, and nothing written."""
     bad = tmp_path / "bad"
@@ -233,7 +237,7 @@ def test_import_rejects_malformed_captures(world, tmp_path, kind):
     assert r.returncode == 2, (r.stdout, r.stderr)
     lines = [l for l in r.stderr.splitlines() if l.strip() and "%|" not in l]
     assert len(lines) == 1 and must in lines[0], r.stderr
-    if kind in ("missing_K", "missing_tag_size", "bad_extrinsic"):
+    if kind in ("missing_K", "missing_tag_size", "bad_extrinsic", "bad_captures"):
         assert "capture.json" in lines[0]
     if kind in ("missing_column", "flat_without_ambient"):
         assert "frames.csv" in lines[0]

@@ -105,9 +105,9 @@ class TrainConfig:
     """tagplane: epochs trained on each drawn epoch's items (data echoing: Choi et al., 2019).
     Epoch ``e`` trains on the items drawn for epoch ``e - e % tp_echo``, kept in memory
     (about 0.8 MB an item at 160 px: ``frames_per_epoch`` of them) and dealt out in a new
-    order; an echo epoch costs only the network's share of a step (about half of it on 2
-    CPU cores: docs/design.md, "Where a CPU step goes"), so a time budget fits more steps, of
-    fewer distinct items. 1: every epoch draws its own (the recipe). A run resumed inside a
+    order; an echo epoch costs only the network's share of a step (about two thirds of it on
+    2 CPU cores: echo epochs ran 1.55x a drawn epoch's items/s, docs/design.md, "Data echoing
+    for the demo"), so a time budget fits more steps, of fewer distinct items. 1: every epoch draws its own (the recipe). A run resumed inside a
     cycle draws its cycle's items again."""
     val_frames: int = 128
     """tagplane: validation items (drawn once from the validation scenes, through the detector)."""

@@ -227,9 +227,10 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
     if cfg.max_steps:
         nominal = min(nominal, cfg.max_steps)
     val_items = (len(val_ds) if val_ds is not None else 0) if rank == 0 else 0
+    echo = cfg.tp_echo if tp else 1  # epochs trained on each drawn epoch's items (TrainConfig.tp_echo)
     clock = RunClock(resolve_budget_s(cfg, device), nominal, step, saved=ck.get("plan") if ck else None,
                      steps_per_epoch=steps_per_epoch, val_items=val_items, batch_size=cfg.batch_size,
-                     cycle=cfg.tp_echo if tp else 1, started=t_start)
+                     cycle=echo, started=t_start)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     warm = max(1, nominal // 100)
     # cosine over the run's length: the nominal one, or what fits the time budget (train.budget)
@@ -264,7 +265,6 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
         ep_sampler = EpochSampler(len(train_ds), cfg.seed)
         persistent = DataLoader(train_ds, batch_size=cfg.batch_size, sampler=ep_sampler, num_workers=cfg.workers,
                                 drop_last=True, persistent_workers=True, pin_memory=torch.cuda.is_available())
-    echo = cfg.tp_echo if tp else 1
     cache = None  # EchoCache of the cycle's drawn epoch
 
     def epoch_loader(epoch: int):
