@@ -27,7 +27,7 @@ so the highlight starts half or wholly off the tag. Its records go to
 Usage: .venv/bin/python benchmarks/closed_loop.py --model RUN/best.pt [--paper-model P.pt]
        [--domains default paper ...] [--trials N] [--tag-pose detector truth plane] [--out DIR]
        [--offset-range M] [--plane-sigma S] [--stop-sigma S] [--tag-refine image-model|plain] [--tag-noise model|none]
-       [--captures N] [--flat-check PX] [--tag-frame ambient|lit] [--contradict-sigmas K]
+       [--captures N] [--flat-check PX] [--tag-frame ambient|lit|fused] [--contradict-sigmas K]
 """
 from __future__ import annotations
 
@@ -197,9 +197,9 @@ def main():
                     help="the tag's corners from the projector's light alone where the ambient frame's lie farther "
                          "than this from them (px; default 0.3, kept by rule 7; 0 = off, the ambient's alone; "
                          "eval.config.EvalConfig.flat_check_px)")
-    ap.add_argument("--tag-frame", default=EvalConfig.tag_frame, choices=["ambient", "lit"],
+    ap.add_argument("--tag-frame", default=EvalConfig.tag_frame, choices=["ambient", "lit", "fused"],
                     help="the tag's corners from the ambient frame, or from the projector's light alone wherever "
-                         "it finds the tag (eval.config.EvalConfig.tag_frame)")
+                         "it finds the tag, or both frames' fused where they agree (eval.config.EvalConfig.tag_frame)")
     ap.add_argument("--contradict-sigmas", type=float, default=EvalConfig.contradict_sigmas,
                     help="a model reading that exceeds what its previous reading left after the loop's step by "
                          "more than this many times their sigmas ends the trial lost (default 3; 0 = off; "

@@ -81,7 +81,8 @@ class TrialResult:
     """Where the tag pose came from: detector (OpenCV on the ambient frame) or truth."""
     tag_source: str = "ambient"
     """Which frame the tag's corners came from: ambient, flat (the projector's light alone:
-    EvalConfig.tag_frame, or where the ambient's disagreed: flat_check_px), none (missed) or truth."""
+    EvalConfig.tag_frame, or where the ambient's disagreed: flat_check_px), fused (both, where
+    they agreed: EvalConfig.tag_frame "fused"), none (missed) or truth."""
     wall_s: float = 0.0
     images: int = 0
     factors: dict = field(default_factory=dict)
@@ -202,7 +203,8 @@ def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool =
     lit = (lit_capture(spec, fr, pipe, noise_seed, noise) if detected and (ecfg.flat_check_px > 0 or lit_first)
            else None)
     tag_det, tag_source = find_tag_checked(amb, lit, view.tag.family, view.tag.tag_id, ecfg.flat_check_px,
-                                           lit_first, noise=noise, image_model=ecfg.tag_refine == "image-model")
+                                           lit_first, noise=noise, image_model=ecfg.tag_refine == "image-model",
+                                           fuse=ecfg.tag_frame == "fused")
     results = []
     for pose in poses:
         if pose == "truth":  # the policy's own error: tag pose and corners from truth

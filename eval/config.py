@@ -4,7 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from gen.core.geometry import FLAT_CHECK_PX, TAG_FRAME
+from gen.core.geometry import FLAT_CHECK_PX, TAG_FRAME, TAG_FRAMES
 from gen.core.squarefit import SQUARE_CHECK_M, SQUARE_READER
 
 POLICIES = ("model", "geometric", "oracle", "structured-light", "geometric-plain")
@@ -84,12 +84,14 @@ class EvalConfig:
     or the ambient misses the tag, the lit frame's are used (gen.core.detect.find_tag_checked;
     the default, ``FLAT_CHECK_PX`` = 0.3 px, was kept by rule 7: docs/design.md, "The tag in
     the projector's light"). 0: the ambient's alone, and no lit frame is captured."""
-    tag_frame: Literal["ambient", "lit"] = TAG_FRAME
+    tag_frame: Literal["ambient", "lit", "fused"] = TAG_FRAME
     """Which frame the tag's corners come from. ambient: the ambient frame's (checked against
     the lit frame where ``flat_check_px`` > 0). lit: the projector's light alone (the frame of
     ``flat_check_px``) wherever the tag is found in it, the ambient's where it is not
     (gen.core.detect.checked_corners' ``lit_first``; rule 6 kept it off); ``flat_check_px``
-    is then unused). The
+    is then unused). fused: checked as ambient; where the two frames agree, both's corners
+    weighted by their fits' precision (gen.core.detect.fuse_corners; needs ``flat_check_px`` >
+    0). The
     default is gen.core.geometry.TAG_FRAME (docs/design.md, "The tag in the projector's light")."""
     contradict_sigmas: float = 3.0
     """> 0: for a policy that reports its expected error σ (the tag-plane model), a reading whose
@@ -136,6 +138,10 @@ class EvalConfig:
             out.append(("stop_sigma_m", "must be >= 0 (m; 0 = off)", self.stop_sigma_m))
         if self.tag_noise not in ("model", "none"):
             out.append(("tag_noise", "must be model or none", self.tag_noise))
+        if self.tag_frame not in TAG_FRAMES:
+            out.append(("tag_frame", f"must be one of {', '.join(TAG_FRAMES)}", self.tag_frame))
+        elif self.tag_frame == "fused" and not self.flat_check_px > 0:
+            out.append(("tag_frame", "fused needs the lit frame's check (flat_check_px > 0)", self.tag_frame))
         if not self.eps_m > 0:
             out.append(("eps_m", "must be positive", self.eps_m))
         for p in self.policies:

@@ -514,3 +514,94 @@ def test_lit_first_takes_the_lit_frames_corners_wherever_it_finds_the_tag():
         c, src = D.find_tag_checked(room, no_tag, "tag36h11", 3, 0.0, lit_first=True)
         assert src == "ambient" and np.array_equal(c, amb_corners)
     assert D.checked_corners(None, None, 0.0, lit_first=True) == (None, "none")
+
+
+def test_fused_corners_weight_each_frame_by_its_fits_precision():
+    """``--tag-frame fused`` (gen.core.detect.fuse_corners, checked_corners' ``fits``): where the
+    ambient's and the lit frame's corners agree within the check, both are measurements of the
+    same corners, weighted by ``pixels / residual²`` (the inverse of each fit's corner variance
+    up to a factor both frames share). Known answers: residuals 0.1 and 0.2 over as many pixels
+    weigh 4 : 1; a frame without a fit (ECC did not converge: the detector's coarser corners)
+    gives way to the other; with neither, the ambient's. The check still comes first: corners
+    that disagree by more than it are the lit frame's alone ("flat"), and without fits (or
+    with empty ones) nothing changes from the plain check."""
+    from gen.core import detect as D
+
+    a = np.array([[10.0, 10.0], [50.0, 10.0], [50.0, 50.0], [10.0, 50.0]])
+    lit = a + [0.2, -0.1]
+    good, worse = {"residual": 0.1, "pixels": 900}, {"residual": 0.2, "pixels": 900}
+    np.testing.assert_allclose(D.fuse_corners(a, lit, good, worse), (4 * a + lit) / 5)
+    np.testing.assert_allclose(D.fuse_corners(a, lit, worse, good), (a + 4 * lit) / 5)
+    np.testing.assert_allclose(D.fuse_corners(a, lit, good, good), (a + lit) / 2)
+    np.testing.assert_array_equal(D.fuse_corners(a, lit, {}, good), lit)
+    np.testing.assert_array_equal(D.fuse_corners(a, lit, good, None), a)
+    np.testing.assert_array_equal(D.fuse_corners(a, lit, None, {}), a)
+    c, src = D.checked_corners(a, lit, 0.3, fits=(good, worse))
+    assert src == "fused" and np.allclose(c, (4 * a + lit) / 5)
+    c, src = D.checked_corners(a, a + [0.5, 0.0], 0.3, fits=(good, worse))  # dragged: the lit frame's alone
+    assert src == "flat" and np.array_equal(c, a + [0.5, 0.0])
+    for fits in (None, ({}, {})):
+        c, src = D.checked_corners(a, lit, 0.3, fits=fits)
+        assert src == "ambient" and np.array_equal(c, a)
+    assert D.checked_corners(a, lit, 0.0, fits=(good, worse)) == (a, "ambient")  # no check: the ambient's alone
+    assert D.checked_corners(None, lit, 0.3, fits=(good, worse))[1] == "flat"
+
+
+def test_refinement_fit_residual_rises_with_the_frames_noise():
+    """The precision ``fuse_corners`` weighs by: ``refine_corners_ecc``'s ``fit`` on the
+    synthetic tag above (lit 1.5×: ink 0.06, paper 0.825, so read noise up to 0.06 clips
+    little), with read noise s in each linear channel. Its residual is in units of the tag's
+    contrast C = 0.765, and the luma the fit reads carries s·0.749 (Rec. 709 weights in
+    quadrature). Known answer: the residual's excess over the near-noiseless fit's (its floor,
+    the blur model's misfit at the edges: about 0.054 of the contrast) is that noise over C;
+    measured 0.60-0.70 of it at s 0.015-0.06 (the fitted light and blur absorb part of the
+    noise), so the bound is 0.5-1.0. So a frame at s 0.06 weighs about half as much as a
+    near-noiseless one (residual 0.073-0.075 against 0.054), and two frames alike weigh within
+    10 % of each other (their residuals within 5 %)."""
+    from gen.core import detect as D
+    from gen.core.camera_pipeline import CameraPipeline
+
+    contrast, luma_noise = 1.5 * 0.51, float(np.sqrt(0.2126 ** 2 + 0.7152 ** 2 + 0.0722 ** 2))
+    res = {}
+    for s in (0.001, 0.03, 0.06):
+        for seed in (0, 1):
+            rgb, truth = _glossy_tag(0.0, 0, 0, seed=seed, level=1.5, camera=CameraPipeline(read_noise=s))
+            fit = {}
+            c = D.find_tag(rgb, "tag36h11", 3, fit=fit)
+            assert np.abs(c - truth).max() < 0.05 and fit["pixels"] > 10000 and 0.3 < fit["sigma_px"] < 2.0
+            res[s, seed] = fit["residual"]
+    floor = res[0.001, 0]
+    assert 0.04 < floor < 0.07 and abs(res[0.001, 1] / floor - 1) < 0.05
+    for s in (0.03, 0.06):
+        for seed in (0, 1):
+            excess = np.sqrt(res[s, seed] ** 2 - floor ** 2)
+            assert 0.5 < excess / (s * luma_noise / contrast) < 1.0, (s, seed, res[s, seed])
+    assert res[0.03, 0] < res[0.06, 0] and res[0.03, 1] < res[0.06, 1]
+
+
+def test_find_tag_checked_fuses_two_frames_that_agree():
+    """``find_tag_checked(fuse=True)`` on the synthetic tag of the lit-frame tests: the two
+    frames agree, so the corners are ``fuse_corners`` of each frame's own ``find_tag`` with its
+    fit ("fused"), between the two (each corner's x and y within the pair's range) and within
+    0.05 px of the truth; dragged by 2 px, the lit frame's alone, as without fusing."""
+    from gen.core.camera_pipeline import linear_to_srgb_u8, srgb_to_linear
+    from gen.core import detect as D
+
+    rgb, truth = _glossy_tag(0.0, 0, 0)
+    tag_lin = srgb_to_linear(_glossy_tag(0.0, 0, 0, seed=1)[0])
+    room = linear_to_srgb_u8(0.3 * srgb_to_linear(rgb))
+
+    def flat_of(amb):
+        return D.flat_field_frame(linear_to_srgb_u8(np.clip(srgb_to_linear(amb) + tag_lin, 0, 1).astype(np.float32)),
+                                  amb)
+
+    fa, fl = {}, {}
+    a, l = D.find_tag(room, "tag36h11", 3, fit=fa), D.find_tag(flat_of(room), "tag36h11", 3, fit=fl)
+    assert fa and fl and not np.array_equal(a, l)
+    c, src = D.find_tag_checked(room, flat_of(room), "tag36h11", 3, fuse=True)
+    assert src == "fused" and np.array_equal(c, D.fuse_corners(a, l, fa, fl))
+    assert np.all(c >= np.minimum(a, l) - 1e-9) and np.all(c <= np.maximum(a, l) + 1e-9)
+    assert np.abs(c - truth).max() < 0.05
+    dragged = np.roll(room, 2, axis=1)
+    c, src = D.find_tag_checked(dragged, flat_of(dragged), "tag36h11", 3, fuse=True)
+    assert src == "flat" and np.abs(c - truth).max() < 0.1

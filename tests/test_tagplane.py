@@ -306,6 +306,16 @@ def test_predict_cli_tagplane_known_answer(small_spec, compositor, tmp_path):
     out = json.loads(r.stdout)
     lit_corners = find_tag(flat_field_frame(flat, amb), "tag36h11", small_spec.tag.tag_id)
     assert out["tag_source"] == "flat" and np.array_equal(out["tag_corners_px"], lit_corners.tolist())
+    # --tag-frame fused: the two frames agree here, so both's corners, weighted by their fits
+    from gen.core.detect import fuse_corners
+
+    r = run_cli(*base, "--flat", tmp_path / "flat.png", "--tag-frame", "fused")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    fits = ({}, {})
+    pair = (find_tag(amb, "tag36h11", small_spec.tag.tag_id, fit=fits[0]),
+            find_tag(flat_field_frame(flat, amb), "tag36h11", small_spec.tag.tag_id, fit=fits[1]))
+    assert out["tag_source"] == "fused" and np.allclose(out["tag_corners_px"], fuse_corners(*pair, *fits), atol=1e-9)
     # --sensor-noise (the camera's calibrated noise): the ambient's corners as find_tag reads
     # them with that noise model, which moves them on this noisy frame
     from gen.core.detect import SensorNoise

@@ -12,7 +12,7 @@ import json
 from gen.core.errors import ProcamError
 from gen.core.serde import add_field_flag, flag_values
 from gen.core.squarefit import SQUARE_CHECK_M, SQUARE_READER, SQUARE_READERS
-from gen.core.geometry import FLAT_CHECK_PX, TAG_FRAME
+from gen.core.geometry import FLAT_CHECK_PX, TAG_FRAME, TAG_FRAMES
 from train.config import TrainConfig
 
 TRAIN_FLAGS = ("data", "out", "backbone", "weights", "input", "tp_head", "tp_added_light", "tp_specular_clamp", "tp_prior", "tp_beta", "tp_size", "tp_span",
@@ -93,9 +93,10 @@ def register(sub) -> None:
     p.add_argument("--flat-check", type=float, default=FLAT_CHECK_PX,
                    help="with --flat: where the ambient's tag corners lie farther than this from the lit frame's "
                         f"(px, in x or y), the lit frame's are used (default {FLAT_CHECK_PX:g}; 0 = off)")
-    p.add_argument("--tag-frame", default=TAG_FRAME, choices=["ambient", "lit"],
+    p.add_argument("--tag-frame", default=TAG_FRAME, choices=list(TAG_FRAMES),
                    help="with --flat: lit takes the tag's corners from the projector's light alone wherever it "
-                        "finds the tag; ambient, the ambient's, checked by --flat-check "
+                        "finds the tag; ambient, the ambient's, checked by --flat-check; fused, checked so and, "
+                        "where the two agree, both frames' corners weighted by their fits' precision "
                         f"(gen.core.geometry.TAG_FRAME; default {TAG_FRAME})")
     p.add_argument("--sensor-noise", type=float, nargs=2, metavar=("SHOT", "READ"),
                    help="tagplane models: the camera's calibrated sensor noise at this exposure (std "

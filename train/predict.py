@@ -145,20 +145,21 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
     the same view with the projector white, against which the ambient's tag corners are
     checked (gen.core.detect.find_tag_checked; ``flat_check_px`` px, None: FLAT_CHECK_PX, 0 = off),
     or with ``tag_frame`` "lit" (None: gen.core.geometry.TAG_FRAME) taken from the lit frame
-    wherever it finds the tag. ``sensor_noise`` (shot, read: the camera's calibrated noise,
+    wherever it finds the tag, or with "fused" both frames' corners weighted by their fits'
+    precision where they agree (gen.core.detect.fuse_corners). ``sensor_noise`` (shot, read: the camera's calibrated noise,
     gen.core.detect.SensorNoise; None: plain linearisation) with ``frames`` (camera frames
     averaged in each image): the tag's frames are read without the bias that noise leaves
     (gen.core.detect.unbiased_linear; docs/design.md, "The camera's noise floor")."""
     from gen.core.detect import SensorNoise
-    from gen.core.geometry import FLAT_CHECK_PX, TAG_FRAME
+    from gen.core.geometry import FLAT_CHECK_PX, TAG_FRAME, TAG_FRAMES
     from gen.core.squarefit import SQUARE_CHECK_M, SQUARE_READER, reader_problem
 
     flat_check_px = FLAT_CHECK_PX if flat_check_px is None else flat_check_px
     if not flat_check_px >= 0:
         raise ProcamError("--flat-check", "must be >= 0 (px; 0 = off)", flat_check_px)
     tag_frame = TAG_FRAME if tag_frame is None else tag_frame
-    if tag_frame not in ("ambient", "lit"):
-        raise ProcamError("--tag-frame", "must be ambient or lit", tag_frame)
+    if tag_frame not in TAG_FRAMES:
+        raise ProcamError("--tag-frame", f"must be one of {', '.join(TAG_FRAMES)}", tag_frame)
     lit_first = tag_frame == "lit"
     if not (isinstance(frames, int) and frames >= 1):
         raise ProcamError("--frames", "must be an integer >= 1", frames)
@@ -202,15 +203,17 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
             raise ProcamError("--flat", f"must have the image's size {img.shape[1]}x{img.shape[0]}",
                               f"{flat.shape[1]}x{flat.shape[0]}")
         lit = flat_field_frame(flat, amb, noise)
-    det = find_tag_detection(amb, tag_family, tag_id, noise=noise)  # tag_id None: the first found, whose id tells its cells
-    lit_det = (find_tag_detection(lit, tag_family, tag_id if det is None else det.tag_id)
+    fits = ({}, {})  # each frame's refinement fit (gen.core.detect.fuse_corners)
+    det = find_tag_detection(amb, tag_family, tag_id, noise=noise, fit=fits[0])  # tag_id None: the first found, whose id tells its cells
+    lit_det = (find_tag_detection(lit, tag_family, tag_id if det is None else det.tag_id, fit=fits[1])
                if lit is not None and (flat_check_px > 0 or lit_first) else None)
     if det is None and lit_det is None:
         raise ProcamError("--ambient", "no AprilTag found in it" if tag_id is None else f"no AprilTag {tag_id} found in it",
                           str(ambient_path))
     tag_id = (det or lit_det).tag_id
     corners, source = checked_corners(None if det is None else det.corners_px,
-                                      None if lit_det is None else lit_det.corners_px, flat_check_px, lit_first)
+                                      None if lit_det is None else lit_det.corners_px, flat_check_px, lit_first,
+                                      fits if tag_frame == "fused" else None)
     out = {"model": str(model_path), "image": str(image_path), "ambient": str(ambient_path), "dof": pred.dof,
            "tag_family": tag_family, "tag_id": int(tag_id), "tag_corners_px": corners.tolist(), "tag_source": source}
     for view, coarse in (("fine", False), ("coarse", True)):

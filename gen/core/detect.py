@@ -423,7 +423,7 @@ def highlight_corners(image_rgb_u8: np.ndarray, reference_corners: np.ndarray,
 def refine_corners_ecc(image_rgb_u8: np.ndarray, det: Detection, family: str = "tag36h11",
                        max_shift_px: float | None = None, max_shift_glare_px: float = 4.0,
                        mask_glare: bool = True, image_model: bool = True,
-                       noise: SensorNoise | None = None) -> np.ndarray:
+                       noise: SensorNoise | None = None, fit: dict | None = None) -> np.ndarray:
     """Sub-pixel tag corners from all of the tag's edges: ECC alignment of its own pattern.
 
     The tag's known bit pattern (with half a cell of white margin) is warped onto the image by
@@ -447,7 +447,11 @@ def refine_corners_ecc(image_rgb_u8: np.ndarray, det: Detection, family: str = "
     corners on a dark, noisy frame were measured up to 1.2 px off; ``max_shift_glare_px``
     with glare: the reflection drags the detector's own corners, by up to about 4 px on the
     pseudo-real domain's glossy tags). ``noise``: the camera's calibrated sensor noise; the
-    fit then runs on :func:`unbiased_linear` light (None: plain linearisation).
+    fit then runs on :func:`unbiased_linear` light (None: plain linearisation). ``fit``: a
+    dict that, with the image model, receives the final fit's ``residual`` (RMS of the tag's
+    pixels about the fitted template, in units of the tag's black-to-white contrast),
+    ``pixels`` (how many) and ``sigma_px`` (the blur), when the refined corners are returned:
+    their precision goes as ``residual / sqrt(pixels)`` (:func:`fuse_corners`).
     """
     from gen.core.tagimage import CELLS
 
@@ -482,11 +486,14 @@ def refine_corners_ecc(image_rgb_u8: np.ndarray, det: Detection, family: str = "
     except cv2.error:
         return c0
     if image_model:
-        warp = _fit_image_model(crop, tmpl, warp, ppc / (edge / cells), c0 - [x0, y0], edge, glare, crit)
+        quality: dict = {}
+        warp = _fit_image_model(crop, tmpl, warp, ppc / (edge / cells), c0 - [x0, y0], edge, glare, crit, quality)
     H = np.linalg.inv(T) @ warp.astype(np.float64)
     c1 = cv2.perspectiveTransform(sq.reshape(-1, 1, 2).astype(np.float64), H).reshape(4, 2)
     if not np.all(np.isfinite(c1)) or np.abs(c1 - c0).max() > max_shift_px:
         return c0
+    if fit is not None and image_model:
+        fit.update(quality)
     return c1
 
 
@@ -497,7 +504,8 @@ BLUR_SEARCH_STEPS = 10
 
 
 def _fit_image_model(crop: np.ndarray, tmpl: np.ndarray, warp: np.ndarray, tmpl_per_px: float,
-                     corners_crop: np.ndarray, edge_px: float, glare: np.ndarray | None, crit) -> np.ndarray:
+                     corners_crop: np.ndarray, edge_px: float, glare: np.ndarray | None, crit,
+                     quality: dict | None = None) -> np.ndarray:
     """ECC's warp (3, 3; template px -> crop px) re-fitted with a model of the image.
 
     The tag is modelled as ``g(x) · (G_σ * template)(x) + o(x)`` over the crop (linear luma,
@@ -510,6 +518,9 @@ def _fit_image_model(crop: np.ndarray, tmpl: np.ndarray, warp: np.ndarray, tmpl_
     blur is modelled in the template, and a 3 × 3 pre-smoothing of a sharp template's fit
     was the largest single term of plain ECC's depth bias on Cycles frames (docs/design.md).
     ``tmpl_per_px``: template px per camera px. ``glare`` (H, W) bool: pixels left out.
+    ``quality``: a dict that receives the final alignment's ``residual`` (RMS of the evened
+    tag about ``a`` · template + ``b``, least squares over the tag's pixels, divided by ``a``:
+    in units of the tag's contrast), ``pixels`` and ``sigma_px``, when every step succeeds.
     Returns ``warp`` unchanged when a fit fails (no positive gain, ECC does not converge).
     """
     h, w = crop.shape
@@ -572,7 +583,19 @@ def _fit_image_model(crop: np.ndarray, tmpl: np.ndarray, warp: np.ndarray, tmpl_
         image = evened(sigma, fits[sigma][1])
         if image is None:
             return fits[sigma][1]
-        return align(sigma, image, fits[sigma][1])[1]
+        final = align(sigma, image, fits[sigma][1])[1]
+        if quality is not None:
+            pred = cv2.warpPerspective(template(sigma), final, (w, h), flags=cv2.INTER_LINEAR, borderValue=-1.0)
+            use = pred >= 0
+            if glare is not None:
+                use &= ~glare
+            A = np.stack([pred[use], np.ones(int(use.sum()), np.float32)], axis=1).astype(np.float64)
+            (a, b), *_ = np.linalg.lstsq(A, image[use].astype(np.float64), rcond=None)
+            if a > 0:
+                r = image[use] - (a * pred[use] + b)
+                quality.update(residual=float(np.sqrt(np.mean(r * r)) / a), pixels=int(use.sum()),
+                               sigma_px=float(sigma))
+        return final
     except cv2.error:
         return warp
 
@@ -631,18 +654,20 @@ def _metered_grays(image_rgb_u8: np.ndarray) -> list[np.ndarray]:
 def find_tag(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: bool = True,
              scales: tuple[float, ...] = (1.0, 2.0, 0.5), mask_glare: bool = True,
              image_model: bool = True, channels: bool = True, max_shift_px: float | None = None,
-             noise: SensorNoise | None = None) -> np.ndarray | None:
+             noise: SensorNoise | None = None, fit: dict | None = None) -> np.ndarray | None:
     """Corners (4, 2) px of tag ``tag_id`` (None: the first tag found) in an sRGB uint8 frame,
     as a rig finds it; or None. :func:`find_tag_detection`'s corners."""
     det = find_tag_detection(image_rgb_u8, family, tag_id, ecc=ecc, scales=scales, mask_glare=mask_glare,
-                             image_model=image_model, channels=channels, max_shift_px=max_shift_px, noise=noise)
+                             image_model=image_model, channels=channels, max_shift_px=max_shift_px, noise=noise,
+                             fit=fit)
     return None if det is None else det.corners_px
 
 
 def find_tag_detection(image_rgb_u8: np.ndarray, family: str, tag_id: int | None, ecc: bool = True,
                        scales: tuple[float, ...] = (1.0, 2.0, 0.5), mask_glare: bool = True,
                        image_model: bool = True, channels: bool = True,
-                       max_shift_px: float | None = None, noise: SensorNoise | None = None) -> Detection | None:
+                       max_shift_px: float | None = None, noise: SensorNoise | None = None,
+                       fit: dict | None = None) -> Detection | None:
     """Tag ``tag_id`` (None: the first tag found, whichever pass finds it) in an sRGB uint8
     frame as a rig finds it: its id and corners (4, 2) px; or None.
 
@@ -660,7 +685,8 @@ def find_tag_detection(image_rgb_u8: np.ndarray, family: str, tag_id: int | None
     pass found the tag (``mask_glare``: without the pixels a reflection brightened;
     ``image_model``: against a template blurred and lit like the image; ``max_shift_px``: the
     most ECC may move a detected corner, default a quarter of a cell; ``noise``: the camera's
-    calibrated sensor noise, whose bias ECC's light then leaves out, :func:`unbiased_linear`).
+    calibrated sensor noise, whose bias ECC's light then leaves out, :func:`unbiased_linear`;
+    ``fit``: receives the image model's fit quality, :func:`refine_corners_ecc`).
     """
     def hit(dets, s):
         for d in dets:
@@ -688,7 +714,7 @@ def find_tag_detection(image_rgb_u8: np.ndarray, family: str, tag_id: int | None
         return det
     return Detection(det.tag_id, refine_corners_ecc(image_rgb_u8, det, family, max_shift_px=max_shift_px,
                                                     mask_glare=mask_glare, image_model=image_model,
-                                                    noise=noise))
+                                                    noise=noise, fit=fit))
 
 
 #: :func:`flat_field_frame` with a noise model: the linear level (full scale 1) its black is
@@ -720,29 +746,54 @@ def flat_field_frame(flat_rgb_u8: np.ndarray, dark_rgb_u8: np.ndarray, noise: Se
     return linear_to_srgb_u8(np.clip(pedestal + (0.5 * d / s if s > 0 else d), 0.0, None))
 
 
+def fuse_corners(ambient_px: np.ndarray, lit_px: np.ndarray, ambient_fit: dict | None,
+                 lit_fit: dict | None) -> np.ndarray:
+    """(4, 2) px: the tag's corners from two frames that agree, each weighted by its
+    refinement's precision (:func:`refine_corners_ecc`'s ``fit``: ``pixels / residual²``, the
+    inverse of its corners' variance up to a factor both share, since both fit the same tag's
+    pattern at the same resolution). A frame without a fit (its ECC did not converge, so its
+    corners are the detector's own, which are coarser) gives way to the other; with neither,
+    the ambient's."""
+    def weight(fit):
+        return fit["pixels"] / max(fit["residual"], 1e-6) ** 2 if fit and fit.get("pixels") else None
+
+    wa, wl = weight(ambient_fit), weight(lit_fit)
+    if wa is None or wl is None:
+        return np.asarray(lit_px if wa is None and wl is not None else ambient_px, float)
+    return (wa * np.asarray(ambient_px, float) + wl * np.asarray(lit_px, float)) / (wa + wl)
+
+
 def checked_corners(ambient_px: np.ndarray | None, lit_px: np.ndarray | None,
-                    check_px: float = FLAT_CHECK_PX, lit_first: bool = False) -> tuple[np.ndarray | None, str]:
+                    check_px: float = FLAT_CHECK_PX, lit_first: bool = False,
+                    fits: tuple[dict | None, dict | None] | None = None) -> tuple[np.ndarray | None, str]:
     """``(corners (4, 2) px or None, source)`` from the tag's corners found in the ambient frame
     and in the projector's light alone (either None where that frame misses it): the
     ambient's (``"ambient"``) unless the lit frame's lie farther than ``check_px`` from them in
     x or y at some corner, or the ambient missed the tag: then the lit frame's (``"flat"``).
     ``check_px`` 0: the ambient's alone. ``lit_first``: the lit frame's wherever it found the
-    tag, the ambient's elsewhere (``check_px`` unused). Neither: ``(None, "none")``."""
+    tag, the ambient's elsewhere (``check_px`` unused). ``fits`` (the ambient's and the lit
+    frame's refinement fits, :func:`refine_corners_ecc`'s ``fit``): where the check passes, the
+    two frames' corners are two measurements of the same corners, fused by
+    :func:`fuse_corners` (``"fused"``; gen.core.geometry.TAG_FRAME "fused"). Neither frame:
+    ``(None, "none")``."""
     if not check_px >= 0:
         raise ValueError(f"check_px: must be >= 0 (px; 0 = off), got {check_px}")
     if lit_px is not None and (lit_first or check_px > 0 and (
             ambient_px is None or float(np.abs(ambient_px - lit_px).max()) > check_px)):
         return lit_px, "flat"
+    if fits is not None and any(fits) and ambient_px is not None and lit_px is not None and check_px > 0:
+        return fuse_corners(ambient_px, lit_px, *fits), "fused"
     return ambient_px, "ambient" if ambient_px is not None else "none"
 
 
 def find_tag_checked(ambient_rgb_u8: np.ndarray, lit_rgb_u8: np.ndarray | None, family: str,
                      tag_id: int | None, check_px: float = FLAT_CHECK_PX, lit_first: bool = False,
-                     noise: SensorNoise | None = None, **kw) -> tuple[np.ndarray | None, str]:
+                     noise: SensorNoise | None = None, fuse: bool = False, **kw) -> tuple[np.ndarray | None, str]:
     """``(corners (4, 2) px or None, source)``: the tag found in the ambient frame, checked
     against the same tag found in the projector's light alone (``lit_rgb_u8``, a
     :func:`flat_field_frame`), by :func:`checked_corners` (``lit_first``: the lit frame's
-    corners wherever it finds the tag).
+    corners wherever it finds the tag; ``fuse``: where the two agree, both frames' corners
+    weighted by their fits' precision, :func:`fuse_corners`).
 
     Each frame's corners come from :func:`find_tag` (``kw``: its options); the lit frame is
     searched only when there is one and ``check_px`` > 0 or ``lit_first``. A lamp's reflection
@@ -750,7 +801,8 @@ def find_tag_checked(ambient_rgb_u8: np.ndarray, lit_rgb_u8: np.ndarray | None, 
     ``noise`` (the camera's calibrated sensor noise) refines the ambient's corners on
     :func:`unbiased_linear` light; the lit frame, a difference already made without that bias
     (:func:`flat_field_frame`'s ``noise``), is refined as it is."""
-    amb = find_tag(ambient_rgb_u8, family, tag_id, noise=noise, **kw)
-    lit = (find_tag(lit_rgb_u8, family, tag_id, **kw)
+    fa, fl = {}, {}
+    amb = find_tag(ambient_rgb_u8, family, tag_id, noise=noise, fit=fa, **kw)
+    lit = (find_tag(lit_rgb_u8, family, tag_id, fit=fl, **kw)
            if lit_rgb_u8 is not None and (check_px > 0 or lit_first) else None)
-    return checked_corners(amb, lit, check_px, lit_first)
+    return checked_corners(amb, lit, check_px, lit_first, (fa, fl) if fuse else None)

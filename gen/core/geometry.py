@@ -32,12 +32,16 @@ FLAT_CHECK_PX = 0.3
 FLAT_CAPTURES = 8
 
 #: Where a rig with a frame of the tag in the projector's light alone takes the tag's corners
-#: from: "ambient" (the ambient frame's, checked against the lit frame's by FLAT_CHECK_PX) or
-#: "lit" (the lit frame's wherever it finds the tag). The default of eval.config.EvalConfig.
+#: from: "ambient" (the ambient frame's, checked against the lit frame's by FLAT_CHECK_PX),
+#: "lit" (the lit frame's wherever it finds the tag) or "fused" (checked as "ambient"; where
+#: the two agree, both frames' corners weighted by their fits' precision,
+#: gen.core.detect.fuse_corners). The default of eval.config.EvalConfig.
 #: tag_frame, ``procam predict --tag-frame`` and ``procam import-real`` (a capture's flat
 #: column). Rule 6 kept "ambient": the lit frame's corners everywhere made default worse
 #: (docs/design.md, "The tag in the projector's light").
 TAG_FRAME = "ambient"
+#: The values TAG_FRAME may take.
+TAG_FRAMES = ("ambient", "lit", "fused")
 
 #: Blender's camera/light frame (x right, y up, looks down -z) from OpenCV's (x right,
 #: y down, z forward). The one place where the two conventions meet.

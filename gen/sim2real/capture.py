@@ -266,13 +266,14 @@ def lit_tag_corners(ambient: np.ndarray, flat: np.ndarray, family: str, tag_id: 
     flat (projector white) image: the ambient's checked against the tag in the projector's
     light alone, ``flat`` less ``dark`` (a projector-black frame as averaged as the flat; None:
     the ambient) (gen.core.detect.find_tag_checked, as the closed loop and ``procam predict
-    --flat`` do: gen.core.geometry.TAG_FRAME and FLAT_CHECK_PX); source ``ambient`` or ``flat``."""
+    --flat`` do: gen.core.geometry.TAG_FRAME and FLAT_CHECK_PX); source ``ambient``, ``flat`` or
+    ``fused``."""
     from gen.core.detect import find_tag_checked, flat_field_frame
     from gen.core.geometry import FLAT_CHECK_PX, TAG_FRAME
 
     lit_first = TAG_FRAME == "lit"
     c, source = find_tag_checked(ambient, flat_field_frame(flat, ambient if dark is None else dark), family, tag_id,
-                                 0.0 if lit_first else FLAT_CHECK_PX, lit_first)
+                                 0.0 if lit_first else FLAT_CHECK_PX, lit_first, fuse=TAG_FRAME == "fused")
     if c is None:
         raise ProcamError(rel, f"no {family} tag with id {tag_id} found in its ambient or flat image")
     return c, source
@@ -408,7 +409,7 @@ def import_real(src, out, progress: bool = True) -> dict:
             where = f"sequence {seq!r} ({rs[0]['image']})"
             if flat is not None:  # the tag in the projector's light alone as well
                 corners, source = lit_tag_corners(amb, flat, cap.tag_family, cap.tag_id, where, dark)
-                source = {"ambient": "detector", "flat": "detector-lit"}[source]
+                source = {"ambient": "detector", "flat": "detector-lit", "fused": "detector-fused"}[source]
             else:
                 corners, source = sequence_tag_corners([amb] if amb is not None else imgs, cap, where), "detector"
             amb_rel = flat_rel = dark_rel = None
