@@ -84,9 +84,10 @@ def test_import_accepts_the_pseudo_real_set(world):
         assert np.allclose(r["label"], -np.asarray(r["offset"]))
         # the proxy's ground truth came along, for procam gap's model-versus-labels split
         assert r["proxy_truth"] == {k: truth[r["source_image"]][k] for k in PROXY_TRUTH_KEYS}
-        # the projector-white image came along; the corners are the ambient's or the lit frame's
+        # the projector-white image came along; the corners are both frames' fused (TAG_FRAME),
+        # or the lit frame's where the ambient's disagree
         assert (world["real"] / r["flat"]).is_file() and (world["real"] / r["dark"]).is_file()
-        assert r["tag_corners_source"] in ("detector", "detector-lit")
+        assert r["tag_corners_source"] in ("detector-fused", "detector-lit")
     errs, moved = np.concatenate(errs), np.concatenate(moved)
     print(f"tag corners after import: median {np.median(errs):.3f} px, max {errs.max():.3f} px; "
           f"the lens had moved them {moved.min():.2f}-{moved.max():.2f} px")

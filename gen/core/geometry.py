@@ -37,9 +37,10 @@ FLAT_CAPTURES = 8
 #: the two agree, both frames' corners weighted by their fits' precision,
 #: gen.core.detect.fuse_corners). The default of eval.config.EvalConfig.
 #: tag_frame, ``procam predict --tag-frame`` and ``procam import-real`` (a capture's flat
-#: column). Rule 6 kept "ambient": the lit frame's corners everywhere made default worse
-#: (docs/design.md, "The tag in the projector's light").
-TAG_FRAME = "ambient"
+#: column). Rule 6 kept "ambient" over "lit" (the lit frame's corners everywhere made default
+#: worse); rule 15 kept "fused" over "ambient" (docs/design.md, "The tag in the projector's
+#: light", "Both frames, fused").
+TAG_FRAME = "fused"
 #: The values TAG_FRAME may take.
 TAG_FRAMES = ("ambient", "lit", "fused")
 
