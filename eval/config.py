@@ -91,7 +91,8 @@ class EvalConfig:
     (gen.core.detect.checked_corners' ``lit_first``; rule 6 kept it off); ``flat_check_px``
     is then unused). fused: checked as ambient; where the two frames agree, both's corners
     weighted by their fits' precision (gen.core.detect.fuse_corners; needs ``flat_check_px`` >
-    0). The
+    0; the fits come from the image model, so with ``tag_refine`` "plain" the ambient's are
+    kept; the default since rule 15). The
     default is gen.core.geometry.TAG_FRAME (docs/design.md, "The tag in the projector's light")."""
     contradict_sigmas: float = 3.0
     """> 0: for a policy that reports its expected error σ (the tag-plane model), a reading whose
