@@ -38,6 +38,7 @@ import time
 from pathlib import Path
 
 from eval.config import EvalConfig
+from gen.core.geometry import TAG_FRAMES
 from gen.core.squarefit import SQUARE_READER, SQUARE_READERS
 
 #: (name, config, trials): issue 14's table (30 trials on paper.toml, 20 on each other).
@@ -197,7 +198,7 @@ def main():
                     help="the tag's corners from the projector's light alone where the ambient frame's lie farther "
                          "than this from them (px; default 0.3, kept by rule 7; 0 = off, the ambient's alone; "
                          "eval.config.EvalConfig.flat_check_px)")
-    ap.add_argument("--tag-frame", default=EvalConfig.tag_frame, choices=["ambient", "lit", "fused"],
+    ap.add_argument("--tag-frame", default=EvalConfig.tag_frame, choices=list(TAG_FRAMES),
                     help="the tag's corners from the ambient frame, or from the projector's light alone wherever "
                          "it finds the tag, or both frames' fused where they agree (eval.config.EvalConfig.tag_frame)")
     ap.add_argument("--contradict-sigmas", type=float, default=EvalConfig.contradict_sigmas,

@@ -90,9 +90,10 @@ class EvalConfig:
     ``flat_check_px``) wherever the tag is found in it, the ambient's where it is not
     (gen.core.detect.checked_corners' ``lit_first``; rule 6 kept it off); ``flat_check_px``
     is then unused). fused: checked as ambient; where the two frames agree, both's corners
-    weighted by their fits' precision (gen.core.detect.fuse_corners; needs ``flat_check_px`` >
-    0; the fits come from the image model, so with ``tag_refine`` "plain" the ambient's are
-    kept; the default since rule 15). The
+    weighted by their fits' precision (gen.core.detect.fuse_corners; with ``flat_check_px`` 0
+    there is no lit frame and the ambient's are used alone, as with ambient; the fits come from
+    the image model, so with ``tag_refine`` "plain" the ambient's are kept; the default since
+    rule 15). The
     default is gen.core.geometry.TAG_FRAME (docs/design.md, "The tag in the projector's light")."""
     contradict_sigmas: float = 3.0
     """> 0: for a policy that reports its expected error σ (the tag-plane model), a reading whose
@@ -141,8 +142,6 @@ class EvalConfig:
             out.append(("tag_noise", "must be model or none", self.tag_noise))
         if self.tag_frame not in TAG_FRAMES:
             out.append(("tag_frame", f"must be one of {', '.join(TAG_FRAMES)}", self.tag_frame))
-        elif self.tag_frame == "fused" and not self.flat_check_px > 0:
-            out.append(("tag_frame", "fused needs the lit frame's check (flat_check_px > 0)", self.tag_frame))
         if not self.eps_m > 0:
             out.append(("eps_m", "must be positive", self.eps_m))
         for p in self.policies:

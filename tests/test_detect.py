@@ -545,6 +545,12 @@ def test_fused_corners_weight_each_frame_by_its_fits_precision():
         assert src == "ambient" and np.array_equal(c, a)
     assert D.checked_corners(a, lit, 0.0, fits=(good, worse)) == (a, "ambient")  # no check: the ambient's alone
     assert D.checked_corners(None, lit, 0.3, fits=(good, worse))[1] == "flat"
+    # the closed loop's setting: fused is the default, and --flat-check 0 (no lit frame) is
+    # still allowed, the ambient's corners alone; an unknown frame names its field
+    from eval.config import EvalConfig
+
+    assert EvalConfig().tag_frame == "fused" and EvalConfig(flat_check_px=0.0).check() == []
+    assert [f for f, *_ in EvalConfig(tag_frame="bogus").check()] == ["tag_frame"]
 
 
 def test_refinement_fit_residual_rises_with_the_frames_noise():
