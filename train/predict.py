@@ -203,7 +203,7 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
             raise ProcamError("--flat", f"must have the image's size {img.shape[1]}x{img.shape[0]}",
                               f"{flat.shape[1]}x{flat.shape[0]}")
         lit = flat_field_frame(flat, amb, noise)
-    fits = ({}, {})  # each frame's refinement fit (gen.core.detect.fuse_corners)
+    fits = ({}, {}) if tag_frame == "fused" else (None, None)  # each frame's refinement fit (gen.core.detect.fuse_corners)
     det = find_tag_detection(amb, tag_family, tag_id, noise=noise, fit=fits[0])  # tag_id None: the first found, whose id tells its cells
     lit_det = (find_tag_detection(lit, tag_family, tag_id if det is None else det.tag_id, fit=fits[1])
                if lit is not None and (flat_check_px > 0 or lit_first) else None)

@@ -485,14 +485,14 @@ def refine_corners_ecc(image_rgb_u8: np.ndarray, det: Detection, family: str = "
                                            (~glare).astype(np.uint8) * 255, 3)
     except cv2.error:
         return c0
+    quality = {} if fit is not None and image_model else None  # only a caller that asks pays for the residual
     if image_model:
-        quality: dict = {}
         warp = _fit_image_model(crop, tmpl, warp, ppc / (edge / cells), c0 - [x0, y0], edge, glare, crit, quality)
     H = np.linalg.inv(T) @ warp.astype(np.float64)
     c1 = cv2.perspectiveTransform(sq.reshape(-1, 1, 2).astype(np.float64), H).reshape(4, 2)
     if not np.all(np.isfinite(c1)) or np.abs(c1 - c0).max() > max_shift_px:
         return c0
-    if fit is not None and image_model:
+    if quality:
         fit.update(quality)
     return c1
 
@@ -801,7 +801,7 @@ def find_tag_checked(ambient_rgb_u8: np.ndarray, lit_rgb_u8: np.ndarray | None, 
     ``noise`` (the camera's calibrated sensor noise) refines the ambient's corners on
     :func:`unbiased_linear` light; the lit frame, a difference already made without that bias
     (:func:`flat_field_frame`'s ``noise``), is refined as it is."""
-    fa, fl = {}, {}
+    fa, fl = ({}, {}) if fuse else (None, None)
     amb = find_tag(ambient_rgb_u8, family, tag_id, noise=noise, fit=fa, **kw)
     lit = (find_tag(lit_rgb_u8, family, tag_id, fit=fl, **kw)
            if lit_rgb_u8 is not None and (check_px > 0 or lit_first) else None)
