@@ -19,7 +19,7 @@ import numpy as np
 
 from gen.core import geometry as geo
 from gen.core.camera_pipeline import capture
-from gen.core.detect import find_tag_checked, tag_pose_from_corners, tag_pose_on_plane
+from gen.core.detect import find_tag_checked, lit_frame_needed, tag_pose_from_corners, tag_pose_on_plane
 from gen.core.errors import ProcamError
 
 from eval.config import POLICIES, EvalConfig
@@ -196,15 +196,13 @@ def run_trial(cfg, ecfg: EvalConfig, i: int, policies: dict, keep_frames: bool =
     # the tag is found once per trial, with the projector black (the highlight can hide its
     # code), and checked against the projector's light alone (EvalConfig.flat_check_px), or
     # taken from it (EvalConfig.tag_frame)
-    lit_first = ecfg.tag_frame == "lit"
     poses = tag_poses or (ecfg.tag_pose,)
     detected = any(p != "truth" for p in poses)  # truth alone uses no detected corners: no lit frame
     noise = rig_noise(pipe, ecfg)
-    lit = (lit_capture(spec, fr, pipe, noise_seed, noise) if detected and (ecfg.flat_check_px > 0 or lit_first)
-           else None)
+    lit = (lit_capture(spec, fr, pipe, noise_seed, noise)
+           if detected and lit_frame_needed(ecfg.tag_frame, ecfg.flat_check_px) else None)
     tag_det, tag_source = find_tag_checked(amb, lit, view.tag.family, view.tag.tag_id, ecfg.flat_check_px,
-                                           lit_first, noise=noise, image_model=ecfg.tag_refine == "image-model",
-                                           fuse=ecfg.tag_frame == "fused")
+                                           ecfg.tag_frame, noise=noise, image_model=ecfg.tag_refine == "image-model")
     results = []
     for pose in poses:
         if pose == "truth":  # the policy's own error: tag pose and corners from truth

@@ -88,7 +88,7 @@ class EvalConfig:
     """Which frame the tag's corners come from. ambient: the ambient frame's (checked against
     the lit frame where ``flat_check_px`` > 0). lit: the projector's light alone (the frame of
     ``flat_check_px``) wherever the tag is found in it, the ambient's where it is not
-    (gen.core.detect.checked_corners' ``lit_first``; rule 6 kept it off); ``flat_check_px``
+    (gen.core.detect.checked_corners' ``frame``; rule 6 kept it off); ``flat_check_px``
     is then unused). fused: checked as ambient; where the two frames agree, both's corners
     weighted by their fits' precision (gen.core.detect.fuse_corners; with ``flat_check_px`` 0
     there is no lit frame and the ambient's are used alone, as with ambient; the fits come from

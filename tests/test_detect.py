@@ -492,8 +492,8 @@ def test_find_tag_checked_takes_the_lit_frames_corners_where_the_ambients_disagr
         D.find_tag_checked(room, None, "tag36h11", 3, -1.0)
 
 
-def test_lit_first_takes_the_lit_frames_corners_wherever_it_finds_the_tag():
-    """``lit_first`` (EvalConfig.tag_frame = "lit"): the lit frame's corners even where the
+def test_lit_frame_takes_the_lit_frames_corners_wherever_it_finds_the_tag():
+    """``frame="lit"`` (EvalConfig.tag_frame): the lit frame's corners even where the
     ambient's agree with them (so not the ambient's bit for bit, yet within 0.1 px of the
     truth, as above), with any check threshold; where the lit frame misses the tag (or there is
     none), the ambient's; neither finds it: none."""
@@ -507,13 +507,13 @@ def test_lit_first_takes_the_lit_frames_corners_wherever_it_finds_the_tag():
     amb_corners, lit_corners = D.find_tag(room, "tag36h11", 3), D.find_tag(lit, "tag36h11", 3)
     assert not np.array_equal(amb_corners, lit_corners) and np.abs(lit_corners - truth).max() < 0.1
     for check in (0.0, 1.0, 100.0):
-        c, src = D.find_tag_checked(room, lit, "tag36h11", 3, check, lit_first=True)
+        c, src = D.find_tag_checked(room, lit, "tag36h11", 3, check, frame="lit")
         assert src == "flat" and np.array_equal(c, lit_corners)
     blank = np.full_like(rgb, 40)
     for no_tag in (blank, None):
-        c, src = D.find_tag_checked(room, no_tag, "tag36h11", 3, 0.0, lit_first=True)
+        c, src = D.find_tag_checked(room, no_tag, "tag36h11", 3, 0.0, frame="lit")
         assert src == "ambient" and np.array_equal(c, amb_corners)
-    assert D.checked_corners(None, None, 0.0, lit_first=True) == (None, "none")
+    assert D.checked_corners(None, None, 0.0, frame="lit") == (None, "none")
 
 
 def test_fused_corners_weight_each_frame_by_its_fits_precision():
@@ -536,15 +536,21 @@ def test_fused_corners_weight_each_frame_by_its_fits_precision():
     np.testing.assert_array_equal(D.fuse_corners(a, lit, {}, good), lit)
     np.testing.assert_array_equal(D.fuse_corners(a, lit, good, None), a)
     np.testing.assert_array_equal(D.fuse_corners(a, lit, None, {}), a)
-    c, src = D.checked_corners(a, lit, 0.3, fits=(good, worse))
+    c, src = D.checked_corners(a, lit, 0.3, frame="fused", fits=(good, worse))
     assert src == "fused" and np.allclose(c, (4 * a + lit) / 5)
-    c, src = D.checked_corners(a, a + [0.5, 0.0], 0.3, fits=(good, worse))  # dragged: the lit frame's alone
+    c, src = D.checked_corners(a, a + [0.5, 0.0], 0.3, frame="fused", fits=(good, worse))  # dragged: the lit frame's alone
     assert src == "flat" and np.array_equal(c, a + [0.5, 0.0])
     for fits in (None, ({}, {})):
-        c, src = D.checked_corners(a, lit, 0.3, fits=fits)
+        c, src = D.checked_corners(a, lit, 0.3, frame="fused", fits=fits)
         assert src == "ambient" and np.array_equal(c, a)
-    assert D.checked_corners(a, lit, 0.0, fits=(good, worse)) == (a, "ambient")  # no check: the ambient's alone
-    assert D.checked_corners(None, lit, 0.3, fits=(good, worse))[1] == "flat"
+    assert D.checked_corners(a, lit, 0.0, frame="fused", fits=(good, worse)) == (a, "ambient")  # no check: the ambient's alone
+    assert D.checked_corners(None, lit, 0.3, frame="fused", fits=(good, worse))[1] == "flat"
+    assert D.checked_corners(a, lit, 0.3, frame="ambient", fits=(good, worse)) == (a, "ambient")  # fits unused
+    with pytest.raises(ValueError, match="frame"):
+        D.checked_corners(a, lit, 0.3, frame="both")
+    # the lit frame is looked for only where the check or the frame uses it
+    assert [D.lit_frame_needed(f, c) for f, c in (("ambient", 0.0), ("fused", 0.0), ("lit", 0.0), ("fused", 0.3))] \
+        == [False, False, True, True]
     # the closed loop's setting: fused is the default, and --flat-check 0 (no lit frame) is
     # still allowed, the ambient's corners alone; an unknown frame names its field
     from eval.config import EvalConfig
@@ -586,7 +592,7 @@ def test_refinement_fit_residual_rises_with_the_frames_noise():
 
 
 def test_find_tag_checked_fuses_two_frames_that_agree():
-    """``find_tag_checked(fuse=True)`` on the synthetic tag of the lit-frame tests: the two
+    """``find_tag_checked(frame="fused")`` on the synthetic tag of the lit-frame tests: the two
     frames agree, so the corners are ``fuse_corners`` of each frame's own ``find_tag`` with its
     fit ("fused"), between the two (each corner's x and y within the pair's range) and within
     0.05 px of the truth; dragged by 2 px, the lit frame's alone, as without fusing."""
@@ -604,10 +610,10 @@ def test_find_tag_checked_fuses_two_frames_that_agree():
     fa, fl = {}, {}
     a, l = D.find_tag(room, "tag36h11", 3, fit=fa), D.find_tag(flat_of(room), "tag36h11", 3, fit=fl)
     assert fa and fl and not np.array_equal(a, l)
-    c, src = D.find_tag_checked(room, flat_of(room), "tag36h11", 3, fuse=True)
+    c, src = D.find_tag_checked(room, flat_of(room), "tag36h11", 3, frame="fused")
     assert src == "fused" and np.array_equal(c, D.fuse_corners(a, l, fa, fl))
     assert np.all(c >= np.minimum(a, l) - 1e-9) and np.all(c <= np.maximum(a, l) + 1e-9)
     assert np.abs(c - truth).max() < 0.05
     dragged = np.roll(room, 2, axis=1)
-    c, src = D.find_tag_checked(dragged, flat_of(dragged), "tag36h11", 3, fuse=True)
+    c, src = D.find_tag_checked(dragged, flat_of(dragged), "tag36h11", 3, frame="fused")
     assert src == "flat" and np.abs(c - truth).max() < 0.1

@@ -160,7 +160,6 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
     tag_frame = TAG_FRAME if tag_frame is None else tag_frame
     if tag_frame not in TAG_FRAMES:
         raise ProcamError("--tag-frame", f"must be one of {', '.join(TAG_FRAMES)}", tag_frame)
-    lit_first = tag_frame == "lit"
     if not (isinstance(frames, int) and frames >= 1):
         raise ProcamError("--frames", "must be an integer >= 1", frames)
     noise = None
@@ -194,7 +193,7 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
     if amb.shape != img.shape:
         raise ProcamError("--ambient", f"must have the image's size {img.shape[1]}x{img.shape[0]}",
                           f"{amb.shape[1]}x{amb.shape[0]}")
-    from gen.core.detect import checked_corners, find_tag_detection, flat_field_frame
+    from gen.core.detect import checked_corners, find_tag_detection, flat_field_frame, lit_frame_needed
 
     lit = None  # the tag in the projector's light alone
     if flat_path is not None:
@@ -206,14 +205,14 @@ def predict_image(model_path, image_path, tag_size_m=None, device="auto", ambien
     fits = ({}, {}) if tag_frame == "fused" else (None, None)  # each frame's refinement fit (gen.core.detect.fuse_corners)
     det = find_tag_detection(amb, tag_family, tag_id, noise=noise, fit=fits[0])  # tag_id None: the first found, whose id tells its cells
     lit_det = (find_tag_detection(lit, tag_family, tag_id if det is None else det.tag_id, fit=fits[1])
-               if lit is not None and (flat_check_px > 0 or lit_first) else None)
+               if lit is not None and lit_frame_needed(tag_frame, flat_check_px) else None)
     if det is None and lit_det is None:
         raise ProcamError("--ambient", "no AprilTag found in it" if tag_id is None else f"no AprilTag {tag_id} found in it",
                           str(ambient_path))
     tag_id = (det or lit_det).tag_id
     corners, source = checked_corners(None if det is None else det.corners_px,
-                                      None if lit_det is None else lit_det.corners_px, flat_check_px, lit_first,
-                                      fits if tag_frame == "fused" else None)
+                                      None if lit_det is None else lit_det.corners_px, flat_check_px, tag_frame,
+                                      fits)
     out = {"model": str(model_path), "image": str(image_path), "ambient": str(ambient_path), "dof": pred.dof,
            "tag_family": tag_family, "tag_id": int(tag_id), "tag_corners_px": corners.tolist(), "tag_source": source}
     for view, coarse in (("fine", False), ("coarse", True)):

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from gen.core import geometry as geo
-from gen.core.geometry import FLAT_CHECK_PX
+from gen.core.geometry import FLAT_CHECK_PX, TAG_FRAMES
 from gen.core.camera_pipeline import linear_to_srgb_u8, srgb_to_linear
 from gen.core.tagimage import (SPECULAR_CLAMP, aruco_dictionary, specular_free_ambient, tag_marker, tag_pattern,
                                tag_plane_crop_matrix)
@@ -763,46 +763,60 @@ def fuse_corners(ambient_px: np.ndarray, lit_px: np.ndarray, ambient_fit: dict |
     return (wa * np.asarray(ambient_px, float) + wl * np.asarray(lit_px, float)) / (wa + wl)
 
 
+def lit_frame_needed(frame: str, check_px: float) -> bool:
+    """Whether the tag is searched in the projector's light alone at all: for the check
+    (``check_px`` > 0) or because ``frame`` (gen.core.geometry.TAG_FRAMES) takes it first."""
+    return check_px > 0 or frame == "lit"
+
+
 def checked_corners(ambient_px: np.ndarray | None, lit_px: np.ndarray | None,
-                    check_px: float = FLAT_CHECK_PX, lit_first: bool = False,
+                    check_px: float = FLAT_CHECK_PX, frame: str = "ambient",
                     fits: tuple[dict | None, dict | None] | None = None) -> tuple[np.ndarray | None, str]:
     """``(corners (4, 2) px or None, source)`` from the tag's corners found in the ambient frame
-    and in the projector's light alone (either None where that frame misses it): the
-    ambient's (``"ambient"``) unless the lit frame's lie farther than ``check_px`` from them in
-    x or y at some corner, or the ambient missed the tag: then the lit frame's (``"flat"``).
-    ``check_px`` 0: the ambient's alone. ``lit_first``: the lit frame's wherever it found the
-    tag, the ambient's elsewhere (``check_px`` unused). ``fits`` (the ambient's and the lit
-    frame's refinement fits, :func:`refine_corners_ecc`'s ``fit``): where the check passes, the
-    two frames' corners are two measurements of the same corners, fused by
-    :func:`fuse_corners` (``"fused"``; gen.core.geometry.TAG_FRAME "fused"). Neither frame:
-    ``(None, "none")``."""
+    and in the projector's light alone (either None where that frame misses it), by ``frame``
+    (gen.core.geometry.TAG_FRAMES; the closed loop's is EvalConfig.tag_frame):
+
+    - ``"ambient"``: the ambient's (``"ambient"``) unless the lit frame's lie farther than
+      ``check_px`` from them in x or y at some corner, or the ambient missed the tag: then the
+      lit frame's (``"flat"``). ``check_px`` 0: the ambient's alone.
+    - ``"fused"``: as ``"ambient"``, but where the check passes the two frames' corners are
+      two measurements of the same corners, fused by :func:`fuse_corners` with ``fits`` (the
+      ambient's and the lit frame's refinement fits, :func:`refine_corners_ecc`'s ``fit``;
+      source ``"fused"``). Without fits, or ``check_px`` 0, as ``"ambient"``.
+    - ``"lit"``: the lit frame's wherever it found the tag, the ambient's elsewhere
+      (``check_px`` unused).
+
+    Neither frame: ``(None, "none")``."""
     if not check_px >= 0:
         raise ValueError(f"check_px: must be >= 0 (px; 0 = off), got {check_px}")
-    if lit_px is not None and (lit_first or check_px > 0 and (
+    if frame not in TAG_FRAMES:
+        raise ValueError(f"frame: must be one of {', '.join(TAG_FRAMES)}, got {frame!r}")
+    if lit_px is not None and (frame == "lit" or check_px > 0 and (
             ambient_px is None or float(np.abs(ambient_px - lit_px).max()) > check_px)):
         return lit_px, "flat"
-    if fits is not None and any(fits) and ambient_px is not None and lit_px is not None and check_px > 0:
+    if (frame == "fused" and fits is not None and any(fits) and ambient_px is not None and lit_px is not None
+            and check_px > 0):
         return fuse_corners(ambient_px, lit_px, *fits), "fused"
     return ambient_px, "ambient" if ambient_px is not None else "none"
 
 
 def find_tag_checked(ambient_rgb_u8: np.ndarray, lit_rgb_u8: np.ndarray | None, family: str,
-                     tag_id: int | None, check_px: float = FLAT_CHECK_PX, lit_first: bool = False,
-                     noise: SensorNoise | None = None, fuse: bool = False, **kw) -> tuple[np.ndarray | None, str]:
+                     tag_id: int | None, check_px: float = FLAT_CHECK_PX, frame: str = "ambient",
+                     noise: SensorNoise | None = None, **kw) -> tuple[np.ndarray | None, str]:
     """``(corners (4, 2) px or None, source)``: the tag found in the ambient frame, checked
     against the same tag found in the projector's light alone (``lit_rgb_u8``, a
-    :func:`flat_field_frame`), by :func:`checked_corners` (``lit_first``: the lit frame's
-    corners wherever it finds the tag; ``fuse``: where the two agree, both frames' corners
-    weighted by their fits' precision, :func:`fuse_corners`).
+    :func:`flat_field_frame`), or taken from it, or both fused, by :func:`checked_corners`
+    with ``frame`` (gen.core.geometry.TAG_FRAMES; ``"fused"``: each frame's refinement reports
+    its fit, so the two are weighted by their precision, :func:`fuse_corners`).
 
     Each frame's corners come from :func:`find_tag` (``kw``: its options); the lit frame is
-    searched only when there is one and ``check_px`` > 0 or ``lit_first``. A lamp's reflection
+    searched only when there is one and :func:`lit_frame_needed`. A lamp's reflection
     across a glossy tag drags the ambient's corners by pixels and is absent from the lit frame.
     ``noise`` (the camera's calibrated sensor noise) refines the ambient's corners on
     :func:`unbiased_linear` light; the lit frame, a difference already made without that bias
     (:func:`flat_field_frame`'s ``noise``), is refined as it is."""
-    fa, fl = ({}, {}) if fuse else (None, None)
-    amb = find_tag(ambient_rgb_u8, family, tag_id, noise=noise, fit=fa, **kw)
-    lit = (find_tag(lit_rgb_u8, family, tag_id, fit=fl, **kw)
-           if lit_rgb_u8 is not None and (check_px > 0 or lit_first) else None)
-    return checked_corners(amb, lit, check_px, lit_first, (fa, fl) if fuse else None)
+    fits = ({}, {}) if frame == "fused" else (None, None)
+    amb = find_tag(ambient_rgb_u8, family, tag_id, noise=noise, fit=fits[0], **kw)
+    lit = (find_tag(lit_rgb_u8, family, tag_id, fit=fits[1], **kw)
+           if lit_rgb_u8 is not None and lit_frame_needed(frame, check_px) else None)
+    return checked_corners(amb, lit, check_px, frame, fits if frame == "fused" else None)

@@ -271,9 +271,8 @@ def lit_tag_corners(ambient: np.ndarray, flat: np.ndarray, family: str, tag_id: 
     from gen.core.detect import find_tag_checked, flat_field_frame
     from gen.core.geometry import FLAT_CHECK_PX, TAG_FRAME
 
-    lit_first = TAG_FRAME == "lit"
     c, source = find_tag_checked(ambient, flat_field_frame(flat, ambient if dark is None else dark), family, tag_id,
-                                 0.0 if lit_first else FLAT_CHECK_PX, lit_first, fuse=TAG_FRAME == "fused")
+                                 FLAT_CHECK_PX, TAG_FRAME)
     if c is None:
         raise ProcamError(rel, f"no {family} tag with id {tag_id} found in its ambient or flat image")
     return c, source
