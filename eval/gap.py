@@ -45,6 +45,14 @@ class Domain:
     feats_imagenet: np.ndarray | None = None
     tag_misses: int = 0
     """Frames left out because the detector did not find the tag."""
+    ambients: list | None = None
+    """Each frame's ambient image (projector black), where the set's own ambient was made
+    once for its corners (a transport dataset: :func:`_sim_domain`); else None."""
+    corners_from: str = "capture"
+    """Where the tag's corners come from: ``capture`` (the capture's own ``tag_corners_px``),
+    ``ambient`` (the detector on each frame's ambient image, as a rig and the loop find the tag)
+    or ``frame`` (the detector on the frame itself, highlight and all: a dataset without
+    transport bases)."""
 
 
 def format_captures(captures: dict) -> str:
@@ -70,29 +78,55 @@ def _sim_domain(root, n: int, rng: np.random.Generator) -> Domain:
     rows = read_labels(root, "test") or read_labels(root)
     if len(rows) > n:
         rows = [rows[i] for i in sorted(rng.choice(len(rows), n, replace=False))]
-    imgs, corners, kept, misses = [], [], [], 0
+    imgs, corners, kept, ambs, misses, cache = [], [], [], [], 0, {}
+    with_bases = all((Path(root) / "scenes" / r["scene_id"] / "bases.exr").is_file() for r in rows)
     for r in rows:
         img = read_image_rgb(Path(root) / r["frame"])
-        # the same corner source as real frames: the detector; a miss is counted, never
-        # replaced by the label's corners
-        c = find_tag(img, r["tag_family"], r["tag_id"])
+        # the same corner source as real frames and the loop: the detector on the ambient
+        # (projector black, so the highlight hides none of the tag; import-real and
+        # EvalConfig), or on the frame itself where the set has no bases to make one; a miss is
+        # counted, never replaced by the label's corners
+        amb = _sim_ambient(root, r, cache, rng) if with_bases else None
+        c = find_tag(img if amb is None else amb, r["tag_family"], r["tag_id"])
         if c is None:
             misses += 1
             continue
         imgs.append(img)
         corners.append(c)
         kept.append(r)
+        ambs.append(amb)
     captures = max((int(r.get("captures", 1)) for r in rows), default=1)  # one per dataset (DatasetConfig)
-    return Domain("sim", imgs, kept, corners, captures=captures, tag_misses=misses)
+    return Domain("sim", imgs, kept, corners, captures=captures, tag_misses=misses,
+                  ambients=ambs if with_bases else None, corners_from="ambient" if with_bases else "frame")
+
+
+def _sim_ambient(root, r: dict, cache: dict, rng: np.random.Generator) -> np.ndarray:
+    """(H, W, 3) uint8: a transport dataset's frame's ambient (projector black), its scene's
+    ambient light composited from the bases (``cache``: per scene) through the frame's camera
+    pipeline, averaged over as many frames as the frame itself (its row's ``captures``,
+    DatasetConfig.captures), with ``rng``'s noise draw."""
+    from gen.core.camera_pipeline import CameraPipeline, capture
+    from gen.core.pattern import projector_emission
+    from gen.core.transport import load_compositor
+
+    if r["scene_id"] not in cache:
+        comp = load_compositor(Path(root) / "scenes" / r["scene_id"])
+        p = comp.spec.projector
+        cache[r["scene_id"]] = comp.composite(projector_emission(p, np.zeros((p.height, p.width, 1), np.float32)))
+    pipe = CameraPipeline(**{k: tuple(v) if isinstance(v, list) else v for k, v in r["camera_pipeline"].items()})
+    return capture(cache[r["scene_id"]], pipe, rng, int(r.get("captures", 1)))  # as its frames were
 
 
 def _ambients(dom: Domain, root, rng: np.random.Generator) -> list:
     """The ambient frame (projector black) of each frame of a domain, for tag-plane models:
     a capture's ``ambient`` image, or for a transport dataset the scene's ambient light
     composited from its bases through the frame's camera pipeline, averaged over as many
-    frames as the frame itself (its row's ``captures``, DatasetConfig.captures)."""
+    frames as the frame itself (its row's ``captures``, DatasetConfig.captures); those the
+    domain made for its corners, where it did (Domain.ambients)."""
     from gen.core.io import read_image_rgb
 
+    if dom.ambients is not None:
+        return dom.ambients
     out, cache = [], {}
     for r in dom.rows:
         if dom.name != "sim":
@@ -104,19 +138,10 @@ def _ambients(dom: Domain, root, rng: np.random.Generator) -> list:
                 cache[key] = read_image_rgb(Path(root) / key)
             out.append(cache[key])
             continue
-        from gen.core.camera_pipeline import CameraPipeline, capture
-        from gen.core.pattern import projector_emission
-        from gen.core.transport import load_compositor
-
         sdir = Path(root) / "scenes" / r["scene_id"]
         if not (sdir / "bases.exr").is_file():
             raise ProcamError("--sim", "a tag-plane model needs the dataset's transport bases for ambient frames", str(root))
-        if r["scene_id"] not in cache:
-            comp = load_compositor(sdir)
-            p = comp.spec.projector
-            cache[r["scene_id"]] = comp.composite(projector_emission(p, np.zeros((p.height, p.width, 1), np.float32)))
-        pipe = CameraPipeline(**{k: tuple(v) if isinstance(v, list) else v for k, v in r["camera_pipeline"].items()})
-        out.append(capture(cache[r["scene_id"]], pipe, rng, int(r.get("captures", 1))))  # as its frames were
+        out.append(_sim_ambient(root, r, cache, rng))
     return out
 
 
@@ -432,6 +457,7 @@ def gap_report(model_path, real_root, out, sim_root=None, twin_root=None, cfg: G
            "model": str(model_path), "real": str(real_root), "sim": None if sim_root is None else str(sim_root),
            "twin": None if twin_root is None else str(twin_root), "config": dataclasses.asdict(cfg),
            "versions": versions(), "axes": pred.axes, "captures": {d.name: d.captures for d in doms},
+           "corners_from": {d.name: d.corners_from for d in doms},
            "open_loop": {}, "features": {}, "imagenet": inet_status}
     for d in doms:
         labels = np.array([r["label"] for r in d.rows])

@@ -367,9 +367,40 @@ def test_gap_report_files(gap):
     assert len(tp["pairs"]) == 20 and tp["ssim"]["n"] == 20 and 0 < tp["ssim"]["median"] < 1
     assert res["proxy"] is True and "skipped" in res["imagenet"]
     assert res["captures"] == {"real": 1, "sim": 1, "twin": 1}  # one camera frame per image, each set
+    # the tag found where a rig finds it: the captures' own corners (their ambients), the
+    # synthetic set's in each frame's ambient (test_gap_finds_the_synthetic_tag_in_its_ambient)
+    assert res["corners_from"] == {"real": "capture", "sim": "ambient", "twin": "capture"}
     assert len(res["worst_pairs"]) == 4 and all((out / p).is_file() for p in res["worst_pairs"])
     page = (out / "gap.html").read_text()
     assert "PROXY" in page and "sim_half_vs_half" in page and page.count("<img") == 4
+
+
+def test_gap_finds_the_synthetic_tag_in_its_ambient(world):
+    """The gap's synthetic side finds each frame's tag as the capture's import and the closed
+    loop do: in the ambient (projector black), not in the frame, where the highlight lies on
+    the tag. Its corners are the detector's on the frame's own ambient, bit for bit, and land
+    on the label's true corners within 0.3 px at every corner (the detector's ECC on an ambient
+    frame: about 0.3 px at worst, ../shared/NOTES.md; on seed 1300's 700-px in-domain set the
+    median was 0.05 px and the frame's own 0.77 px, docs/design.md, "The gap's corners"). A set
+    without transport bases has no ambient: its tag is found in the frame."""
+    from eval.gap import _sim_domain
+    from gen.core.detect import find_tag
+
+    dom = _sim_domain(world["ds"], 1000, np.random.default_rng(0))
+    assert dom.corners_from == "ambient" and dom.tag_misses == 0 and len(dom.rows) == 48
+    errs = []
+    for amb, r, c in zip(dom.ambients, dom.rows, dom.corners):
+        np.testing.assert_array_equal(c, find_tag(amb, r["tag_family"], r["tag_id"]))
+        errs.append(float(np.abs(c - np.asarray(r["tag_corners_px"], float)).max()))
+    print(f"max |corner - truth| px: median {np.median(errs):.3f}, max {max(errs):.3f}")
+    assert max(errs) < 0.3, errs
+    bare = world["tmp"] / "ds_without_bases"
+    shutil.copytree(world["ds"], bare, ignore=shutil.ignore_patterns("bases.exr"))
+    man = json.loads((bare / "manifest.json").read_text())  # as a set rendered without bases lists them
+    man["checksums"] = {k: v for k, v in man["checksums"].items() if not k.endswith("bases.exr")}
+    (bare / "manifest.json").write_text(json.dumps(man))
+    dom = _sim_domain(bare, 4, np.random.default_rng(0))
+    assert dom.corners_from == "frame" and dom.ambients is None and len(dom.rows) == 4
 
 
 def test_gap_bad_input(world, tmp_path):
