@@ -70,6 +70,10 @@ def _real_domain(root, name: str) -> Domain:
 
 
 def _sim_domain(root, n: int, rng: np.random.Generator) -> Domain:
+    """A synthetic dataset's test split (at most ``n`` frames, drawn with ``rng``), its tag
+    found by the detector in each frame's ambient where the set has transport bases to make
+    one (:func:`_sim_ambient`, ``rng``'s noise draws), else in the frame itself
+    (Domain.corners_from)."""
     from gen.core.dataset_format import load_manifest, read_labels
     from gen.core.detect import find_tag
     from gen.core.io import read_image_rgb
