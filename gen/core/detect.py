@@ -819,4 +819,4 @@ def find_tag_checked(ambient_rgb_u8: np.ndarray, lit_rgb_u8: np.ndarray | None, 
     amb = find_tag(ambient_rgb_u8, family, tag_id, noise=noise, fit=fits[0], **kw)
     lit = (find_tag(lit_rgb_u8, family, tag_id, fit=fits[1], **kw)
            if lit_rgb_u8 is not None and lit_frame_needed(frame, check_px) else None)
-    return checked_corners(amb, lit, check_px, frame, fits if frame == "fused" else None)
+    return checked_corners(amb, lit, check_px, frame, fits)  # fits unused but for "fused"
