@@ -74,6 +74,10 @@ class DemoConfig:
     items (data echoing), so that within its budget the network takes more steps of fewer
     distinct items. 1 (the default): every epoch draws its own; 2 with 1024 items an epoch was
     tried and not kept (rule 14, docs/design.md, "Data echoing for the demo")."""
+    cpu_autocast: Literal["off", "bf16", "auto"] = "off"
+    """TrainConfig's cpu_autocast for the demo's training: ``auto`` trains under bfloat16
+    autocast where the CPU has native bfloat16 arithmetic, so that more of the 96 steps fit a
+    slow machine's budget; ``bf16`` always; ``off`` in float32."""
     bases: Literal["throughput", "config"] = "throughput"
     """How the scenes' transport bases are rendered, for the dataset and the trials alike.
     throughput: RenderSettings.throughput_bases (configs/paper.toml's: 4 samples, OIDN fast,
@@ -200,7 +204,7 @@ def run_demo(args) -> int:
     tcfg = TrainConfig(data=str(out / "dataset"), out=str(run), epochs=demo.epochs,
                        frames_per_epoch=demo.frames_per_epoch, val_frames=demo.val_frames, device="cpu", seed=cfg.seed,
                        lr=demo.lr, tp_light_level_max=demo.light_level_max, tp_coarse_fraction=demo.coarse_fraction,
-                       tp_echo=demo.echo,
+                       tp_echo=demo.echo, cpu_autocast=demo.cpu_autocast,
                        time_budget_min=budget, **head)
     train(tcfg, resume=(run / "last.pt").exists())
     print(f"[3/3] closed loop, {demo.trials} trials x {len(demo.policies)} policies -> {out / 'report'}", flush=True)
@@ -229,7 +233,7 @@ def register(sub) -> None:
     p.add_argument("--config", default="configs/default.toml", help="scene config (default: configs/default.toml)")
     p.add_argument("--out", default="out/demo", help="folder for dataset/, run/ and report/ (default: out/demo)")
     for name in ("sequences", "epochs", "frames_per_epoch", "trials", "policies", "captures", "head", "lr",
-                 "coarse_fraction", "echo", "minutes", "bases"):
+                 "coarse_fraction", "echo", "cpu_autocast", "minutes", "bases"):
         add_field_flag(p, DemoConfig, name)
     add_size_overrides(p)
     p.set_defaults(func=run_demo)

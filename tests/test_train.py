@@ -496,3 +496,37 @@ def test_echo_epochs_are_planned_over_their_cycle():
             clock.validated(2.0)
         assert clock.step_s == want_s
         assert clock.total == want_total, (cycle, clock.total)
+
+
+def test_cpu_autocast_resolves_by_the_cpu_and_the_device():
+    """``off`` is float32 and ``bf16`` bfloat16 on the CPU; ``auto`` is bfloat16 exactly where
+    the CPU has native bfloat16 arithmetic; CUDA never takes the CPU's autocast."""
+    from train.config import cpu_bf16_native, resolve_cpu_autocast
+
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    for mode, want in (("off", False), ("bf16", True), ("auto", cpu_bf16_native())):
+        cfg = TrainConfig(data="d", out="o", cpu_autocast=mode)
+        assert resolve_cpu_autocast(cfg, cpu) is want, mode
+        assert resolve_cpu_autocast(cfg, cuda) is False, mode
+    with pytest.raises(ProcamError, match="cpu_autocast"):
+        from gen.core.serde import from_dict
+
+        from_dict(TrainConfig, {"data": "d", "out": "o", "cpu_autocast": "fp8"})
+
+
+def test_bf16_autocast_trains_float32_weights_and_says_so(tiny_ds, tmp_path):
+    """The same tiny tag-plane run (centroid head, 2 steps) in float32 and under bfloat16
+    autocast: the checkpoint's meta names the precision; the weights stay float32 and finite;
+    and they differ from the float32 run's (same seed, same items: only the arithmetic
+    differs, so equal weights would mean the autocast never ran)."""
+    base = _tiny_tagplane(tiny_ds, tmp_path / "a")
+    train(TrainConfig(**base, epochs=1, cpu_autocast="off"), progress=False)
+    train(TrainConfig(**{**base, "out": str(tmp_path / "b")}, epochs=1, cpu_autocast="bf16"), progress=False)
+    a, b = (load_checkpoint(tmp_path / r / "last.pt") for r in "ab")
+    assert a["meta"]["train_precision"] == "float32" and b["meta"]["train_precision"] == "bfloat16 autocast"
+    assert a["step"] == b["step"] == 2
+    for k, v in b["model"].items():
+        assert v.dtype == a["model"][k].dtype, k
+        if v.is_floating_point():
+            assert v.dtype == torch.float32 and torch.isfinite(v).all(), k
+    assert any(not torch.equal(v, b["model"][k]) for k, v in a["model"].items() if v.is_floating_point())

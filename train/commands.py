@@ -21,7 +21,7 @@ TRAIN_FLAGS = ("data", "out", "backbone", "weights", "input", "tp_head", "tp_add
                "tp_light_level_max", "tp_veil_fraction",
                "tp_veil", "tp_glare_fraction", "tp_glare", "val_frames",
                "source", "epochs", "batch_size", "lr", "frames_per_epoch", "max_steps", "time_budget_min", "roi_size", "workers",
-               "threads", "channels_last", "scene_cache_mb", "seed", "val_fraction", "device")
+               "threads", "channels_last", "cpu_autocast", "scene_cache_mb", "seed", "val_fraction", "device")
 """The TrainConfig fields that have a flag (--data, --tp-size, ...), in help order."""
 
 

@@ -143,6 +143,15 @@ class TrainConfig:
     cores) and CPU (oneDNN's convolutions: 1.16-1.27x the loop's images/s on 2 cores,
     benchmarks/train_layout.py). The same arithmetic in another order: the weights agree to
     float rounding, not bit for bit, with ``--no-channels-last``."""
+    cpu_autocast: Literal["off", "bf16", "auto"] = "off"
+    """Mixed precision on CPU. ``bf16``: the network's forward runs under
+    ``torch.autocast("cpu", torch.bfloat16)`` (oneDNN's convolutions and matrix products in
+    bfloat16, an 8-bit mantissa; the weights, AdamW's state, the loss and the footprints'
+    centroids stay float32, so no loss scaling); ``auto``: bf16 where the CPU has native
+    bfloat16 arithmetic (AVX512-BF16 or AMX: :func:`cpu_bf16_native`), else off; ``off``:
+    float32. The trained weights are float32 and predict in float32 either way. On CUDA the
+    network trains under float16 autocast whatever this says. docs/design.md, "Mixed precision
+    on the CPU"."""
     scene_cache_mb: int = 4096
     """On-the-fly sources: memory (MiB) of stored scenes (bases and projector maps, about
     54 MiB a 700 x 700 scene) each data-loading process keeps between items, oldest out
@@ -231,6 +240,25 @@ def resolve_budget_s(cfg: TrainConfig, device) -> float | None:
     if m == -1:
         m = 0.0 if getattr(device, "type", str(device)) == "cuda" else CPU_BUDGET_MIN
     return m * 60.0 if m > 0 else None
+
+
+def cpu_bf16_native() -> bool:
+    """Whether this CPU has native bfloat16 arithmetic for oneDNN (AVX512-BF16 or AMX tiles).
+    Without it bfloat16 is emulated and slower than float32."""
+    import torch
+
+    try:
+        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    except AttributeError:  # a torch without these probes: assume none
+        return False
+
+
+def resolve_cpu_autocast(cfg: TrainConfig, device) -> bool:
+    """Whether the network trains under CPU bfloat16 autocast (``cpu_autocast``, ``auto``
+    resolved); always False on CUDA (which uses float16 autocast)."""
+    if getattr(device, "type", str(device)) == "cuda" or cfg.cpu_autocast == "off":
+        return False
+    return cfg.cpu_autocast == "bf16" or cpu_bf16_native()
 
 
 def resolve_device(name: str):

@@ -17,7 +17,7 @@ from gen.core.errors import ProcamError
 from gen.core.serde import to_dict
 
 from .budget import RunClock
-from .config import TrainConfig, resolve_budget_s, resolve_device, resolve_recipe
+from .config import TrainConfig, resolve_budget_s, resolve_cpu_autocast, resolve_device, resolve_recipe
 from .data import (FrameDataset, InputTransform, OnTheFlyDataset, SceneItems, dataset_dof, manifest_hash,
                    train_val_scenes)
 from .model import build_model, load_backbone_weights, load_checkpoint, meta_value, save_checkpoint
@@ -153,6 +153,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
     out = Path(cfg.out)
     backbone, weights = resolve_recipe(cfg, device)
     meta = make_meta(cfg, backbone, weights)
+    bf16 = resolve_cpu_autocast(cfg, device)  # TrainConfig.cpu_autocast
+    meta["train_precision"] = "float16 autocast" if device.type == "cuda" else "bfloat16 autocast" if bf16 else "float32"
     start_epoch, step, best = 0, 0, math.inf
     ck = None
     if resume:
@@ -310,7 +312,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, rank: i
             x, y = batch[0].to(device, non_blocking=True), batch[1].to(device, non_blocking=True)
             x = x.contiguous(memory_format=fmt)
             logits = masks = None
-            with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=cuda):
+            with torch.autocast(device_type=device.type, dtype=torch.float16 if cuda else torch.bfloat16,
+                                enabled=cuda or bf16):
                 if tp and cfg.tp_head == "centroid":
                     o, logits = net(x, with_maps=True, coarse=batch[3].to(device))  # through the DDP wrapper, so its hooks see it
                     o, masks = o.float(), batch[5].to(device, non_blocking=True)
