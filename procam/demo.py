@@ -75,9 +75,11 @@ class DemoConfig:
     distinct items. 1 (the default): every epoch draws its own; 2 with 1024 items an epoch was
     tried and not kept (rule 14, docs/design.md, "Data echoing for the demo")."""
     cpu_autocast: Literal["off", "bf16", "auto"] = "off"
-    """TrainConfig's cpu_autocast for the demo's training: ``auto`` trains under bfloat16
-    autocast where the CPU has native bfloat16 arithmetic, so that more of the 96 steps fit a
-    slow machine's budget; ``bf16`` always; ``off`` in float32."""
+    """TrainConfig's cpu_autocast for the demo's training: ``off`` (the default) in float32;
+    ``bf16`` under bfloat16 autocast, so that more of the 96 steps fit a slow machine's budget
+    (1.2-1.6x the steps where the CPU has native bfloat16); ``auto`` bf16 only where it is
+    native. Tried as the default and not kept: its model was behind float32's on one of two
+    seeds (rule 15, docs/design.md, "The demo under bfloat16")."""
     bases: Literal["throughput", "config"] = "throughput"
     """How the scenes' transport bases are rendered, for the dataset and the trials alike.
     throughput: RenderSettings.throughput_bases (configs/paper.toml's: 4 samples, OIDN fast,
